@@ -1,0 +1,47 @@
+"""The `sgalign` command: the robot-side client CLI.
+
+Each subcommand lives in its own module under ``sgalign_client.commands`` exposing
+``register(subparsers)``; the module imports its heavy dependencies inside its handler so
+``sgalign --help`` stays fast.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import os
+import sys
+
+#: (subcommand module) in help order. A module's register() adds one or more subcommands.
+COMMAND_MODULES = [
+    "sgalign_client.commands.convert",
+]
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="sgalign", description="Client of the sgalign scene-graph map server.")
+    ap.add_argument("--server", default=os.environ.get("SGALIGN_SERVER", "localhost:50051"),
+                    help="host:port of the map server (env SGALIGN_SERVER; default %(default)s)")
+    ap.add_argument("--token", default=os.environ.get("SGALIGN_TOKEN"), help="API token (env SGALIGN_TOKEN)")
+    ap.add_argument("--timeout", type=float, default=30.0, help="deadline per call in seconds (default %(default)s)")
+    sub = ap.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    for name in COMMAND_MODULES:
+        importlib.import_module(name).register(sub)
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except KeyboardInterrupt:
+        return 130
+    except Exception as e:  # the user gets one readable line, not a traceback
+        from sgalign_client.errors import describe
+
+        print(f"sgalign {args.command}: error: {describe(e)}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,1 @@
+"""Subcommands of the `sgalign` CLI, one module each."""

@@ -1,0 +1,40 @@
+"""The `sgalign-server` command: serve, train, evaluate, bench and admin commands.
+
+Each subcommand lives in its own module under ``sgalign_server.commands`` exposing
+``register(subparsers)``; heavy imports (torch, FAISS, SQLAlchemy) happen inside the handler.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import logging
+import sys
+
+COMMAND_MODULES: list[str] = [
+]
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="sgalign-server", description="The sgalign scene-graph map server.")
+    ap.add_argument("--log-level", default="INFO", help="logging level (default %(default)s)")
+    sub = ap.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    for name in COMMAND_MODULES:
+        importlib.import_module(name).register(sub)
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    try:
+        return int(args.func(args) or 0)
+    except KeyboardInterrupt:
+        return 130
+    except (ValueError, FileNotFoundError, RuntimeError) as e:
+        print(f"sgalign-server {args.command}: error: {e}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

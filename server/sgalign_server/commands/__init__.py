@@ -1,0 +1,1 @@
+"""Subcommands of the `sgalign-server` CLI, one module each."""

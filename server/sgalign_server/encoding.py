@@ -1,0 +1,30 @@
+"""The one interface between the service/benchmarks and whatever turns nodes into vectors."""
+
+from __future__ import annotations
+
+from typing import Protocol, Sequence, runtime_checkable
+
+import numpy as np
+
+from sgalign_client.fragment import Fragment
+
+
+@runtime_checkable
+class FragmentEncoder(Protocol):
+    """Encodes every node of a fragment into one joint embedding space.
+
+    ``version`` identifies the weights (stored with every embedding, so an index never mixes
+    versions); ``dim`` is the embedding size.
+    """
+
+    name: str
+    version: str
+    dim: int
+
+    def encode(self, fragment: Fragment) -> np.ndarray:
+        """float32 (N, dim), L2-normalised, row i for ``fragment.nodes[i]``."""
+        ...
+
+    def encode_many(self, fragments: Sequence[Fragment]) -> list[np.ndarray]:
+        """Several fragments at once (batching text across them where it helps)."""
+        ...
