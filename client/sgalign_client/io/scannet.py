@@ -1,4 +1,5 @@
-"""ScanNet importers: per-scan layout JSONs (boxes, labels, mean colour)."""
+"""ScanNet importers: per-scan layout JSONs (boxes, labels, mean colour) and labelled vertex clouds
+(points, camera colour), joined by objectId with layouts and ScanRefer/Nr3D text."""
 
 from __future__ import annotations
 
@@ -9,6 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from sgalign_client.fragment import Box, Fragment, Node, ValidationError
+from sgalign_client.io.scannet_text import SceneText, attach_text
 
 
 def load_scannet_layout(path: str | os.PathLike, *, map_id: str = "", session: str = "") -> Fragment:
@@ -58,3 +60,103 @@ def layout_rgb(node: Node) -> np.ndarray | None:
     if not value:
         return None
     return np.array([int(v) for v in value.split(",")], dtype=np.uint8)
+
+
+#: NYU40 class names by id (index 0 = unannotated), as in ScanNet's scannetv2-labels.combined.tsv.
+NYU40_CLASSES: tuple[str, ...] = (
+    "unannotated", "wall", "floor", "cabinet", "bed", "chair", "sofa", "table", "door", "window",
+    "bookshelf", "picture", "counter", "blinds", "desk", "shelves", "curtain", "dresser", "pillow",
+    "mirror", "floor mat", "clothes", "ceiling", "books", "refridgerator", "television", "paper",
+    "towel", "shower curtain", "box", "whiteboard", "person", "night stand", "toilet", "sink", "lamp",
+    "bathtub", "bag", "otherstructure", "otherfurniture", "otherprop",
+)
+
+
+def nyu40_name(nyu40_id: int) -> str:
+    """The NYU40 class name of an id, or ``"nyu40:<id>"`` outside 0..40."""
+    return NYU40_CLASSES[nyu40_id] if 0 <= nyu40_id < len(NYU40_CLASSES) else f"nyu40:{nyu40_id}"
+
+
+def group_points(ids: np.ndarray) -> list[tuple[int, np.ndarray]]:
+    """``ids`` int (N,) -> ``[(id, row indices int64 (n,)), ...]`` sorted by id, rows in file order."""
+    order = np.argsort(ids, kind="stable")
+    uniq, starts = np.unique(ids[order], return_index=True)
+    bounds = list(starts[1:]) + [len(order)]
+    return [(int(u), order[s:e]) for u, s, e in zip(uniq, starts, bounds)]
+
+
+def majority(values: np.ndarray) -> int:
+    """The most frequent value of an int array (smallest value on ties)."""
+    uniq, counts = np.unique(values, return_counts=True)
+    return int(uniq[np.argmax(counts)])
+
+
+def load_scannet_points(
+    npz_path: str | os.PathLike,
+    layout: str | os.PathLike | Fragment | None = None,
+    text: SceneText | None = None,
+    *,
+    min_points: int = 1,
+    scan_id: str | None = None,
+    map_id: str = "",
+    session: str = "",
+) -> Fragment:
+    """A ScanNet labelled vertex cloud (``.npz``) -> one node per objectId >= 0.
+
+    The npz holds ``xyz`` float32 (N, 3) metres, ``rgb`` uint8 (N, 3) real camera colour,
+    ``object_id`` int (N,) (ScanNet objectId, -1 = no object) and ``nyu40`` uint8 (N,).
+
+    Each node: id = str(objectId), ``points`` float32 (n, 3) and ``colors`` uint8 (n, 3) of its
+    vertices; ``box`` and ``label`` from the layout node with the same id when ``layout`` (a path
+    or an already loaded layout fragment) is given, else the axis-aligned box of the points and the
+    NYU40 class name of the object's majority ``nyu40`` value; attribute ``nyu40`` (the id).
+    Captions and referrals come from ``text`` (see :mod:`sgalign_client.io.scannet_text`).
+    Objects with fewer than ``min_points`` points are dropped; their count is kept as fragment
+    attribute ``dropped_small_objects``. ``scan_id`` defaults to the layout's scan, else the file stem.
+    """
+    path = Path(npz_path)
+    try:
+        with np.load(path) as data:
+            missing = {"xyz", "rgb", "object_id", "nyu40"} - set(data.files)
+            if missing:
+                raise ValidationError(str(path), f"not a ScanNet points file: missing arrays {sorted(missing)}")
+            xyz, rgb = np.asarray(data["xyz"]), np.asarray(data["rgb"])
+            object_id, nyu40 = np.asarray(data["object_id"]).reshape(-1), np.asarray(data["nyu40"]).reshape(-1)
+    except (OSError, ValueError) as e:
+        if isinstance(e, ValidationError):
+            raise
+        raise ValidationError(str(path), f"not a readable npz: {e}") from None
+    n = xyz.shape[0]
+    for name, arr, shape in (("xyz", xyz, (n, 3)), ("rgb", rgb, (n, 3)), ("object_id", object_id, (n,)), ("nyu40", nyu40, (n,))):
+        if arr.shape != shape:
+            raise ValidationError(f"{path.name}: {name}", f"must have shape {shape}, got {arr.shape}")
+    layout_frag = load_scannet_layout(layout) if isinstance(layout, (str, os.PathLike)) else layout
+    layout_nodes = {nd.id: nd for nd in layout_frag.nodes} if layout_frag is not None else {}
+    scan = scan_id or (layout_frag.attributes.get("scan_id") if layout_frag is not None else None) or path.stem
+    nodes, dropped = [], 0
+    for oid, rows in group_points(object_id.astype(np.int64)):
+        if oid < 0:
+            continue
+        if len(rows) < min_points:
+            dropped += 1
+            continue
+        node_id = str(oid)
+        pts = xyz[rows].astype(np.float32)
+        cls = majority(nyu40[rows])
+        ref = layout_nodes.get(node_id)
+        attrs = {"nyu40": str(cls)}
+        if ref is not None:
+            attrs = {**dict(ref.attributes), **attrs}
+        nodes.append(Node(
+            id=node_id, points=pts, colors=rgb[rows].astype(np.uint8),
+            box=ref.box if ref is not None and ref.box is not None else Box.from_points(pts),
+            label=ref.label if ref is not None and ref.label else nyu40_name(cls),
+            attributes=attrs,
+        ))
+    attrs = {"scan_id": scan, "dataset": "scannet-points", "box_source": "layout" if layout_frag is not None else "points"}
+    if layout_frag is not None and layout_frag.attributes.get("scene_type"):
+        attrs["scene_type"] = layout_frag.attributes["scene_type"]
+    if dropped:
+        attrs["dropped_small_objects"] = str(dropped)
+    fragment = Fragment(nodes=tuple(nodes), map_id=map_id, session=session, frame=scan, attributes=attrs)
+    return attach_text(fragment, text, scan) if text is not None else fragment
