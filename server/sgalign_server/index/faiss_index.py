@@ -1,0 +1,307 @@
+"""The FAISS vector index: one shard per map (maps are the tenancy unit, so a search only ever
+touches the maps it is scoped to), a snapshot carrying the last sequence number applied, and
+catch-up from the store's change log.
+
+Concurrency: searches hold the read side of a readers-writer lock and run in parallel (FAISS
+releases the GIL while searching); add/remove/rebuild hold the write side. ``sync`` is further
+serialised by its own lock so two callers never replay the same changes at once.
+
+The store is the truth: anything wrong with a snapshot (missing, corrupted, another model
+version or dimension, another database, ahead of the store) means a rebuild from the store.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from pathlib import Path
+from typing import TYPE_CHECKING, Sequence
+
+import faiss
+import numpy as np
+
+from sgalign_server.index.rwlock import ReadWriteLock
+from sgalign_server.index.shard import Shard
+from sgalign_server.index.snapshot import SnapshotError, read_snapshot, write_snapshot
+
+if TYPE_CHECKING:
+    from sgalign_server.store.repository import Store
+
+log = logging.getLogger(__name__)
+
+SNAPSHOT_FORMAT = "sgalign.faiss/1"
+_REPLAY_BATCH = 20_000  # consecutive adds to one map applied together during a replay
+
+
+def _normalised(vectors: np.ndarray, dim: int, what: str) -> np.ndarray:
+    """float32 C-contiguous (n, dim) copy with unit rows (zero rows stay zero)."""
+    arr = np.asarray(vectors, dtype=np.float32)
+    if arr.ndim != 2 or arr.shape[1] != dim:
+        raise ValueError(f"{what}: shape {tuple(arr.shape)}, expected (n, {dim})")
+    if not np.isfinite(arr).all():
+        raise ValueError(f"{what}: contains NaN or Inf")
+    arr = np.array(arr, dtype=np.float32, order="C", copy=True)
+    faiss.normalize_L2(arr)
+    return arr
+
+
+def _ids(node_ids: np.ndarray, n: int | None = None) -> np.ndarray:
+    ids = np.ascontiguousarray(np.asarray(node_ids).reshape(-1), dtype=np.int64)
+    if n is not None and len(ids) != n:
+        raise ValueError(f"node_ids: {len(ids)} ids for {n} vectors")
+    return ids
+
+
+class FaissIndex:
+    """Args:
+        dim: embedding size D.
+        exact_max: a map's shard is exact up to this many vectors, IVF above.
+        nlist: IVF lists; None = ~4 sqrt(n) of the shard when it is (re)trained.
+        nprobe: IVF lists probed per query.
+        model_version: the encoder version whose embeddings this index holds.
+    """
+
+    def __init__(self, dim: int, *, exact_max: int = 50_000, nlist: int | None = None, nprobe: int = 16,
+                 model_version: str = ""):
+        if dim <= 0:
+            raise ValueError(f"dim: must be positive, got {dim}")
+        self.dim = int(dim)
+        self.exact_max = int(exact_max)
+        self.nlist = nlist
+        self.nprobe = int(nprobe)
+        self.model_version = model_version
+        self.applied_seq = 0
+        self.store_id = ""  # the store this index mirrors ("" until it syncs with one)
+        self._shards: dict[str, Shard] = {}
+        self._lock = ReadWriteLock()
+        self._sync_lock = threading.Lock()
+
+    # -- writes ------------------------------------------------------------------------------
+    def add(self, map_id: str, node_ids: np.ndarray, vectors: np.ndarray) -> None:
+        """Insert or replace vectors float32 (n, dim) under ids int64 (n,) in ``map_id``."""
+        vecs = _normalised(vectors, self.dim, "vectors")
+        ids = _ids(node_ids, len(vecs))
+        if not len(ids):
+            return
+        with self._lock.write():
+            shard = self._shards.setdefault(map_id, Shard(self.dim))
+            shard.add(ids, vecs, exact_max=self.exact_max, nlist=self.nlist)
+
+    def remove(self, map_id: str, node_ids: np.ndarray) -> None:
+        """Remove ids from ``map_id`` (absent ids are ignored)."""
+        ids = _ids(node_ids)
+        with self._lock.write():
+            shard = self._shards.get(map_id)
+            if shard is None:
+                return
+            shard.remove(ids)
+            if not shard.ntotal:
+                del self._shards[map_id]
+
+    # -- reads -------------------------------------------------------------------------------
+    def search(self, queries: np.ndarray, k: int, *, map_ids: Sequence[str],
+               allowed_ids: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Top ``k`` by cosine over ``map_ids`` (and ``allowed_ids`` int64 when given).
+
+        Returns (sims float32 (Q, k), ids int64 (Q, k)), best first; empty slots are id -1 with
+        similarity -inf.
+        """
+        if k <= 0:
+            raise ValueError(f"k: must be positive, got {k}")
+        if isinstance(map_ids, str):
+            raise TypeError("map_ids: a sequence of map ids, not one string")
+        q = _normalised(queries, self.dim, "queries")
+        allowed = None if allowed_ids is None else np.unique(_ids(allowed_ids))
+        out_sims = np.full((len(q), k), -np.inf, dtype=np.float32)
+        out_ids = np.full((len(q), k), -1, dtype=np.int64)
+        if not len(q) or (allowed is not None and not len(allowed)):
+            return out_sims, out_ids
+        parts: list[tuple[np.ndarray, np.ndarray]] = []
+        with self._lock.read():
+            for map_id in sorted(set(map_ids)):
+                shard = self._shards.get(map_id)
+                if shard is not None and shard.ntotal:
+                    parts.append(shard.search(q, min(k, shard.ntotal), self.nprobe, allowed))
+        if not parts:
+            return out_sims, out_ids
+        sims = np.concatenate([p[0] for p in parts], axis=1)
+        ids = np.concatenate([p[1] for p in parts], axis=1)
+        sims[ids < 0] = -np.inf
+        order = np.argsort(-sims, axis=1, kind="stable")[:, :k]  # (Q, min(k, total))
+        width = order.shape[1]
+        out_sims[:, :width] = np.take_along_axis(sims, order, axis=1)
+        out_ids[:, :width] = np.take_along_axis(ids, order, axis=1)
+        out_ids[~np.isfinite(out_sims)] = -1
+        return out_sims, out_ids
+
+    def __len__(self) -> int:
+        with self._lock.read():
+            return sum(s.ntotal for s in self._shards.values())
+
+    def count(self, map_id: str) -> int:
+        with self._lock.read():
+            shard = self._shards.get(map_id)
+            return shard.ntotal if shard is not None else 0
+
+    def map_ids(self) -> list[str]:
+        with self._lock.read():
+            return sorted(self._shards)
+
+    def kind(self, map_id: str) -> str:
+        """"exact", "ivf" or "absent" for a map's shard."""
+        with self._lock.read():
+            shard = self._shards.get(map_id)
+            return shard.kind if shard is not None else "absent"
+
+    def contents(self, map_id: str) -> tuple[np.ndarray, np.ndarray]:
+        """(ids int64 (n,) sorted, vectors float32 (n, dim)) of one map (for checks and tests)."""
+        with self._lock.read():
+            shard = self._shards.get(map_id)
+            if shard is None:
+                return np.zeros(0, np.int64), np.zeros((0, self.dim), np.float32)
+            ids, vecs = shard.contents()
+        order = np.argsort(ids)
+        return ids[order], vecs[order]
+
+    # -- the store ---------------------------------------------------------------------------
+    def sync(self, store: "Store") -> int:
+        """Apply the store's changes after ``applied_seq`` (up to its current last seq)."""
+        with self._sync_lock:
+            target = store.last_seq()  # a safe watermark: everything up to it is committed
+            applied = 0
+            pending: tuple[str, list[np.ndarray], list[np.ndarray]] | None = None
+
+            def flush() -> None:
+                nonlocal pending
+                if pending is not None:
+                    self.add(pending[0], np.concatenate(pending[1]), np.concatenate(pending[2]))
+                    pending = None
+
+            for change in store.changes_since(self.applied_seq, self.model_version, upto=target):
+                if change.kind == "add":
+                    if pending is not None and (pending[0] != change.map_id or len(pending[1]) >= _REPLAY_BATCH):
+                        flush()
+                    if pending is None:
+                        pending = (change.map_id, [], [])
+                    pending[1].append(change.node_ids)
+                    pending[2].append(change.vectors)
+                else:
+                    flush()
+                    self.remove(change.map_id, change.node_ids)
+                applied += 1
+            flush()
+            self.applied_seq = max(self.applied_seq, target)
+            self.store_id = store.store_id
+            return applied
+
+    def rebuild(self, store: "Store") -> None:
+        """Replace everything with the store's embeddings of ``model_version``, then catch up."""
+        with self._sync_lock:
+            start = time.perf_counter()
+            target = store.last_seq()
+            per_map: dict[str, tuple[list[np.ndarray], list[np.ndarray]]] = {}
+            for ids, vecs, maps in store.iter_embeddings(self.model_version):
+                for map_id in np.unique(maps):
+                    mask = maps == map_id
+                    bucket = per_map.setdefault(str(map_id), ([], []))
+                    bucket[0].append(ids[mask])
+                    bucket[1].append(_normalised(vecs[mask], self.dim, "stored vectors"))
+            shards: dict[str, Shard] = {}
+            for map_id, (id_parts, vec_parts) in sorted(per_map.items()):
+                shard = Shard(self.dim)
+                shard.build(np.concatenate(id_parts), np.concatenate(vec_parts), exact_max=self.exact_max,
+                            nlist=self.nlist)
+                shards[map_id] = shard
+            with self._lock.write():
+                self._shards = shards
+                self.applied_seq = target
+                self.store_id = store.store_id
+            log.info("index rebuilt from the store: %d vectors in %d maps, model %r, seq %d, %.2f s",
+                     sum(s.ntotal for s in shards.values()), len(shards), self.model_version, target,
+                     time.perf_counter() - start)
+        self.sync(store)  # writes committed while reading (replaying them again is harmless)
+
+    # -- snapshots ---------------------------------------------------------------------------
+    def save(self, path: str | Path) -> None:
+        """Write a snapshot (atomic: the old file stays intact until the new one is complete)."""
+        with self._lock.read():
+            names = sorted(self._shards)
+            shards = [self._shards[m] for m in names]
+            header = {
+                "format": SNAPSHOT_FORMAT, "dim": self.dim, "model_version": self.model_version,
+                "applied_seq": self.applied_seq, "store_id": self.store_id, "exact_max": self.exact_max,
+                "nlist": self.nlist, "nprobe": self.nprobe,
+                "shards": [{"map_id": m, "trained_on": s.trained_on, "max_id": s.max_id, "ntotal": s.ntotal}
+                           for m, s in zip(names, shards)],
+            }
+            blobs = [s.to_bytes() for s in shards]
+        write_snapshot(path, header, blobs)
+
+    @classmethod
+    def load(cls, path: str | Path) -> "FaissIndex":
+        """Read a snapshot; raises SnapshotError when it is missing, corrupted or inconsistent."""
+        header, blobs = read_snapshot(path)
+        if header.get("format") != SNAPSHOT_FORMAT:
+            raise SnapshotError(f"snapshot {path}: format {header.get('format')!r}, expected {SNAPSHOT_FORMAT!r}")
+        try:
+            index = cls(int(header["dim"]), exact_max=int(header["exact_max"]), nlist=header["nlist"],
+                        nprobe=int(header["nprobe"]), model_version=str(header["model_version"]))
+            index.applied_seq = int(header["applied_seq"])
+            index.store_id = str(header["store_id"])
+            metas = header["shards"]
+            if len(metas) != len(blobs):
+                raise ValueError(f"{len(metas)} shards listed, {len(blobs)} stored")
+            for meta, blob in zip(metas, blobs):
+                shard = Shard.from_bytes(index.dim, blob, int(meta["trained_on"]), int(meta["max_id"]))
+                if shard.ntotal != int(meta["ntotal"]):
+                    raise ValueError(f"shard {meta['map_id']!r} holds {shard.ntotal} vectors, header says {meta['ntotal']}")
+                index._shards[str(meta["map_id"])] = shard
+        except SnapshotError:
+            raise
+        except Exception as exc:  # noqa: BLE001 - any inconsistency means the snapshot is unusable
+            raise SnapshotError(f"snapshot {path}: inconsistent ({exc.__class__.__name__}: {exc})") from exc
+        return index
+
+    @classmethod
+    def open(cls, store: "Store", snapshot_path: str | Path | None, dim: int, model_version: str, *,
+             save_after_rebuild: bool = True, **options) -> "FaissIndex":
+        """The index for ``store``: the snapshot plus a replay of newer changes when the snapshot
+        is usable, else a rebuild from the store (logged with the reason, then saved).
+        ``options`` are the constructor's (exact_max, nlist, nprobe)."""
+        start = time.perf_counter()
+        reason, index = None, None
+        path = Path(snapshot_path) if snapshot_path is not None else None
+        if path is None:
+            reason = "no snapshot path configured"
+        elif not path.exists():
+            reason = f"no snapshot at {path}"
+        else:
+            try:
+                index = cls.load(path)
+            except SnapshotError as exc:
+                reason = str(exc)
+        if index is not None:
+            last = store.last_seq()
+            if index.dim != dim or index.model_version != model_version:
+                reason = (f"snapshot {path} holds model {index.model_version!r} dim {index.dim}, "
+                          f"serving model {model_version!r} dim {dim}")
+            elif index.store_id and index.store_id != store.store_id:
+                reason = f"snapshot {path} was made from another database"
+            elif index.applied_seq > last:
+                reason = f"snapshot {path} is ahead of the store (seq {index.applied_seq} > {last})"
+        if reason is not None:
+            log.warning("rebuilding the index from the store: %s", reason)
+            index = cls(dim, model_version=model_version, **options)
+            index.rebuild(store)
+            if path is not None and save_after_rebuild:
+                index.save(path)
+            return index
+        assert index is not None
+        for name in ("exact_max", "nlist", "nprobe"):
+            if name in options:
+                setattr(index, name, options[name])
+        replayed = index.sync(store)
+        log.info("index loaded from %s and replayed %d changes to seq %d: %d vectors, %.2f s",
+                 path, replayed, index.applied_seq, len(index), time.perf_counter() - start)
+        return index
