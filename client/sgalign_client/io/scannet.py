@@ -66,7 +66,7 @@ def layout_rgb(node: Node) -> np.ndarray | None:
 NYU40_CLASSES: tuple[str, ...] = (
     "unannotated", "wall", "floor", "cabinet", "bed", "chair", "sofa", "table", "door", "window",
     "bookshelf", "picture", "counter", "blinds", "desk", "shelves", "curtain", "dresser", "pillow",
-    "mirror", "floor mat", "clothes", "ceiling", "books", "refridgerator", "television", "paper",
+    "mirror", "floor mat", "clothes", "ceiling", "books", "refrigerator", "television", "paper",
     "towel", "shower curtain", "box", "whiteboard", "person", "night stand", "toilet", "sink", "lamp",
     "bathtub", "bag", "otherstructure", "otherfurniture", "otherprop",
 )
