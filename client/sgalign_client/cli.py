@@ -15,6 +15,13 @@ import sys
 #: (subcommand module) in help order. A module's register() adds one or more subcommands.
 COMMAND_MODULES = [
     "sgalign_client.commands.convert",
+    "sgalign_client.commands.upload",
+    "sgalign_client.commands.match",
+    "sgalign_client.commands.overlap",
+    "sgalign_client.commands.align",
+    "sgalign_client.commands.graph",
+    "sgalign_client.commands.fragments",
+    "sgalign_client.commands.delete",
 ]
 
 

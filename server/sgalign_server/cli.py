@@ -12,6 +12,8 @@ import logging
 import sys
 
 COMMAND_MODULES: list[str] = [
+    "sgalign_server.commands.serve",
+    "sgalign_server.commands.reindex",
     "sgalign_server.commands.evaluate",
 ]
 

@@ -1,0 +1,57 @@
+"""`sgalign-server serve`: run the map server until SIGINT/SIGTERM, then drain and stop."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import signal
+import threading
+
+log = logging.getLogger(__name__)
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    from sgalign_server.service.settings import ENV, Settings
+
+    p = sub.add_parser("serve", help="run the gRPC map server",
+                       description="Run the gRPC map server (flags override the SGALIGN_* environment variables).")
+    Settings.add_arguments(p)
+    p.add_argument("--host", default=None, help=f"address to listen on (env {ENV['host']}; default 127.0.0.1)")
+    p.add_argument("--port", type=int, default=None, help=f"port, 0 = any free one (env {ENV['port']}; default 50051)")
+    p.add_argument("--workers", type=int, default=None, help=f"request threads (env {ENV['workers']}; default 8)")
+    p.add_argument("--max-message-bytes", type=int, default=None,
+                   help="unary message limit (default 4 MiB); bigger fragments come by UploadFragmentStream")
+    p.add_argument("--overlap-threshold", type=float, default=None,
+                   help="alignment score at which fragments overlap (default: the model's calibrated value, else 0.4)")
+    p.add_argument("--json-logs", action="store_true", help="every log line as JSON (request lines are JSON anyway)")
+    p.set_defaults(func=run)
+
+
+class _JsonFormatter(logging.Formatter):
+    def format(self, record: logging.LogRecord) -> str:
+        out = {"time": self.formatTime(record), "level": record.levelname, "logger": record.name,
+               "message": record.getMessage()}
+        if record.exc_info:
+            out["exception"] = self.formatException(record.exc_info)
+        return json.dumps(out)
+
+
+def run(args: argparse.Namespace) -> int:
+    from sgalign_server.service.app import create_server
+    from sgalign_server.service.settings import Settings
+
+    if args.json_logs:
+        for handler in logging.getLogger().handlers:
+            handler.setFormatter(_JsonFormatter())
+    settings = Settings.from_args(args)
+    server, port = create_server(settings)
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    server.start()
+    print(f"sgalign-server listening on {settings.host}:{port}", flush=True)
+    stop.wait()
+    log.info("draining (grace %.0f s)", settings.grace_s)
+    server.stop()
+    return 0

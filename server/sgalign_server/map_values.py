@@ -1,0 +1,126 @@
+"""The values the use cases of :mod:`sgalign_server.maps` take and return (no protobuf, no gRPC)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
+
+from sgalign_client.fragment import Box, Fragment
+from sgalign_server.matching.registration import Registration, RegistrationConfig
+
+if TYPE_CHECKING:
+    from sgalign_server.store.repository import StoredFragment
+
+
+@dataclass(frozen=True)
+class Scope:
+    """Where to search; the fields narrow each other; all empty = everything."""
+
+    map_id: str = ""
+    sessions: tuple[str, ...] = ()
+    fragment_ids: tuple[str, ...] = ()
+
+
+#: A query: the id of a stored fragment, or an inline fragment (encoded, never stored).
+Query = str | Fragment
+
+
+@dataclass(frozen=True)
+class NodeMatch:
+    node_id: int
+    node_key: str
+    fragment_id: str
+    map_id: str
+    session: str
+    similarity: float
+    rank: int
+
+
+@dataclass(frozen=True)
+class QueryNodeMatches:
+    node_key: str
+    matches: tuple[NodeMatch, ...]
+
+
+@dataclass(frozen=True)
+class OverlapScore:
+    """A stored fragment scored against a query. ``registration`` is None when it failed."""
+
+    fragment: StoredFragment
+    alignment_score: float
+    mutual_matches: int
+    overlaps: bool
+    registration: Registration | None
+
+
+@dataclass(frozen=True)
+class Correspondence:
+    source_index: int
+    reference_index: int
+    similarity: float
+
+
+@dataclass(frozen=True)
+class Alignment:
+    source: StoredFragment
+    reference: StoredFragment
+    matches: tuple[Correspondence, ...]
+    alignment_score: float
+    overlaps: bool
+    registration: Registration | None
+
+
+@dataclass(frozen=True)
+class UploadResult:
+    fragment: StoredFragment
+    created: bool  # False: an earlier upload with the same key and content was returned
+    overlaps: tuple[OverlapScore, ...]
+
+
+@dataclass(frozen=True)
+class ClusterMember:
+    node_id: int
+    node_key: str
+    fragment_id: str
+    session: str
+    similarity: float
+
+
+@dataclass(frozen=True)
+class FusedNode:
+    cluster_id: int
+    label: str | None
+    caption: str | None
+    box: Box | None
+    members: tuple[ClusterMember, ...]
+
+
+@dataclass(frozen=True)
+class FusedEdge:
+    source: int
+    target: int
+    relations: tuple[str, ...]
+
+
+@dataclass(frozen=True)
+class GraphPage:
+    map_id: str
+    page: int
+    last: bool
+    nodes: tuple[FusedNode, ...]
+    edges: tuple[FusedEdge, ...]
+    total_nodes: int
+    merged: bool = False
+
+
+@dataclass(frozen=True)
+class MapsConfig:
+    """Knobs of the use cases."""
+
+    overlap_threshold: float = 0.4  # alignment score at which two fragments are said to overlap
+    summary_size: int = 3  # stored fragments in an upload's overlap summary
+    candidate_k: int = 10  # index hits per query node when looking for candidate fragments
+    max_candidates: int = 20  # fragments scored exactly per overlap query (at least max_results)
+    max_top_k: int = 1_000
+    cache_fragments: int = 256  # stored fragments (embeddings + geometry) kept in memory
+    registration: RegistrationConfig = field(default_factory=RegistrationConfig)

@@ -1,0 +1,368 @@
+"""The map service's use cases: the one place that composes encoder, store, index and matching.
+
+Every public method of :class:`Maps` is one RPC's worth of work on domain values (no protobuf, no
+gRPC here). The store is the truth; the index is brought up to date from the store's sequence
+after every write, so what a reply acknowledges is committed and searchable.
+
+Errors raised (the service edge turns them into status codes):
+:class:`ValidationError` / :class:`LimitExceeded` (bad input, naming the field),
+:class:`NotFound` (unknown fragment, map or session), :class:`KeyConflict` (a fragment key reused
+with other content).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import logging
+import threading
+from collections import OrderedDict
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Iterator, Sequence
+
+import numpy as np
+
+from sgalign_client.convert import fragment_to_proto
+from sgalign_client.fragment import Edge, Fragment, LimitExceeded, ValidationError
+from sgalign_client.geometry import node_centroid
+from sgalign_server.encoding import FragmentEncoder
+from sgalign_server.matching.metrics import alignment_score
+from sgalign_server.matching.registration import register_matches
+from sgalign_server.matching.similarity import cosine_similarity, mutual_nearest_neighbours
+from sgalign_server.map_values import (
+    Alignment, ClusterMember, Correspondence, FusedEdge, FusedNode, GraphPage, MapsConfig, NodeMatch, OverlapScore,
+    Query, QueryNodeMatches, Scope, UploadResult,
+)
+from sgalign_server.store.errors import DuplicateKey, NotFound
+
+if TYPE_CHECKING:
+    from sgalign_server.store.repository import Store, StoredFragment
+
+log = logging.getLogger(__name__)
+
+
+class KeyConflict(Exception):
+    """A fragment key already names a stored fragment with different content."""
+
+    def __init__(self, existing: StoredFragment):
+        self.existing = existing
+        super().__init__(
+            f"key {existing.key!r} of map {existing.map_id!r} already names fragment "
+            f"{existing.fragment_id} with different content (hash {existing.content_hash[:12]}...)"
+        )
+
+
+def content_hash(fragment: Fragment) -> str:
+    """Hex sha256 of the fragment's deterministic protobuf serialization."""
+    return hashlib.sha256(fragment_to_proto(fragment).SerializeToString(deterministic=True)).hexdigest()
+
+
+@dataclass(frozen=True)
+class _Loaded:
+    """A stored fragment ready for scoring: embeddings float32 (N, D), centroids float64 (N, 3)
+    with NaN rows for nodes without geometry, and each node's points (or None)."""
+
+    stored: StoredFragment
+    fragment: Fragment
+    vectors: np.ndarray
+    centroids: np.ndarray
+    points: tuple[np.ndarray | None, ...]
+
+
+def _centroids(fragment: Fragment) -> np.ndarray:
+    """float64 (N, 3) node positions; NaN rows for nodes without geometry (text only)."""
+    rows = [node_centroid(n) for n in fragment.nodes]
+    return np.stack([r if r is not None else np.full(3, np.nan) for r in rows]).reshape(-1, 3)
+
+
+class Maps:
+    """The use cases over one store, one index and one encoder (shared by all request threads)."""
+
+    def __init__(self, store: Store, index, encoder: FragmentEncoder, config: MapsConfig = MapsConfig()):
+        self.store, self.index, self.encoder, self.config = store, index, encoder, config
+        self._cache: OrderedDict[int, _Loaded] = OrderedDict()
+        self._cache_lock = threading.Lock()
+
+    @property
+    def model_version(self) -> str:
+        return self.encoder.version
+
+    # -- writes -------------------------------------------------------------------------------
+    def upload(self, fragment: Fragment) -> UploadResult:
+        """Store a fragment (idempotent by map and key) and score it against its map."""
+        if not fragment.map_id.strip():
+            raise ValidationError("map_id", "must not be empty")
+        if not fragment.session.strip():
+            raise ValidationError("session", "must not be empty")
+        if not fragment.nodes:
+            raise ValidationError("nodes", "a fragment needs at least one node")
+        digest = content_hash(fragment)
+        if fragment.key:
+            existing = self.store.find_by_key(fragment.map_id, fragment.key)
+            if existing is not None:
+                return self._replay(existing, digest)
+        vectors = self._encode(fragment)
+        try:
+            stored = self.store.add_fragment(fragment, vectors, self.model_version, digest)
+        except DuplicateKey as dup:  # a concurrent upload with the same key won the race
+            return self._replay(dup.existing, digest)
+        self.index.sync(self.store)
+        overlaps = self._summary(stored, fragment, vectors)
+        log.info("stored fragment %s (%d nodes) in map %r", stored.fragment_id, len(stored.node_ids), stored.map_id)
+        return UploadResult(stored, True, overlaps)
+
+    def _replay(self, existing: StoredFragment, digest: str) -> UploadResult:
+        if existing.content_hash != digest:
+            raise KeyConflict(existing)
+        loaded = self._load(existing.fragment_id)
+        return UploadResult(existing, False, self._summary(existing, loaded.fragment, loaded.vectors))
+
+    def _summary(self, stored: StoredFragment, fragment: Fragment, vectors: np.ndarray) -> tuple[OverlapScore, ...]:
+        scores = self._score(fragment, vectors, Scope(map_id=stored.map_id), stored.fragment_id, self.config.summary_size)
+        return tuple(scores)
+
+    def delete_fragment(self, fragment_id: str) -> int:
+        """Delete one fragment; returns the store's sequence number of the deletion."""
+        fid = parse_fragment_id(fragment_id, "fragment_id")
+        seq = self.store.delete_fragment(fid)
+        self._forget([fid])
+        self.index.sync(self.store)
+        return seq
+
+    def delete_session(self, map_id: str, session: str) -> list[str]:
+        """Delete every fragment of a session; returns their ids (NotFound when there are none)."""
+        _require(map_id, "map_id")
+        _require(session, "session")
+        ids = self.store.delete_session(map_id, session)
+        self._forget(ids)
+        self.index.sync(self.store)
+        return [str(i) for i in ids]
+
+    # -- reads --------------------------------------------------------------------------------
+    def list_maps(self):
+        return self.store.list_maps()
+
+    def list_sessions(self, map_id: str):
+        _require(map_id, "map_id")
+        return self.store.list_sessions(map_id)
+
+    def list_fragments(self, map_id: str = "", session: str = "") -> list[StoredFragment]:
+        if session and not map_id:
+            raise ValidationError("session", "needs map_id")
+        return list(self.store.list_fragments(map_id=map_id or None, session=session or None))
+
+    def get_fragment(self, fragment_id: str) -> tuple[StoredFragment, Fragment]:
+        return self.store.get_fragment(parse_fragment_id(fragment_id, "fragment_id"))
+
+    def match_nodes(self, query: Query, scope: Scope, top_k: int = 5, min_similarity: float | None = None) -> list[QueryNodeMatches]:
+        """For every query node its ``top_k`` most similar stored nodes in ``scope``."""
+        if top_k < 1:
+            raise ValidationError("top_k", f"must be >= 1, got {top_k}")
+        if top_k > self.config.max_top_k:
+            raise LimitExceeded("top_k", f"{top_k} exceeds the limit of {self.config.max_top_k}")
+        keys, vectors, own = self._query(query)
+        map_ids, allowed = self._resolve(scope)
+        sims, ids = self._search(vectors, top_k + len(own), map_ids, allowed)
+        refs = self.store.node_refs(sorted({int(i) for i in ids.reshape(-1) if i >= 0}))
+        out = []
+        for row, key in enumerate(keys):
+            found: list[NodeMatch] = []
+            for s, i in zip(sims[row], ids[row]):
+                i = int(i)
+                if i < 0 or i in own or i not in refs or (min_similarity is not None and s < min_similarity):
+                    continue
+                r = refs[i]
+                found.append(NodeMatch(i, r.node_key, str(r.fragment_id), r.map_id, r.session, float(s), len(found) + 1))
+                if len(found) == top_k:
+                    break
+            out.append(QueryNodeMatches(key, tuple(found)))
+        return out
+
+    def score_overlap(self, query: Query, scope: Scope, max_results: int = 10) -> list[OverlapScore]:
+        """The stored fragments in ``scope`` that share candidate nodes with the query, scored.
+
+        Fragments none of whose nodes is among any query node's ``candidate_k`` nearest stored
+        nodes are not listed (their alignment score would be 0).
+        """
+        if max_results < 1:
+            raise ValidationError("max_results", f"must be >= 1, got {max_results}")
+        if isinstance(query, str):
+            loaded = self._load(parse_fragment_id(query, "query.fragment_id"))
+            fragment, vectors, exclude = loaded.fragment, loaded.vectors, loaded.stored.fragment_id
+        else:
+            fragment, vectors, exclude = query, self._encode(query), None
+        return self._score(fragment, vectors, scope, exclude, max_results)
+
+    def align(self, source_id: str, reference_id: str, min_similarity: float | None = None) -> Alignment:
+        """Mutual-nearest-neighbour matches, alignment score and registration of two stored fragments."""
+        src = self._load(parse_fragment_id(source_id, "source_fragment_id"))
+        ref = self._load(parse_fragment_id(reference_id, "reference_fragment_id"))
+        score, mutual, reg = self._compare(src.fragment, src.vectors, src.centroids, src.points, ref, min_similarity)
+        matches = tuple(Correspondence(m.source, m.reference, m.similarity) for m in mutual)
+        return Alignment(src.stored, ref.stored, matches, score, score >= self.config.overlap_threshold, reg)
+
+    def unified_graph(self, map_id: str, page_size: int = 1000) -> Iterator[GraphPage]:
+        """The map's graph in pages of ``page_size`` nodes.
+
+        Not merged yet (cross-fragment merging is the next issue): every stored node is its own
+        cluster (``cluster_id`` = its node id, one member with similarity 1) and the edges are the
+        fragments' own edges. An edge comes in the page where both of its ends have appeared.
+        """
+        _require(map_id, "map_id")
+        if page_size < 1:
+            raise ValidationError("page_size", f"must be >= 1, got {page_size}")
+        stored = sorted(self.store.list_fragments(map_id=map_id), key=lambda s: s.seq)
+        if not stored:
+            raise NotFound(f"map {map_id!r} has no fragments")
+        total = sum(len(s.node_ids) for s in stored)
+        nodes: list[FusedNode] = []
+        edges: list[FusedEdge] = []
+        page = 0
+        for s in stored:
+            _, fragment = self.store.get_fragment(s.fragment_id)
+            by_key = dict(zip(s.node_keys, s.node_ids))
+            for node, nid in zip(fragment.nodes, s.node_ids):
+                member = ClusterMember(int(nid), node.id, str(s.fragment_id), s.session, 1.0)
+                nodes.append(FusedNode(int(nid), node.label, node.caption, node.box, (member,)))
+                if len(nodes) == page_size:
+                    yield GraphPage(map_id, page, False, tuple(nodes), tuple(edges), total)
+                    nodes, edges, page = [], [], page + 1
+            edges.extend(_fragment_edges(fragment.edges, by_key))
+        yield GraphPage(map_id, page, True, tuple(nodes), tuple(edges), total)
+
+    # -- internals ----------------------------------------------------------------------------
+    def _encode(self, fragment: Fragment) -> np.ndarray:
+        vectors = np.asarray(self.encoder.encode(fragment), dtype=np.float32)
+        assert vectors.shape == (len(fragment.nodes), self.encoder.dim), vectors.shape
+        return vectors
+
+    def _query(self, query: Query) -> tuple[list[str], np.ndarray, set[int]]:
+        """(query node keys, their vectors float32 (N, D), stored node ids to leave out)."""
+        if isinstance(query, str):
+            loaded = self._load(parse_fragment_id(query, "query.fragment_id"))
+            return list(loaded.stored.node_keys), loaded.vectors, {int(i) for i in loaded.stored.node_ids}
+        return [n.id for n in query.nodes], self._encode(query), set()
+
+    def _resolve(self, scope: Scope) -> tuple[list[str], set[int] | None]:
+        """(map ids to search, allowed node ids or None for all of them)."""
+        if scope.sessions and not scope.map_id:
+            raise ValidationError("scope.sessions", "needs scope.map_id")
+        allowed: set[int] | None = None
+        if scope.sessions:
+            allowed = set()
+            for session in scope.sessions:
+                for s in self.store.list_fragments(map_id=scope.map_id, session=session):
+                    allowed.update(int(i) for i in s.node_ids)
+        if scope.fragment_ids:
+            chosen: set[int] = set()
+            for i, fid in enumerate(scope.fragment_ids):
+                path = f"scope.fragment_ids[{i}]"
+                try:
+                    s = self._load(parse_fragment_id(fid, path)).stored
+                except NotFound:
+                    raise NotFound(f"{path}: no fragment {fid!r}") from None
+                if not scope.map_id or s.map_id == scope.map_id:
+                    chosen.update(int(n) for n in s.node_ids)
+            allowed = chosen if allowed is None else allowed & chosen
+        map_ids = [scope.map_id] if scope.map_id else [m.map_id for m in self.store.list_maps()]
+        return map_ids, allowed
+
+    def _search(self, vectors: np.ndarray, k: int, map_ids: list[str], allowed: set[int] | None):
+        """(similarities float32 (Q, k'), node ids int64 (Q, k')), id -1 in empty slots."""
+        if (allowed is not None and not allowed) or not map_ids or not len(vectors):
+            n = len(vectors)
+            return np.zeros((n, 0), dtype=np.float32), np.zeros((n, 0), dtype=np.int64)
+        allowed_ids = None if allowed is None else np.fromiter(sorted(allowed), dtype=np.int64, count=len(allowed))
+        return self.index.search(np.ascontiguousarray(vectors, dtype=np.float32), k, map_ids=map_ids,
+                                 allowed_ids=allowed_ids)
+
+    def _score(self, fragment: Fragment, vectors: np.ndarray, scope: Scope, exclude: int | None, limit: int) -> list[OverlapScore]:
+        map_ids, allowed = self._resolve(scope)
+        if not len(vectors):
+            return []
+        sims, ids = self._search(vectors, self.config.candidate_k, map_ids, allowed)
+        refs = self.store.node_refs(sorted({int(i) for i in ids.reshape(-1) if i >= 0}))
+        votes: dict[int, list[float]] = {}
+        for s, i in zip(sims.reshape(-1), ids.reshape(-1)):
+            r = refs.get(int(i))
+            if r is not None and r.fragment_id != exclude:
+                votes.setdefault(int(r.fragment_id), []).append(float(s))
+        ranked = sorted(votes, key=lambda f: (-len(votes[f]), -max(votes[f]), f))
+        ranked = ranked[: max(limit, self.config.max_candidates)]
+        q_centroids = _centroids(fragment)
+        q_points = tuple(n.points for n in fragment.nodes)
+        out = []
+        for fid in ranked:
+            try:
+                ref = self._load(fid)
+            except NotFound:  # deleted since the search
+                continue
+            score, mutual, reg = self._compare(fragment, vectors, q_centroids, q_points, ref, None)
+            out.append(OverlapScore(ref.stored, score, len(mutual), score >= self.config.overlap_threshold, reg))
+        out.sort(key=lambda o: (-o.alignment_score, -o.mutual_matches, o.fragment.fragment_id))
+        return out[:limit]
+
+    def _compare(self, fragment: Fragment, vectors: np.ndarray, centroids: np.ndarray,
+                 points: Sequence[np.ndarray | None], ref: _Loaded, min_similarity: float | None):
+        """(alignment score, mutual matches, registration or None) of a query against a stored fragment."""
+        score = alignment_score(vectors, ref.vectors)
+        mutual = mutual_nearest_neighbours(cosine_similarity(vectors, ref.vectors),
+                                           -np.inf if min_similarity is None else min_similarity)
+        placed = [m for m in mutual if np.isfinite(centroids[m.source]).all() and np.isfinite(ref.centroids[m.reference]).all()]
+        reg = None
+        if placed:
+            pairs = np.array([[m.source, m.reference] for m in placed], dtype=np.int64)
+            weights = np.array([max(m.similarity, 1e-3) for m in placed])
+            reg = register_matches(np.nan_to_num(centroids), np.nan_to_num(ref.centroids), pairs, weights=weights,
+                                   src_points=points, ref_points=ref.points, config=self.config.registration)
+        return score, mutual, reg
+
+    def _load(self, fragment_id: int) -> _Loaded:
+        """A stored fragment with its embeddings of the current model version (cached)."""
+        with self._cache_lock:
+            hit = self._cache.get(fragment_id)
+            if hit is not None:
+                self._cache.move_to_end(fragment_id)
+                return hit
+        stored, fragment = self.store.get_fragment(fragment_id)
+        ids, vecs = self.store.fragment_embeddings(fragment_id, self.model_version)
+        order = {int(i): r for r, i in enumerate(ids)}
+        missing = [int(i) for i in stored.node_ids if int(i) not in order]
+        if missing:
+            raise RuntimeError(f"fragment {fragment_id} has no {self.model_version} embeddings for {len(missing)} "
+                               "nodes; run `sgalign-server reindex`")
+        vectors = np.asarray(vecs, dtype=np.float32)[[order[int(i)] for i in stored.node_ids]]
+        loaded = _Loaded(stored, fragment, vectors, _centroids(fragment),
+                         tuple(n.points for n in fragment.nodes))
+        with self._cache_lock:
+            self._cache[fragment_id] = loaded
+            while len(self._cache) > self.config.cache_fragments:
+                self._cache.popitem(last=False)
+        return loaded
+
+    def _forget(self, fragment_ids: Sequence[int]) -> None:
+        with self._cache_lock:
+            for fid in fragment_ids:
+                self._cache.pop(int(fid), None)
+
+
+def parse_fragment_id(value: str | int, field_path: str) -> int:
+    """A fragment id from the wire (a decimal string) as the store's int."""
+    text = str(value).strip()
+    if not text:
+        raise ValidationError(field_path, "must not be empty")
+    if not text.isdigit() or len(text) > 18:
+        raise NotFound(f"{field_path}: no fragment {str(value)[:40]!r}")
+    return int(text)
+
+
+def _require(value: str, name: str) -> None:
+    if not value or not value.strip():
+        raise ValidationError(name, "must not be empty")
+
+
+def _fragment_edges(edges: Sequence[Edge], by_key: dict[str, int]) -> list[FusedEdge]:
+    """A fragment's edges on node ids, de-duplicated with every relation name kept (sorted)."""
+    grouped: dict[tuple[int, int], set[str]] = {}
+    for e in edges:
+        grouped.setdefault((int(by_key[e.source]), int(by_key[e.target])), set()).add(e.relation)
+    return [FusedEdge(s, t, tuple(sorted(r))) for (s, t), r in sorted(grouped.items())]

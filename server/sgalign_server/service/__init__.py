@@ -1,0 +1,1 @@
+"""The gRPC edge: servicer (translation), error mapping, settings and the composition root."""

@@ -1,0 +1,150 @@
+"""The composition root: settings -> encoder, store, index, use cases -> a bound gRPC server.
+
+:func:`create_server` does all the slow work (loading the model, opening the store, loading or
+rebuilding the index) before it returns; health reports ``SERVING`` only after
+:meth:`MapServer.start` and ``NOT_SERVING`` from the moment :meth:`MapServer.stop` begins draining.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+from concurrent import futures
+
+import grpc
+from grpc_health.v1 import health, health_pb2, health_pb2_grpc
+from grpc_reflection.v1alpha import reflection
+
+from sgalign.v1 import map_service_pb2, map_service_pb2_grpc
+from sgalign_server.encoding import FragmentEncoder
+from sgalign_server.maps import Maps, MapsConfig
+from sgalign_server.service.servicer import MapServicer, ServiceLimits
+from sgalign_server.service.settings import Settings
+
+log = logging.getLogger(__name__)
+SERVICE_NAME = map_service_pb2.DESCRIPTOR.services_by_name["MapService"].full_name
+DEFAULT_OVERLAP_THRESHOLD = 0.4  # SGAligner's code, used when the model carries no calibrated value
+
+
+def load_model(spec: str) -> FragmentEncoder:
+    """``"baseline"``, a checkpoint path, or ``""``: the shipped model when installed, else the baseline."""
+    from sgalign_server.matching.baseline import BaselineEncoder
+
+    if spec == "baseline":
+        encoder: FragmentEncoder = BaselineEncoder()
+    elif spec:
+        from sgalign_server.model.encoder import load_encoder
+
+        encoder = load_encoder(spec)
+    else:
+        try:
+            from sgalign_server.model.encoder import load_encoder, shipped_weights_path
+
+            if not shipped_weights_path().is_file():
+                raise FileNotFoundError(shipped_weights_path())
+            encoder = load_encoder(None)
+        except (ImportError, FileNotFoundError) as e:
+            log.warning("the shipped model is not available (%s); using the non-learned baseline encoder", e)
+            encoder = BaselineEncoder()
+    log.info("encoder %s version %s (dim %d)", encoder.name, encoder.version, encoder.dim)
+    return encoder
+
+
+def overlap_threshold_of(encoder: FragmentEncoder, configured: float | None) -> float:
+    if configured is not None:
+        return float(configured)
+    meta = getattr(encoder, "meta", None) or {}
+    value = getattr(encoder, "overlap_threshold", None) or meta.get("overlap_threshold")
+    return float(value) if value is not None else DEFAULT_OVERLAP_THRESHOLD
+
+
+def check_model_versions(store, encoder: FragmentEncoder) -> None:  # noqa: ANN001 - a store.Store
+    """Refuse to serve when some stored nodes lack embeddings of this encoder's version."""
+    versions = store.model_versions()
+    total = sum(m.num_nodes for m in store.list_maps())
+    missing = total - versions.get(encoder.version, 0)
+    if missing > 0:
+        others = ", ".join(sorted(v for v in versions if v != encoder.version)) or "none"
+        raise RuntimeError(
+            f"{missing} stored node(s) have no embeddings of {encoder.name} {encoder.version} (stored versions: "
+            f"{others}); run `sgalign-server reindex` with the same --model/--db/--data-dir first "
+            "(one index never mixes versions)"
+        )
+
+
+class MapServer:
+    """A bound, not yet started gRPC server with everything it serves."""
+
+    def __init__(self, server: grpc.Server, health_servicer: health.HealthServicer, maps: Maps, settings: Settings):
+        self.grpc_server, self.health, self.maps, self.settings = server, health_servicer, maps, settings
+        self._stopped = threading.Event()
+
+    def start(self) -> None:
+        self.grpc_server.start()
+        for name in ("", SERVICE_NAME):
+            self.health.set(name, health_pb2.HealthCheckResponse.SERVING)
+        log.info("serving %s", SERVICE_NAME)
+
+    def stop(self, grace: float | None = None) -> None:
+        """Drain (health NOT_SERVING, in-flight calls get ``grace`` seconds), save the index, close."""
+        if self._stopped.is_set():
+            return
+        self._stopped.set()
+        self.health.enter_graceful_shutdown()
+        self.grpc_server.stop(self.settings.grace_s if grace is None else grace).wait()
+        try:
+            self.maps.index.save(self.settings.snapshot_path)
+        finally:
+            self.maps.store.close()
+        log.info("stopped")
+
+    def wait_for_termination(self, timeout: float | None = None) -> bool:
+        return self.grpc_server.wait_for_termination(timeout)
+
+
+def create_server(settings: Settings, encoder: FragmentEncoder | None = None) -> tuple[MapServer, int]:
+    """Build the server for ``settings`` and bind it; returns it (not started) and the bound port.
+
+    ``encoder`` overrides ``settings.model`` (tests pass one to share its load across servers).
+    """
+    from sgalign_server.index.faiss_index import FaissIndex
+    from sgalign_server.store.repository import Store
+
+    settings.data_dir.mkdir(parents=True, exist_ok=True)
+    encoder = encoder if encoder is not None else load_model(settings.model)
+    store = Store.open(settings.db_url)
+    try:
+        check_model_versions(store, encoder)
+        index = FaissIndex.open(store, settings.snapshot_path, encoder.dim, encoder.version)
+    except BaseException:
+        store.close()
+        raise
+    maps = Maps(store, index, encoder, MapsConfig(overlap_threshold=overlap_threshold_of(encoder, settings.overlap_threshold)))
+    options = [
+        ("grpc.max_receive_message_length", settings.max_message_bytes),
+        ("grpc.max_send_message_length", settings.max_message_bytes),
+        ("grpc.so_reuseport", 0),
+    ]
+    server = grpc.server(futures.ThreadPoolExecutor(max_workers=settings.workers, thread_name_prefix="rpc"),
+                         options=options)
+    map_service_pb2_grpc.add_MapServiceServicer_to_server(
+        MapServicer(maps, ServiceLimits(settings.limits, settings.max_stream_bytes)), server)
+    health_servicer = health.HealthServicer(experimental_non_blocking=True)
+    health_pb2_grpc.add_HealthServicer_to_server(health_servicer, server)
+    for name in ("", SERVICE_NAME):
+        health_servicer.set(name, health_pb2.HealthCheckResponse.NOT_SERVING)
+    reflection.enable_server_reflection((SERVICE_NAME, health.SERVICE_NAME, reflection.SERVICE_NAME), server)
+    address = f"{settings.host}:{settings.port}"
+    port = server.add_insecure_port(address)
+    if port == 0:
+        store.close()
+        raise RuntimeError(f"could not bind {address}")
+    log.info("bound %s:%d (store %s, %d workers)", settings.host, port, _redact(settings.db_url), settings.workers)
+    return MapServer(server, health_servicer, maps, settings), port
+
+
+def _redact(url: str) -> str:
+    """A database URL without its password, for logs."""
+    from sqlalchemy.engine import make_url
+
+    return make_url(url).render_as_string(hide_password=True)

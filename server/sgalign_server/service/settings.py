@@ -1,0 +1,100 @@
+"""The server's settings: one frozen value built from flags, environment variables and defaults.
+
+Precedence: a flag given on the command line, else the environment variable, else the default.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Mapping
+
+from sgalign_client.fragment import DEFAULT_LIMITS, Limits
+
+#: Environment variables read by :meth:`Settings.from_args` (flag name -> variable).
+ENV = {
+    "data_dir": "SGALIGN_DATA_DIR",
+    "db": "SGALIGN_DB",
+    "host": "SGALIGN_HOST",
+    "port": "SGALIGN_PORT",
+    "workers": "SGALIGN_WORKERS",
+    "model": "SGALIGN_MODEL",
+}
+
+
+@dataclass(frozen=True)
+class Settings:
+    """Everything :func:`sgalign_server.service.app.create_server` needs.
+
+    Args:
+        data_dir: folder of the embedded SQLite store and the index snapshot.
+        db: database URL; empty = ``sqlite:///<data_dir>/sgalign.db``.
+        host, port: where to listen (port 0 picks a free one).
+        workers: request threads (searches run concurrently; writes serialise in the store/index).
+        model: ``"baseline"``, a checkpoint path, or ``""`` for the shipped model when it is
+            installed (else the baseline).
+        max_message_bytes: the unary message limit both ways; bigger fragments use the stream.
+        max_stream_bytes: the largest serialized fragment a stream may carry.
+        limits: per-fragment size limits (nodes, points, strings, ...).
+        overlap_threshold: the alignment score at which fragments overlap; None = the model's
+            calibrated value (or 0.4, SGAligner's, when it has none).
+        grace_s: seconds in-flight calls get to finish on shutdown.
+        index_snapshot: the FAISS snapshot file; empty = ``<data_dir>/index.faiss``.
+    """
+
+    data_dir: Path = Path("./sgalign-data")
+    db: str = ""
+    host: str = "127.0.0.1"
+    port: int = 50051
+    workers: int = 8
+    model: str = ""
+    max_message_bytes: int = 4 * 1024 * 1024
+    max_stream_bytes: int = 512 * 1024 * 1024
+    limits: Limits = field(default=DEFAULT_LIMITS)
+    overlap_threshold: float | None = None
+    grace_s: float = 10.0
+    index_snapshot: str = ""
+
+    @property
+    def db_url(self) -> str:
+        from sgalign_server.store.db import sqlite_url
+
+        return self.db or sqlite_url(self.data_dir)
+
+    @property
+    def snapshot_path(self) -> Path:
+        return Path(self.index_snapshot) if self.index_snapshot else self.data_dir / "index.faiss"
+
+    @staticmethod
+    def add_arguments(ap: argparse.ArgumentParser) -> None:
+        """The flags shared by `serve` and `reindex` (defaults None: the environment fills them)."""
+        ap.add_argument("--data-dir", default=None, help=f"data folder (env {ENV['data_dir']}; default ./sgalign-data)")
+        ap.add_argument("--db", default=None, help=f"database URL, e.g. postgresql+psycopg://user@host/db "
+                        f"(env {ENV['db']}; default SQLite in the data folder)")
+        ap.add_argument("--model", default=None, help=f"'baseline' or a checkpoint path (env {ENV['model']}; "
+                        "default: the shipped model when installed, else the baseline)")
+
+    @classmethod
+    def from_args(cls, args: argparse.Namespace, environ: Mapping[str, str] = os.environ) -> "Settings":
+        def pick(name: str, default):  # noqa: ANN001, ANN202
+            value = getattr(args, name, None)
+            if value is None:
+                value = environ.get(ENV[name]) if name in ENV else None
+            return default if value is None or value == "" else value
+
+        try:
+            port, workers = int(pick("port", cls.port)), int(pick("workers", cls.workers))
+        except ValueError as e:
+            raise ValueError(f"--port/--workers must be integers: {e}") from None
+        if not 0 <= port <= 65535:
+            raise ValueError(f"--port: {port} is not a TCP port")
+        if workers < 1:
+            raise ValueError(f"--workers: must be >= 1, got {workers}")
+        max_message = getattr(args, "max_message_bytes", None) or cls.max_message_bytes
+        return cls(
+            data_dir=Path(pick("data_dir", str(cls.data_dir))), db=pick("db", ""), host=pick("host", cls.host),
+            port=port, workers=workers, model=pick("model", ""), max_message_bytes=int(max_message),
+            overlap_threshold=getattr(args, "overlap_threshold", None),
+        )
