@@ -43,7 +43,7 @@ import numpy as np
 
 from sgalign_client.fragment import Fragment, Node
 from sgalign_client.geometry import node_centroid
-from sgalign_server.matching.registration import Registration, RegistrationConfig, register_matches
+from sgalign_server.matching.registration import Registration, RegistrationConfig, crop_tolerances, register_matches
 from sgalign_server.matching.similarity import Match, mutual_nearest_neighbours
 
 _STOPWORDS = frozenset(
@@ -264,7 +264,8 @@ def node_positions(fragment: Fragment) -> tuple[np.ndarray, np.ndarray]:
 def geometric_check(source: Fragment, reference: Fragment, sim: np.ndarray,
                     config: RegistrationConfig = RegistrationConfig(), min_similarity: float = 0.0) -> GeometricCheck:
     """Mutual nearest neighbours of ``sim`` (Ns, Nr), registered by RANSAC (+ ICP on points);
-    matches inconsistent with the transform are rejected."""
+    matches inconsistent with the transform are rejected. Boxes on both sides widen a match's
+    tolerance by :func:`~sgalign_server.matching.registration.crop_tolerances`."""
     src_pos, src_ok = node_positions(source)
     ref_pos, ref_ok = node_positions(reference)
     cands = tuple(m for m in mutual_nearest_neighbours(sim, min_similarity)
@@ -273,7 +274,10 @@ def geometric_check(source: Fragment, reference: Fragment, sim: np.ndarray,
         return GeometricCheck((), (), None)
     pairs = np.array([[m.source, m.reference] for m in cands], dtype=np.int64)
     weights = np.array([max(m.similarity, 1e-3) for m in cands])
-    reg = register_matches(src_pos, ref_pos, pairs, weights=weights,
+    sizes = lambda f, idx: np.array([f.nodes[i].box.size if f.nodes[i].box is not None else np.full(3, np.nan)  # noqa: E731
+                                     for i in idx], dtype=np.float64).reshape(-1, 3)
+    tolerances = crop_tolerances(sizes(source, pairs[:, 0]), sizes(reference, pairs[:, 1]))
+    reg = register_matches(src_pos, ref_pos, pairs, weights=weights, tolerances=tolerances,
                            src_points=[n.points for n in source.nodes], ref_points=[n.points for n in reference.nodes],
                            config=config)
     verified = () if reg is None else tuple(cands[i] for i in reg.inliers)

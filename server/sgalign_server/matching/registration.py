@@ -34,9 +34,11 @@ class RegistrationConfig:
     """Knobs of :func:`register_matches`; the defaults suit rooms measured in metres."""
 
     mode: Mode = "yaw"  # "yaw": rotation about +z + translation; "se3": any rotation
-    inlier_threshold: float = 0.3  # metres between a mapped source centroid and its match
+    inlier_threshold: float = 0.2  # metres between a mapped source centroid and its match
     max_iterations: int = 500  # minimal sets tried (all of them when there are fewer)
     min_inliers: int = 3  # fewer inliers than this: no registration
+    irls_iterations: int = 10  # robust (Cauchy) refit on the inliers; 0 = plain least squares
+    irls_scale: float = 0.25  # Cauchy scale as a share of the inlier threshold
     icp: bool = True  # refine on the inlier objects' points when both sides have them
     icp_iterations: int = 20
     icp_max_distance: float = 0.1  # metres; farther nearest neighbours are not paired
@@ -150,11 +152,15 @@ def _se3_hypotheses(p: np.ndarray, q: np.ndarray, sets: np.ndarray) -> tuple[np.
 
 def ransac_register(
     src: np.ndarray, ref: np.ndarray, config: RegistrationConfig = RegistrationConfig(),
-    weights: np.ndarray | None = None,
+    weights: np.ndarray | None = None, tolerances: np.ndarray | None = None,
 ) -> Registration | None:
     """Robust transform from matched centroids ``src`` (M, 3) -> ``ref`` (M, 3), or None when no
     hypothesis gathers ``config.min_inliers`` inliers (or M is below the minimal set).
-    ``weights`` (M,) (e.g. similarities, > 0) weigh the least-squares refit."""
+
+    ``weights`` (M,) (e.g. similarities, > 0) weigh the refit. ``tolerances`` (M,) metres widen
+    each match's inlier threshold and Cauchy scale: a centroid known to be uncertain (an object
+    cropped differently on the two sides, see :func:`crop_tolerances`) stays an inlier but weighs
+    little, so whole objects whose centroids agree exactly decide the transform."""
     p = np.asarray(src, dtype=np.float64).reshape(-1, 3)
     q = np.asarray(ref, dtype=np.float64).reshape(-1, 3)
     if p.shape != q.shape:
@@ -162,33 +168,52 @@ def ransac_register(
     k, thr, m = _MIN_SET[config.mode], float(config.inlier_threshold), len(p)
     if m < max(k, config.min_inliers):
         return None
+    tol = np.zeros(m) if tolerances is None else np.asarray(tolerances, dtype=np.float64).reshape(m)
+    limit = thr + tol  # (M,) per-match inlier distance
     rng = np.random.default_rng(config.seed)
     sets = _minimal_sets(m, k, config.max_iterations, rng)
     R, t = _yaw_hypotheses(p, q, sets, thr) if config.mode == "yaw" else _se3_hypotheses(p, q, sets)
     if not len(R):
         return None
     res2 = np.sum((np.einsum("hij,mj->hmi", R, p) + t[:, None, :] - q[None]) ** 2, axis=2)  # (H, M)
-    cost = np.minimum(res2, thr * thr).sum(axis=1)  # MSAC
+    cost = np.minimum(res2 / limit**2, 1.0).sum(axis=1)  # MSAC, each match's cost in [0, 1]
     best = int(np.argmin(cost))  # ties: the first hypothesis
-    inl = np.nonzero(res2[best] < thr * thr)[0]
+    inl = np.nonzero(res2[best] < limit**2)[0]
     if len(inl) < k:
         return None
-    w = None if weights is None else np.asarray(weights, dtype=np.float64).reshape(-1)
+    w = np.ones(m) if weights is None else np.asarray(weights, dtype=np.float64).reshape(m)
+    w = w / (1.0 + (tol / thr) ** 2)
     T = np.eye(4)
     T[:3, :3], T[:3, 3] = R[best], t[best]
     for _ in range(5):  # refit until the inlier set is stable
-        T = fit_rigid(p[inl], q[inl], None if w is None else w[inl], config.mode)
-        new = np.nonzero(_residuals(T, p, q) < thr)[0]
+        T = fit_rigid(p[inl], q[inl], w[inl], config.mode)
+        new = np.nonzero(_residuals(T, p, q) < limit)[0]
         if len(new) < k or np.array_equal(new, inl):
             break
         inl = new
-    return _result(T, p, q, config)
+    T = _irls(T, p[inl], q[inl], w[inl], config.irls_scale * thr + tol[inl], config)
+    return _result(T, p, q, limit, config)
 
 
-def _result(T: np.ndarray, p: np.ndarray, q: np.ndarray, config: RegistrationConfig) -> Registration | None:
+def _irls(T: np.ndarray, p: np.ndarray, q: np.ndarray, w: np.ndarray, scale: np.ndarray,
+          config: RegistrationConfig) -> np.ndarray:
+    """Iteratively reweighted refit on the inliers with Cauchy weights w / (1 + (r / scale)^2),
+    so matches whose centroids agree exactly dominate those shifted by cropping."""
+    for _ in range(config.irls_iterations):
+        r = _residuals(T, p, q)
+        new = fit_rigid(p, q, w / (1.0 + (r / scale) ** 2), config.mode)
+        step = np.abs(new - T).max()
+        T = new
+        if step < 1e-7:
+            break
+    return T
+
+
+def _result(T: np.ndarray, p: np.ndarray, q: np.ndarray, limit: np.ndarray,
+            config: RegistrationConfig) -> Registration | None:
     k = _MIN_SET[config.mode]
     residuals = _residuals(T, p, q)
-    inl = np.nonzero(residuals < config.inlier_threshold)[0].astype(np.int64)
+    inl = np.nonzero(residuals < limit)[0].astype(np.int64)
     if len(inl) < config.min_inliers:
         return None
     rmse = float(np.sqrt(np.mean(residuals[inl] ** 2)))
@@ -197,6 +222,21 @@ def _result(T: np.ndarray, p: np.ndarray, q: np.ndarray, config: RegistrationCon
     for arr in (T, inl, residuals):
         arr.setflags(write=False)
     return Registration(T=T, inliers=inl, rmse=rmse, residuals=residuals, confidence=float(confidence))
+
+
+def crop_tolerances(src_sizes: np.ndarray, ref_sizes: np.ndarray, share: float = 0.5) -> np.ndarray:
+    """float64 (M,) centroid uncertainty (metres) of matched boxes that may be cropped.
+
+    When two sub-scans cut an object at different places, its visible box centres differ by up to
+    half the object's extent along the cut, and that extent is at most the sum of the two visible
+    extents. ``share`` * that bound, with the largest horizontal extent of each side, is the
+    tolerance: big objects (walls, floors, beds; the ones cuts cross) stay inliers but weigh
+    little, small ones decide. ``src_sizes``/``ref_sizes`` are (M, 3) box sizes; NaN rows give 0.
+    """
+    s = np.asarray(src_sizes, dtype=np.float64).reshape(-1, 3)
+    r = np.asarray(ref_sizes, dtype=np.float64).reshape(-1, 3)
+    bound = 0.5 * (s[:, :2].max(axis=1) + r[:, :2].max(axis=1))
+    return np.nan_to_num(share * bound, nan=0.0)
 
 
 # -- ICP --------------------------------------------------------------------------------------
@@ -236,6 +276,7 @@ def register_matches(
     matches: np.ndarray | Sequence[Sequence[int]],
     *,
     weights: np.ndarray | None = None,
+    tolerances: np.ndarray | None = None,
     src_points: Sequence[np.ndarray | None] | None = None,
     ref_points: Sequence[np.ndarray | None] | None = None,
     config: RegistrationConfig = RegistrationConfig(),
@@ -248,6 +289,8 @@ def register_matches(
         matches: int (M, 2) candidate pairs ``[source index, reference index]`` (one source node
             may appear in several candidates).
         weights: optional float (M,) > 0 weighing the refit (e.g. the similarities).
+        tolerances: optional float (M,) extra inlier distance per match (metres), e.g.
+            :func:`crop_tolerances`.
         src_points / ref_points: optional per-node point clouds (float (n, 3) or None); ICP runs on
             the inlier pairs whose two nodes both have points.
         config: thresholds, mode, seed.
@@ -262,7 +305,7 @@ def register_matches(
     if not len(mt):
         return None
     p, q = sc[mt[:, 0]], rc[mt[:, 1]]
-    reg = ransac_register(p, q, config, weights)
+    reg = ransac_register(p, q, config, weights, tolerances)
     if reg is None or not config.icp or src_points is None or ref_points is None:
         return reg
     pairs = [(src_points[mt[i, 0]], ref_points[mt[i, 1]]) for i in reg.inliers]
@@ -270,5 +313,6 @@ def register_matches(
     if not pairs:
         return reg
     T = icp_refine(reg.T, np.concatenate([a for a, _ in pairs]), np.concatenate([b for _, b in pairs]), config)
-    refined = _result(T, p, q, config)
+    tol = np.zeros(len(p)) if tolerances is None else np.asarray(tolerances, dtype=np.float64).reshape(-1)
+    refined = _result(T, p, q, config.inlier_threshold + tol, config)
     return refined if refined is not None else reg
