@@ -413,7 +413,7 @@ class Store:
                 cursor = r.seq
                 if r.kind == "delete":
                     change = Change(int(r.seq), "delete", r.map_name, codec.ids_from_blob(r.node_ids), None)
-                elif r.fragment_id in embs:
+                elif r.model_version == model_version and r.fragment_id in embs:
                     e = embs[r.fragment_id]
                     change = Change(int(r.seq), "add", r.map_name, codec.ids_from_blob(e.node_ids),
                                     codec.vectors_from_blob(e.vectors, e.num_nodes, e.dim))

@@ -45,3 +45,16 @@ def temporary_postgres_database(url: str | None = None, prefix: str = "sgalign_t
         with admin.connect() as conn:
             conn.execute(text(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)'))
         admin.dispose()
+
+
+def reset_store(store) -> None:  # noqa: ANN001 - a Store; kept untyped to avoid an import cycle
+    """Empty every table of a store (keeps the schema and its store id). Tests only."""
+    from sgalign_server.store.models import Base
+
+    tables = [t.name for t in reversed(Base.metadata.sorted_tables) if t.name != "store_meta"]
+    with store.engine.begin() as conn:
+        if store.dialect == "postgresql":
+            conn.execute(text(f"TRUNCATE {', '.join(tables)} RESTART IDENTITY CASCADE"))
+        else:
+            for name in tables:
+                conn.execute(text(f"DELETE FROM {name}"))
