@@ -12,7 +12,8 @@ recorded only when something was derived.
   two robots' frames differ, so "left of" would be meaningless): on / supporting, above / below,
   next to, between, closest / farthest among same-class instances.
 - :func:`derive_captions` (T): label, colour name and size class ("a large brown wooden table";
-  a material word only where the node's ``material`` attribute gives one).
+  a material word only where the node's ``material`` attribute gives one, a use only where its
+  ``affordance`` attribute does: "..., used for sitting").
 - :func:`attach_real_text`: real ScanRefer / Nr3D sentences for the objects that have them
   (not derived: recorded in the attribute ``real_text`` instead).
 
@@ -105,8 +106,8 @@ def derive_structure_edges(fragment: Fragment, *, k_nearest: int = 3, touch_gap:
 
 _TEMPLATES: dict[str, tuple[str, ...]] = {
     "on": ("the {t} on the {a}", "the {t} standing on the {a}", "the {t} that sits on top of the {a}",
-           "a {t} resting on the {a}", "the {t} placed on the {a}", "find the {t} lying on top of the {a}"),
-    "supporting": ("the {t} with a {a} on it", "the {t} that holds the {a}", "the {t} under the {a}",
+           "{at} resting on the {a}", "the {t} placed on the {a}", "find the {t} on top of the {a}"),
+    "supporting": ("the {t} with the {a} on it", "the {t} that holds the {a}", "the {t} under the {a}",
                    "the {t} supporting the {a}", "the {t} the {a} is placed on"),
     "above": ("the {t} above the {a}", "the {t} hanging over the {a}", "the {t} that is higher up than the {a}",
               "the {t} located over the {a}"),
@@ -114,7 +115,7 @@ _TEMPLATES: dict[str, tuple[str, ...]] = {
               "the {t} that is lower than the {a}"),
     "next to": ("the {t} next to the {a}", "the {t} beside the {a}", "the {t} near the {a}",
                 "the {t} close to the {a}", "the {t} by the {a}", "the {t} right next to the {a}",
-                "a {t} that is adjacent to the {a}"),
+                "{at} that is adjacent to the {a}"),
     "between": ("the {t} between the {a} and the {b}", "the {t} in between the {a} and the {b}",
                 "the {t} located between the {a} and the {b}", "the {t} that stands between the {a} and the {b}"),
     "between two": ("the {t} between two {as_}", "the {t} in between the two {as_}", "the {t} located between two {as_}"),
@@ -136,15 +137,15 @@ def _referral_candidates(lay, near_gap: float, k_near: int) -> list[list[tuple]]
     k = len(lay.ids)
     cands: list[list[tuple]] = [[] for _ in range(k)]
     labels = np.array(lay.labels, dtype=object)
+    wide = lay.flat & (lay.area > 3.0)  # floors, ceilings: "below the ceiling", "near the floor" say nothing
     for i, j in zip(*np.nonzero(lay.on)):
         cands[i].append(("on", j, None))
         cands[j].append(("supporting", i, None))
-    wide = lay.flat & (lay.area > 3.0)  # floors and ceilings: "below the ceiling" says nothing
     for i, j in zip(*np.nonzero(lay.above & ~wide[:, None] & ~wide[None, :])):
         cands[i].append(("above", j, None))
         cands[j].append(("below", i, None))
     for i in range(k):
-        order = [int(j) for j in np.argsort(lay.dist[i], kind="stable") if j != i][:k_near]
+        order = [int(j) for j in np.argsort(lay.dist[i], kind="stable") if j != i and not wide[j]][:k_near]
         for j in order:
             if lay.gap[i, j] <= near_gap and not lay.on[i, j] and not lay.on[j, i] and labels[j] != labels[i]:
                 cands[i].append(("next to", j, None))
@@ -185,7 +186,7 @@ def derive_referrals(fragment: Fragment, rng: np.random.Generator, *, per_node: 
             templates = _TEMPLATES[rel]
             t = lay.labels[i]
             s = templates[int(rng.integers(len(templates)))].format(
-                t=t, ts=_plural(t), a=lay.labels[a], as_=_plural(lay.labels[a]), b=lay.labels[b] if b is not None else "")
+                t=t, at=f"{_article(t)} {t}", ts=_plural(t), a=lay.labels[a], as_=_plural(lay.labels[a]), b=lay.labels[b] if b is not None else "")
             if s not in sentences:
                 sentences.append(s)
             if len(sentences) >= per_node:
@@ -224,7 +225,7 @@ def _article(word: str) -> str:
     return "an" if word[:1].lower() in "aeiou" else "a"
 
 
-def _caption(label: str, adjectives: list[str], rng: np.random.Generator) -> str:
+def _caption(label: str, adjectives: list[str], rng: np.random.Generator, affordance: str = "") -> str:
     if not adjectives:
         forms = [f"{_article(label)} {label}", f"this is {_article(label)} {label}", f"the {label}"]
     else:
@@ -232,7 +233,11 @@ def _caption(label: str, adjectives: list[str], rng: np.random.Generator) -> str
         listed = adjectives[0] if len(adjectives) == 1 else ", ".join(adjectives[:-1]) + " and " + adjectives[-1]
         forms = [f"{_article(joined)} {joined} {label}", f"the {label} is {listed}", f"{_article(label)} {label} that is {listed}",
                  f"this is {_article(joined)} {joined} {label}", f"{label}, {listed}"]
-    return forms[int(rng.integers(len(forms)))]
+    caption = forms[int(rng.integers(len(forms)))]
+    if affordance and rng.random() < 0.5:
+        tails = [f", used for {affordance}", f" for {affordance}", f", good for {affordance}"]
+        caption += tails[int(rng.integers(len(tails)))]
+    return caption
 
 
 def derive_captions(fragment: Fragment, rng: np.random.Generator, *, overwrite: bool = False) -> Fragment:
@@ -252,7 +257,7 @@ def derive_captions(fragment: Fragment, rng: np.random.Generator, *, overwrite: 
         if n.attributes.get("material"):
             adjectives.append(n.attributes["material"])
         label = (n.label or "object").strip() or "object"
-        nodes.append(n.replace(caption=_caption(label, adjectives, rng)))
+        nodes.append(n.replace(caption=_caption(label, adjectives, rng, n.attributes.get("affordance", ""))))
         derived = True
     out = fragment.replace(nodes=tuple(nodes))
     return mark_derived(out, "T") if derived else out

@@ -113,29 +113,39 @@ def spatial_layout(fragment: Fragment, *, support_tol: float = 0.1, support_sink
 
 
 def between_triples(layout: SpatialLayout, *, candidates: int = 6, max_span: float = 4.0,
-                    max_offset: float = 0.3, max_area: float = 3.0) -> list[tuple[int, int, int]]:
-    """(t, a, b) with a < b: t's centre lies between a's and b's in the floor plane (its
-    projection on the segment a-b falls in the middle 70 % and its distance to the segment is at
-    most ``max_offset`` of the segment's length); a and b are among t's ``candidates`` nearest.
-    Objects with a footprint over ``max_area`` (floors, ceilings) take no part: their centre says
-    little about where they are."""
+                    max_offset: float = 0.3, max_area: float = 3.0, long_side: float = 3.0) -> list[tuple[int, int, int]]:
+    """(t, a, b) with a < b: t lies between a and b in the floor plane.
+
+    Each anchor is represented by the point of its footprint nearest to t's centre (so a wall
+    counts by its nearby stretch, not its far-away centre). t is between when its centre projects
+    into the middle 70 % of the segment joining the two anchor points and lies at most
+    ``max_offset`` of the segment's length from it; a and b are among t's ``candidates`` nearest.
+    Floors and ceilings (footprint over ``max_area``) take no part; an object with a side over
+    ``long_side`` (a wall) is never the target, and at most one of the two anchors.
+    """
     out = []
-    xy = layout.centre[:, :2]
     k = len(layout.ids)
-    small = layout.area <= max_area
+    lo, hi = layout.lo[:, :2], layout.hi[:, :2]
+    long_ = (hi - lo).max(axis=1) > long_side if k else np.zeros(0, dtype=bool)
+    usable = layout.area <= max_area
     for t in range(k):
-        if not small[t]:
+        if not usable[t] or long_[t]:
             continue
-        near = [int(j) for j in np.argsort(layout.dist[t], kind="stable") if j != t and small[j]][:candidates]
+        c = layout.centre[t, :2]
+        near = [int(j) for j in np.argsort(layout.gap[t], kind="stable") if j != t and usable[j]][:candidates]
+        pts = {j: np.clip(c, lo[j], hi[j]) for j in near}
         for ai in range(len(near)):
             for bi in range(ai + 1, len(near)):
                 a, b = near[ai], near[bi]
-                seg = xy[b] - xy[a]
-                length = float(np.linalg.norm(seg))
-                if length < 1e-6 or length > max_span:
+                if long_[a] and long_[b]:
                     continue
-                u = float(np.dot(xy[t] - xy[a], seg) / length**2)
-                off = float(abs(seg[0] * (xy[t] - xy[a])[1] - seg[1] * (xy[t] - xy[a])[0]) / length)
+                pa, pb = pts[a], pts[b]
+                seg = pb - pa
+                length = float(np.linalg.norm(seg))
+                if length < 0.3 or length > max_span:
+                    continue
+                u = float(np.dot(c - pa, seg) / length**2)
+                off = float(abs(seg[0] * (c - pa)[1] - seg[1] * (c - pa)[0]) / length)
                 if 0.15 < u < 0.85 and off <= max_offset * length:
                     out.append((t, min(a, b), max(a, b)))
     return out
