@@ -11,7 +11,7 @@ import pytest
 
 from conftest import data_path
 from sgalign_client.cli import main
-from sgalign_client.io.dssg import load_3dssg_scan, load_3dssg_training_graphs, read_3dssg
+from sgalign_client.io.dssg import load_3dssg_scan, load_3dssg_scans, load_3dssg_training_graphs, read_3dssg
 from sgalign_client.io.fragment_file import read_fragment
 from sgalign_client.io.registry import detect_format, load_inputs
 from sgalign_client.io.rscan import RSCAN_DTYPE, load_3rscan_points, read_class_mapping
@@ -71,8 +71,10 @@ def test_every_3dssg_graph_loads():
         assert f.attributes["scan_id"] == e["scan"] and len(f.nodes) == len(e["objects"])
         assert all(n.caption for n in f.nodes) and f.attributes["derived"] == "T"
     assert sum(len(f.edges) for f in frags) > 10_000
-    for scan in sorted({e["scan"] for e in entries}):
-        whole = load_3dssg_scan(path, scan)
+    scans = load_3dssg_scans(path)
+    assert len(scans) == 157
+    for whole in scans:
+        scan = whole.attributes["scan_id"]
         assert len(whole.nodes) == len({o for e in entries if e["scan"] == scan for o in e["objects"]})
 
 

@@ -7,7 +7,7 @@ import json
 import pytest
 
 from sgalign_client.fragment import ValidationError
-from sgalign_client.io.dssg import label_caption, load_3dssg, load_3dssg_scan, load_3dssg_training_graphs
+from sgalign_client.io.dssg import label_caption, load_3dssg, load_3dssg_scan, load_3dssg_scans, load_3dssg_training_graphs
 
 
 @pytest.fixture
@@ -51,6 +51,8 @@ def test_selection_and_whole_scan(dssg_file):
     whole = load_3dssg_scan(dssg_file)  # the first scan, all splits merged
     assert whole.attributes["scan_id"] == "scan-a" and whole.attributes["splits"] == "2"
     assert whole.node_ids == ["1", "6", "7", "8"] and len(whole.edges) == 4
+    assert [f.attributes["scan_id"] for f in load_3dssg_scans(dssg_file)] == ["scan-a", "scan-b"]
+    assert load_3dssg_scans(dssg_file)[0] == whole
 
 
 def test_label_captions_off_is_refused(dssg_file):

@@ -91,6 +91,8 @@ def test_load_inputs_tells_companions_apart(files):
         load_inputs("scannet-points", [files / "scene0005_00.npz", files / "refer.json", files / "refer.json"])
     with pytest.raises(ValidationError, match="needs a scannet-points file"):
         load_inputs("scannet-points", [files / "layout.json"])
+    with pytest.raises(ValidationError, match="split: applies to 3dssg and 3rscan"):
+        load_inputs("scannet-layouts", [files / "layout.json"], split="1")
     with pytest.raises(ValidationError, match="takes one input file"):
         load_inputs("3dssg", [files / "rel.json", files / "rel.json"])
 

@@ -96,3 +96,10 @@ def test_class_mapping_reader(tmp_path):
     (tmp_path / "bad.csv").write_text("a,b\n1,2\n")
     with pytest.raises(ValidationError, match="Global ID"):
         read_class_mapping(tmp_path / "bad.csv")
+
+
+def test_max_points():
+    arr, _ = make_points()
+    frag = load_3rscan_points(arr, max_points=5)
+    assert frag.node("3").points.shape == (5, 3) and frag.node("3").attributes["points_total"] == "12"
+    assert frag.node("6").points.shape == (1, 3)

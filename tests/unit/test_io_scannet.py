@@ -85,3 +85,16 @@ def test_bad_npz_names_the_field(tmp_path):
 
 def test_nyu40_names():
     assert len(NYU40_CLASSES) == 41 and nyu40_name(33) == "toilet" and nyu40_name(200) == "nyu40:200"
+
+
+def test_max_points_subsamples_deterministically(tmp_path):
+    xyz, _, ids = write_points(tmp_path / "s.npz")
+    a = load_scannet_points(tmp_path / "s.npz", max_points=10)
+    b = load_scannet_points(tmp_path / "s.npz", max_points=10)
+    n0 = a.node("0")
+    assert n0.points.shape == (10, 3) and n0.colors.shape == (10, 3) and n0.attributes["points_total"] == "30"
+    assert n0 == b.node("0")  # seeded: the same points every time
+    assert {tuple(p) for p in n0.points} <= {tuple(p) for p in xyz[ids == 0]}
+    np.testing.assert_allclose(n0.box.size, xyz[ids == 0].max(0) - xyz[ids == 0].min(0), rtol=1e-6)  # box of all points
+    assert a.node("1").points.shape == (10, 3)
+    assert "points_total" not in a.node("4").attributes and a.node("4").points.shape == (2, 3)  # kept whole

@@ -112,15 +112,13 @@ def load_3dssg(json_path: str | os.PathLike, scan: str | None = None, split: int
                            map_id=map_id, session=session) for e in chosen]
 
 
-def load_3dssg_scan(json_path: str | os.PathLike, scan: str | None = None, *, label_captions: bool = True,
-                    map_id: str = "", session: str = "") -> Fragment:
-    """The whole graph of one scan (default: the file's first): the union of its splits' objects
-    (by id) and relationships (deduplicated), in file order."""
-    entries = read_3dssg(json_path)
-    scan = scan if scan is not None else (entries[0]["scan"] if entries else None)
+def merge_scan(entries: list[dict], scan: str, *, label_captions: bool = True, map_id: str = "",
+               session: str = "") -> Fragment:
+    """The whole graph of one scan from :func:`read_3dssg` entries: the union of its splits'
+    objects (by id) and relationships (deduplicated), in file order."""
     mine = [e for e in entries if e["scan"] == scan]
     if not mine:
-        raise ValidationError(str(json_path), f"no 3DSSG graph for scan {scan!r}")
+        raise ValidationError("scan", f"no 3DSSG graph for scan {scan!r}")
     objects: dict[str, str] = {}
     rels: list[tuple[str, str, int, str]] = []
     for e in mine:
@@ -131,6 +129,27 @@ def load_3dssg_scan(json_path: str | os.PathLike, scan: str | None = None, *, la
     return frag.replace(attributes={**frag.attributes, "splits": str(len(mine))})
 
 
+def load_3dssg_scan(json_path: str | os.PathLike, scan: str | None = None, *, label_captions: bool = True,
+                    map_id: str = "", session: str = "") -> Fragment:
+    """The whole graph of one scan (default: the file's first), see :func:`merge_scan`."""
+    entries = read_3dssg(json_path)
+    if not entries:
+        raise ValidationError(str(json_path), "holds no 3DSSG graph")
+    scan = scan if scan is not None else entries[0]["scan"]
+    try:
+        return merge_scan(entries, scan, label_captions=label_captions, map_id=map_id, session=session)
+    except ValidationError as e:
+        raise ValidationError(str(json_path), e.reason) from None
+
+
+def load_3dssg_scans(json_path: str | os.PathLike, *, label_captions: bool = True) -> list[Fragment]:
+    """One merged graph per scan (in order of first appearance)."""
+    entries = read_3dssg(json_path)
+    scans = list(dict.fromkeys(e["scan"] for e in entries))
+    return [merge_scan(entries, s, label_captions=label_captions) for s in scans]
+
+
 def load_3dssg_training_graphs(json_path: str | os.PathLike, *, label_captions: bool = True) -> list[Fragment]:
-    """Every scan/split graph of the file (for training structure/text encoders), in file order."""
+    """Every scan/split graph of the file (for training structure/text encoders), in file order;
+    :func:`load_3dssg_scans` gives one merged graph per scan instead."""
     return load_3dssg(json_path, label_captions=label_captions)

@@ -147,6 +147,10 @@ def load_inputs(fmt: str, paths: Sequence[str | os.PathLike], *, scan: str | Non
     fmt = _check_format(fmt)
     if not paths:
         raise ValidationError("INPUT", "no input file given")
+    if split is not None and fmt not in ("3dssg", "3rscan"):
+        raise ValidationError("split", f"applies to 3dssg and 3rscan input, not {fmt}")
+    if scan is not None and fmt not in ("3dssg", "3rscan", "scannet-points"):
+        raise ValidationError("scan", f"applies to 3dssg, 3rscan and scannet-points input, not {fmt}")
     if fmt == "scannet-points":
         from sgalign_client.io.scannet import load_scannet_points
         from sgalign_client.io.scannet_text import load_scannet_text

@@ -22,7 +22,7 @@ import numpy as np
 
 from sgalign_client.fragment import Box, Edge, Fragment, Node, ValidationError
 from sgalign_client.io.dssg import read_3dssg
-from sgalign_client.io.scannet import group_points, majority, nyu40_name
+from sgalign_client.io.scannet import group_points, majority, nyu40_name, subsample_rows
 
 #: The structured dtype of SGAligner's 3RScan ``data.npy``.
 RSCAN_DTYPE = np.dtype([
@@ -104,6 +104,7 @@ def load_3rscan_points(
     *,
     split: int | str | None = None,
     min_points: int = 1,
+    max_points: int | None = None,
     map_id: str = "",
     session: str = "",
 ) -> Fragment:
@@ -119,6 +120,7 @@ def load_3rscan_points(
     (all its splits, deduplicated, unless ``split`` is given) between objects present in the
     points; edges to absent objects and self-loops are dropped and counted in
     ``attributes["dropped_edges"]``. ``scan_id`` defaults to :func:`default_scan_id`.
+    ``min_points`` / ``max_points`` as in :func:`~sgalign_client.io.scannet.load_scannet_points`.
     """
     arr = _read_points(npy_path_or_array)
     if scan_id is None:
@@ -139,9 +141,11 @@ def load_3rscan_points(
                (("global_id", "globalId"), ("nyu40", "NYU40"), ("eigen13", "Eigen13"), ("rio27", "RIO27"))}
         node_id = str(oid)
         label = class_names.get(ids["global_id"]) or dssg_objects.get(node_id) or nyu40_name(ids["nyu40"])
-        pts = xyz[rows]
-        nodes.append(Node(id=node_id, points=pts, box=Box.from_points(pts), label=label,
-                          attributes={k: str(v) for k, v in ids.items()}))
+        attrs = {k: str(v) for k, v in ids.items()}
+        kept = subsample_rows(rows, max_points, oid)
+        if len(kept) < len(rows):
+            attrs["points_total"] = str(len(rows))
+        nodes.append(Node(id=node_id, points=xyz[kept], box=Box.from_points(xyz[rows]), label=label, attributes=attrs))
     present = {n.id for n in nodes}
     edges, dropped_edges = [], 0
     for s, o, name in dssg_rels:

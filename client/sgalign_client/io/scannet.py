@@ -91,12 +91,39 @@ def majority(values: np.ndarray) -> int:
     return int(uniq[np.argmax(counts)])
 
 
+def subsample_rows(rows: np.ndarray, max_points: int | None, object_id: int, seed: int = 0) -> np.ndarray:
+    """At most ``max_points`` of ``rows`` (int64 (n,)): a uniform subsample seeded by ``seed`` and
+    the object id (the same file gives the same points every time), kept in file order."""
+    if max_points is None or len(rows) <= max_points:
+        return rows
+    rng = np.random.default_rng([seed, object_id & 0x7FFFFFFF])
+    return rows[np.sort(rng.choice(len(rows), size=max_points, replace=False))]
+
+
+def _read_npz(path: Path) -> dict[str, np.ndarray]:
+    try:
+        with np.load(path) as data:
+            arrays = {k: np.asarray(data[k]) for k in ("xyz", "rgb", "object_id", "nyu40") if k in data.files}
+    except (OSError, ValueError) as e:
+        raise ValidationError(str(path), f"not a readable npz: {e}") from None
+    missing = {"xyz", "rgb", "object_id", "nyu40"} - set(arrays)
+    if missing:
+        raise ValidationError(str(path), f"not a ScanNet points file: missing arrays {sorted(missing)}")
+    arrays["object_id"], arrays["nyu40"] = arrays["object_id"].reshape(-1), arrays["nyu40"].reshape(-1)
+    n = arrays["xyz"].shape[0]
+    for name, shape in (("xyz", (n, 3)), ("rgb", (n, 3)), ("object_id", (n,)), ("nyu40", (n,))):
+        if arrays[name].shape != shape:
+            raise ValidationError(f"{path.name}: {name}", f"must have shape {shape}, got {arrays[name].shape}")
+    return arrays
+
+
 def load_scannet_points(
     npz_path: str | os.PathLike,
     layout: str | os.PathLike | Fragment | None = None,
     text: SceneText | None = None,
     *,
     min_points: int = 1,
+    max_points: int | None = None,
     scan_id: str | None = None,
     map_id: str = "",
     session: str = "",
@@ -112,24 +139,14 @@ def load_scannet_points(
     NYU40 class name of the object's majority ``nyu40`` value; attribute ``nyu40`` (the id).
     Captions and referrals come from ``text`` (see :mod:`sgalign_client.io.scannet_text`).
     Objects with fewer than ``min_points`` points are dropped; their count is kept as fragment
-    attribute ``dropped_small_objects``. ``scan_id`` defaults to the layout's scan, else the file stem.
+    attribute ``dropped_small_objects``. ``max_points`` keeps at most that many points of an object
+    (:func:`subsample_rows`; node attribute ``points_total`` keeps the original count), for
+    full-resolution scans whose walls and floors pass the fragment's point limit.
+    ``scan_id`` defaults to the layout's scan, else the file stem.
     """
     path = Path(npz_path)
-    try:
-        with np.load(path) as data:
-            missing = {"xyz", "rgb", "object_id", "nyu40"} - set(data.files)
-            if missing:
-                raise ValidationError(str(path), f"not a ScanNet points file: missing arrays {sorted(missing)}")
-            xyz, rgb = np.asarray(data["xyz"]), np.asarray(data["rgb"])
-            object_id, nyu40 = np.asarray(data["object_id"]).reshape(-1), np.asarray(data["nyu40"]).reshape(-1)
-    except (OSError, ValueError) as e:
-        if isinstance(e, ValidationError):
-            raise
-        raise ValidationError(str(path), f"not a readable npz: {e}") from None
-    n = xyz.shape[0]
-    for name, arr, shape in (("xyz", xyz, (n, 3)), ("rgb", rgb, (n, 3)), ("object_id", object_id, (n,)), ("nyu40", nyu40, (n,))):
-        if arr.shape != shape:
-            raise ValidationError(f"{path.name}: {name}", f"must have shape {shape}, got {arr.shape}")
+    arrays = _read_npz(path)
+    xyz, rgb, object_id, nyu40 = (arrays[k] for k in ("xyz", "rgb", "object_id", "nyu40"))
     layout_frag = load_scannet_layout(layout) if isinstance(layout, (str, os.PathLike)) else layout
     layout_nodes = {nd.id: nd for nd in layout_frag.nodes} if layout_frag is not None else {}
     scan = scan_id or (layout_frag.attributes.get("scan_id") if layout_frag is not None else None) or path.stem
@@ -141,18 +158,21 @@ def load_scannet_points(
             dropped += 1
             continue
         node_id = str(oid)
-        pts = xyz[rows].astype(np.float32)
         cls = majority(nyu40[rows])
         ref = layout_nodes.get(node_id)
-        attrs = {"nyu40": str(cls)}
-        if ref is not None:
-            attrs = {**dict(ref.attributes), **attrs}
+        attrs = {**(dict(ref.attributes) if ref is not None else {}), "nyu40": str(cls)}
+        kept = subsample_rows(rows, max_points, oid)
+        if len(kept) < len(rows):
+            attrs["points_total"] = str(len(rows))
+        pts = xyz[rows].astype(np.float32)  # the box spans every point, kept or not
+        box = ref.box if ref is not None and ref.box is not None else Box.from_points(pts)
+        pts = pts if len(kept) == len(rows) else xyz[kept].astype(np.float32)
         nodes.append(Node(
-            id=node_id, points=pts, colors=rgb[rows].astype(np.uint8),
-            box=ref.box if ref is not None and ref.box is not None else Box.from_points(pts),
+            id=node_id, points=pts, colors=rgb[kept].astype(np.uint8), box=box,
             label=ref.label if ref is not None and ref.label else nyu40_name(cls),
             attributes=attrs,
         ))
+    # box_source "layout": objects the layout lacks still get the box of their points
     attrs = {"scan_id": scan, "dataset": "scannet-points", "box_source": "layout" if layout_frag is not None else "points"}
     if layout_frag is not None and layout_frag.attributes.get("scene_type"):
         attrs["scene_type"] = layout_frag.attributes["scene_type"]
