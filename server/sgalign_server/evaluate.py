@@ -135,8 +135,7 @@ def _load_text(paths: Sequence[Path]):
     return load_scannet_text(refer, nr3d) if (refer or nr3d) else None
 
 
-def _generated(scans: list[Fragment], opts: EvalOptions, requested: frozenset[str], default: bool,
-               text=None) -> PairSet:
+def _generated(scans: list[Fragment], opts: EvalOptions, requested: frozenset[str], text=None) -> PairSet:
     from sgalign_server.data.protocol import make_pairs
 
     derive = _to_derive(requested, scans, opts.dataset)
@@ -183,7 +182,7 @@ def load_pair_set(opts: EvalOptions) -> PairSet:
         from sgalign_server.data.synthetic import generate_scenes
 
         n_scenes = max(4, min(opts.n_pairs, 100))
-        ps = _generated(generate_scenes(n_scenes, opts.seed), opts, requested, default)
+        ps = _generated(generate_scenes(n_scenes, opts.seed), opts, requested)
     elif opts.dataset == "scannet-layouts":
         folder = opts.data or root / "scannet-layouts" / "train"
         scans, ids = _load_layout_scans(folder, opts.split)
@@ -204,7 +203,7 @@ def load_pair_set(opts: EvalOptions) -> PairSet:
             ps = PairSet(pairs, _present(scans), frozenset().union(*(p.derived for p in pairs)) if pairs else frozenset(),
                          {"scans": len(scans), "mode": "predicted-vs-ground-truth"})
         else:
-            ps = _generated(scans, opts, requested, default)
+            ps = _generated(scans, opts, requested)
         ps.info.update({"folder": str(folder), "split": opts.split, "scan_ids_first": ids[:5]})
     elif opts.dataset == "scannet-points":
         from sgalign_client.io.scannet import load_scannet_points
@@ -218,7 +217,7 @@ def load_pair_set(opts: EvalOptions) -> PairSet:
             scans.append(load_scannet_points(npz, layout if layout.exists() else None, text))
         if default and text is not None and any(n.referrals for s in scans for n in s.nodes):
             requested = requested | {"R"}
-        ps = _generated(scans, opts, requested, default)
+        ps = _generated(scans, opts, requested)
         ps.info.update({"folder": str(folder), "text": [str(p) for p in opts.text]})
     elif opts.dataset == "3rscan-pair":
         ps = _three_rscan_pairs(opts, requested)

@@ -1,0 +1,94 @@
+"""`sgalign-server evaluate` end to end through the CLI entry point, writing JSON."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from sgalign_server.cli import main
+
+KEYS = {"dataset", "pairs", "modalities", "mrr", "hits@1", "hits@3", "hits@5", "pgm_mrr", "pgm_hits@1", "overlap",
+        "registration", "encode_ms_per_fragment", "model", "seed", "command"}
+
+
+def write_layouts(folder: Path, n_scans: int = 3, n_objects: int = 24, seed: int = 0) -> None:
+    """Small ScanNet-style layout JSONs (made up here, never real data): a room of random boxes."""
+    rng = np.random.default_rng(seed)
+    labels = ["chair", "table", "lamp", "bed", "shelf", "sofa", "desk", "cabinet"]
+    folder.mkdir(parents=True, exist_ok=True)
+    for s in range(n_scans):
+        objects = []
+        for i in range(n_objects):
+            size = rng.uniform(0.2, 1.5, 3)
+            centre = np.array([*rng.uniform(-3, 3, 2), size[2] / 2])
+            objects.append({"id": i, "label": labels[int(rng.integers(len(labels)))], "bbox_center": centre.tolist(),
+                            "bbox_size": size.tolist(), "rgb": rng.integers(0, 255, 3).tolist()})
+        scene = f"scene{9990 + s:04d}_00"
+        (folder / f"{scene}.json").write_text(json.dumps({"scene": scene, "objects": objects}))
+
+
+def test_evaluate_synthetic_writes_json(tmp_path, capsys):
+    pytest.importorskip("sgalign_server.data.synthetic", reason="the synthetic scene generator is not committed yet")
+    out = tmp_path / "eval.json"
+    rc = main(["evaluate", "--dataset", "synthetic", "--pairs", "3", "--seed", "1", "--json", str(out)])
+    assert rc == 0
+    result = json.loads(out.read_text())
+    assert KEYS <= set(result)
+    assert result["dataset"] == "synthetic" and result["seed"] == 1
+    assert (result["positive_pairs"], result["negative_pairs"]) == (3, 3)
+    assert result["model"] == {"name": "baseline", "version": "baseline-1"}
+    assert result["modalities"]["source"] == "PMSTR"
+    for key in ("mrr", "hits@1", "hits@3", "hits@5", "pgm_mrr", "pgm_hits@1"):
+        assert 0.0 <= result[key] <= 1.0
+    assert result["hits@1"] <= result["hits@3"] <= result["hits@5"]
+    assert set(result["overlap"]) >= {"threshold", "precision", "recall", "f1", "auc"}
+    assert result["overlap"]["threshold"] == 0.5
+    reg = result["registration"]
+    assert reg is not None and 0.0 <= reg["success_rate"] <= 1.0
+    assert result["encode_ms_per_fragment"] > 0
+    assert "evaluate --dataset synthetic" in result["command"]
+    assert "MRR (SGAligner)" in capsys.readouterr().out
+
+
+def test_evaluate_layouts_folder_records_given_and_derived(tmp_path):
+    folder = tmp_path / "layouts"
+    write_layouts(folder)
+    out = tmp_path / "eval.json"
+    rc = main(["evaluate", "--dataset", "scannet-layouts", "--data", str(folder), "--split", "all", "--pairs", "4",
+               "--json", str(out)])
+    assert rc == 0
+    result = json.loads(out.read_text())
+    assert result["modalities"]["source"] == "STR"
+    assert result["modalities"]["given"] == "S"
+    assert set(result["modalities"]["derived"]) >= {"T", "R"}
+    assert result["data"]["scans"] == 3
+    assert result["anchors"] > 0 and 0.0 <= result["mrr"] <= 1.0
+    # Same seed, same figures.
+    out2 = tmp_path / "again.json"
+    main(["evaluate", "--dataset", "scannet-layouts", "--data", str(folder), "--split", "all", "--pairs", "4",
+          "--json", str(out2)])
+    again = json.loads(out2.read_text())
+    assert (again["mrr"], again["overlap"], again["registration"]) == (result["mrr"], result["overlap"],
+                                                                        result["registration"])
+
+
+def test_absent_modality_is_an_error_not_a_skip(tmp_path, capsys):
+    folder = tmp_path / "layouts"
+    write_layouts(folder, n_scans=2)
+    rc = main(["evaluate", "--dataset", "scannet-layouts", "--data", str(folder), "--split", "all", "--pairs", "2",
+               "--modalities", "P,S"])
+    assert rc == 2
+    err = capsys.readouterr().err
+    assert "--modalities" in err and "P" in err and "scannet-layouts" in err
+
+
+def test_unknown_split_scans_and_missing_folder_are_errors(tmp_path, capsys):
+    folder = tmp_path / "layouts"
+    write_layouts(folder, n_scans=2)  # scene99x0: train split by the scene-number rule
+    assert main(["evaluate", "--dataset", "scannet-layouts", "--data", str(folder), "--pairs", "2"]) == 2
+    assert "--split" in capsys.readouterr().err
+    assert main(["evaluate", "--dataset", "scannet-layouts", "--data", str(tmp_path / "nope"), "--pairs", "2"]) == 2
+    assert "not a folder" in capsys.readouterr().err
