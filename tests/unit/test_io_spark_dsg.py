@@ -139,3 +139,19 @@ def test_not_a_scene_graph(tmp_path):
     with pytest.raises(ValidationError, match="spark_dsg cannot read it"):
         load_spark_dsg(tmp_path / "x.json", use_package=True)
     assert symbol_str(sym("O", 12)) == "O(12)"
+
+
+@pytest.mark.parametrize("use_package", [True, False])
+def test_object_directly_under_a_room(tmp_path, use_package):
+    nodes = [old_object(0, [0.0, 0.0, 0.0], [1.0, 1.0, 1.0], 1, [1, 2, 3]), old_plain("R", 4, 4, "RoomNodeAttributes")]
+    path = tmp_path / "g.json"
+    path.write_text(json.dumps({"directed": False, "edges": [edge(sym("R", 4), sym("O", 0))], "layer_ids": [2, 3, 4, 5],
+                                "mesh_edges": [], "mesh_layer_id": 1, "multigraph": False, "nodes": nodes}))
+    assert load_spark_dsg(path, use_package=use_package).node("O(0)").attributes["room"] == "R(4)"
+
+
+def test_bad_edge_names_it(tmp_path):
+    path = tmp_path / "g.json"
+    path.write_text(json.dumps({"layer_ids": [2], "nodes": [], "edges": [{"source": 1}]}))
+    with pytest.raises(ValidationError, match=r"edges\[0\]: bad edge"):
+        load_spark_dsg(path, use_package=False)

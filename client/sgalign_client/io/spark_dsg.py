@@ -109,6 +109,8 @@ def _read_with_package(path: Path) -> _Graph:
                 out.rooms_of_places[int(child)] = str(n.id)
         if not isinstance(a, dsg.ObjectNodeAttributes) or int(n.layer.layer) != 2 or int(n.layer.partition) != 0:
             continue
+        if n.has_parent() and int(g.get_node(n.get_parent()).layer.layer) == 4:  # hangs under a room directly
+            out.rooms_of_places[int(n.get_parent())] = symbol_str(int(n.get_parent()))
         bb, box = a.bounding_box, None
         if bb.is_valid():
             # copy out at once: the bindings hand out views of temporaries
@@ -173,8 +175,11 @@ def _read_json(path: Path) -> _Graph:
             raise ValidationError(f"{path.name}: nodes[{i}]", f"bad node: {e!r}") from None
     objects = {o.symbol: o for o in out.objects}
     by_raw = {int(n["id"]): symbol_str(int(n["id"])) for n in data["nodes"]}
-    for e in data.get("edges") or []:
-        s, t = int(e["source"]), int(e["target"])
+    for i, e in enumerate(data.get("edges") or []):
+        try:
+            s, t = int(e["source"]), int(e["target"])
+        except (KeyError, TypeError, ValueError) as err:
+            raise ValidationError(f"{path.name}: edges[{i}]", f"bad edge: {err!r}") from None
         ls, lt = layer_of.get(s), layer_of.get(t)
         if by_raw.get(s) in objects and by_raw.get(t) in objects:
             out.edges.append((by_raw[s], by_raw[t], dict((e.get("info") or {}).get("metadata") or {})))
@@ -185,6 +190,11 @@ def _read_json(path: Path) -> _Graph:
         elif {ls, lt} == {3, 4}:
             place, room = (s, t) if ls == 3 else (t, s)
             out.rooms_of_places[place] = by_raw[room]
+        elif {ls, lt} == {2, 4}:  # object under a room directly
+            obj, room = (s, t) if ls == 2 else (t, s)
+            if by_raw.get(obj) in objects:
+                objects[by_raw[obj]].parent = room
+                out.rooms_of_places[room] = by_raw[room]
     return out
 
 
