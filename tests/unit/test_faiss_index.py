@@ -1,0 +1,198 @@
+"""The FAISS index on its own: results equal brute-force numpy, scoping, exact -> IVF, snapshots."""
+
+from __future__ import annotations
+
+import threading
+
+import numpy as np
+import pytest
+
+from sgalign_server.index import FaissIndex, SnapshotError, VectorIndex
+
+D = 32
+
+
+def unit(rng: np.random.Generator, n: int, d: int = D) -> np.ndarray:
+    v = rng.normal(size=(n, d)).astype(np.float32)
+    return v / np.linalg.norm(v, axis=1, keepdims=True)
+
+
+def clustered(rng: np.random.Generator, n: int, clusters: int = 40, spread: float = 0.35) -> np.ndarray:
+    centres = unit(rng, clusters)
+    v = centres[rng.integers(0, clusters, n)] + spread * rng.normal(size=(n, D)).astype(np.float32) / np.sqrt(D)
+    return (v / np.linalg.norm(v, axis=1, keepdims=True)).astype(np.float32)
+
+
+def brute_force(queries: np.ndarray, ids: np.ndarray, vecs: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+    sims = queries @ vecs.T  # (Q, N)
+    order = np.argsort(-sims, axis=1, kind="stable")[:, :k]
+    return np.take_along_axis(sims, order, axis=1), ids[order]
+
+
+def assert_same_neighbours(got: tuple[np.ndarray, np.ndarray], want: tuple[np.ndarray, np.ndarray]) -> None:
+    """Same similarities (to float error) and the same ids up to ties."""
+    np.testing.assert_allclose(got[0], want[0], rtol=0, atol=1e-5)
+    for row_got, row_want, sims in zip(got[1], want[1], want[0]):
+        distinct = np.r_[True, np.abs(np.diff(sims)) > 1e-5] & np.r_[np.abs(np.diff(sims)) > 1e-5, True]
+        np.testing.assert_array_equal(row_got[distinct], row_want[distinct])
+
+
+def test_add_remove_search_equals_brute_force():
+    rng = np.random.default_rng(0)
+    index = FaissIndex(D, model_version="v1")
+    assert isinstance(index, VectorIndex)
+    ids = rng.permutation(10_000)[:600].astype(np.int64)
+    vecs = unit(rng, 600)
+    index.add("lab", ids[:400], vecs[:400])
+    index.add("lab", ids[400:], vecs[400:])
+    index.remove("lab", ids[:100])
+    index.remove("lab", np.array([123_456_789]))  # absent: ignored
+    assert len(index) == 500 and index.count("lab") == 500 and index.kind("lab") == "exact"
+    q = unit(rng, 7)
+    assert_same_neighbours(index.search(q, 10, map_ids=["lab"]), brute_force(q, ids[100:], vecs[100:], 10))
+    # Upsert: re-adding an id replaces its vector, never duplicates it.
+    index.add("lab", ids[100:110], vecs[:10])
+    assert len(index) == 500
+    want_vecs = vecs[100:].copy()
+    want_vecs[:10] = vecs[:10]
+    assert_same_neighbours(index.search(q, 10, map_ids=["lab"]), brute_force(q, ids[100:], want_vecs, 10))
+    got_ids, got_vecs = index.contents("lab")
+    np.testing.assert_array_equal(got_ids, np.sort(ids[100:]))
+
+
+def test_unnormalised_input_is_normalised_and_bad_input_refused():
+    rng = np.random.default_rng(1)
+    index = FaissIndex(D)
+    v = unit(rng, 20)
+    index.add("m", np.arange(20), 3.0 * v)
+    sims, ids = index.search(5.0 * v[:2], 1, map_ids=["m"])
+    np.testing.assert_allclose(sims[:, 0], 1.0, atol=1e-5)
+    np.testing.assert_array_equal(ids[:, 0], [0, 1])
+    with pytest.raises(ValueError, match="vectors"):
+        index.add("m", np.arange(2), np.zeros((2, D + 1), np.float32))
+    with pytest.raises(ValueError, match="NaN"):
+        index.add("m", np.arange(1), np.full((1, D), np.nan, np.float32))
+    with pytest.raises(ValueError, match="node_ids"):
+        index.add("m", np.arange(3), v[:2])
+    with pytest.raises(ValueError, match="k"):
+        index.search(v[:1], 0, map_ids=["m"])
+    with pytest.raises(TypeError):
+        index.search(v[:1], 1, map_ids="m")
+
+
+def test_scoping_by_map_and_allowed_ids_and_padding():
+    rng = np.random.default_rng(2)
+    index = FaissIndex(D)
+    va, vb = unit(rng, 300), unit(rng, 200)
+    ida, idb = np.arange(300, dtype=np.int64), np.arange(1000, 1200, dtype=np.int64)
+    index.add("a", ida, va)
+    index.add("b", idb, vb)
+    q = unit(rng, 5)
+    sims, ids = index.search(q, 8, map_ids=["a"])
+    assert (ids < 1000).all()  # never another map's node
+    assert_same_neighbours((sims, ids), brute_force(q, ida, va, 8))
+    both = index.search(q, 8, map_ids=["b", "a"])
+    assert_same_neighbours(both, brute_force(q, np.r_[ida, idb], np.r_[va, vb], 8))
+    allowed = np.r_[ida[::7], idb[:30], 999_999]  # an absent id is harmless
+    got = index.search(q, 8, map_ids=["a", "b"], allowed_ids=allowed)
+    keep = np.isin(np.r_[ida, idb], allowed)
+    assert_same_neighbours(got, brute_force(q, np.r_[ida, idb][keep], np.r_[va, vb][keep], 8))
+    # Fewer candidates than k: ids -1, similarity -inf.
+    sims, ids = index.search(q, 8, map_ids=["a"], allowed_ids=np.array([3, 5]))
+    assert (ids[:, 2:] == -1).all() and np.isneginf(sims[:, 2:]).all() and set(ids[:, :2].ravel()) == {3, 5}
+    sims, ids = index.search(q, 4, map_ids=["nowhere"])
+    assert (ids == -1).all() and np.isneginf(sims).all()
+    assert index.search(q, 4, map_ids=["a"], allowed_ids=np.array([], np.int64))[1].max() == -1
+    index.remove("b", idb)
+    assert index.map_ids() == ["a"] and index.count("b") == 0
+
+
+def test_switch_to_ivf_above_threshold_keeps_recall():
+    rng = np.random.default_rng(3)
+    n = 6_000
+    vecs = clustered(rng, n)
+    ids = np.arange(n, dtype=np.int64) * 3
+    index = FaissIndex(D, exact_max=2_000, nprobe=16)
+    for start in range(0, n, 1_000):
+        index.add("big", ids[start:start + 1_000], vecs[start:start + 1_000])
+    index.add("small", ids[:50] + 1, vecs[:50])
+    assert index.kind("big") == "ivf" and index.kind("small") == "exact" and len(index) == n + 50
+    q = clustered(np.random.default_rng(4), 100)
+    _, got = index.search(q, 10, map_ids=["big"])
+    _, want = brute_force(q, ids, vecs, 10)
+    recall = np.mean([len(set(g) & set(w)) / 10 for g, w in zip(got, want)])
+    assert recall >= 0.95, recall
+    # Removing from the IVF shard works and removed ids never come back.
+    index.remove("big", ids[:3_000])
+    assert index.count("big") == 3_000
+    _, got = index.search(q, 10, map_ids=["big"])
+    assert not np.isin(got, ids[:3_000]).any()
+    # A selective allowed-ids search over IVF is exact over the allowed ids.
+    allowed = ids[3_000:3_100]
+    got = index.search(q, 5, map_ids=["big"], allowed_ids=allowed)
+    assert_same_neighbours(got, brute_force(q, allowed, vecs[3_000:3_100], 5))
+
+
+def test_snapshot_round_trip_and_corruption(tmp_path):
+    rng = np.random.default_rng(5)
+    index = FaissIndex(D, exact_max=1_000, model_version="v7")
+    index.add("big", np.arange(2_500), clustered(rng, 2_500))
+    index.add("small", np.arange(5_000, 5_100), unit(rng, 100))
+    index.applied_seq = 42
+    path = tmp_path / "index.snapshot"
+    index.save(path)
+    loaded = FaissIndex.load(path)
+    assert (loaded.applied_seq, loaded.model_version, loaded.dim, len(loaded)) == (42, "v7", D, 2_600)
+    assert loaded.kind("big") == "ivf" and loaded.kind("small") == "exact"
+    q = unit(rng, 6)
+    for maps in (["big"], ["small"], ["big", "small"]):
+        for a, b in zip(index.search(q, 10, map_ids=maps), loaded.search(q, 10, map_ids=maps)):
+            np.testing.assert_array_equal(a, b)
+    loaded.remove("big", np.arange(10))  # the loaded IVF still removes by id
+    assert loaded.count("big") == 2_490
+
+    data = bytearray(path.read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    bad = tmp_path / "flipped.snapshot"
+    bad.write_bytes(bytes(data))
+    with pytest.raises(SnapshotError, match="checksum"):
+        FaissIndex.load(bad)
+    bad.write_bytes(path.read_bytes()[:1000])
+    with pytest.raises(SnapshotError):
+        FaissIndex.load(bad)
+    bad.write_bytes(b"not a snapshot at all" * 10)
+    with pytest.raises(SnapshotError, match="magic"):
+        FaissIndex.load(bad)
+    with pytest.raises(SnapshotError):
+        FaissIndex.load(tmp_path / "missing.snapshot")
+
+
+def test_concurrent_searches_while_writing():
+    rng = np.random.default_rng(6)
+    index = FaissIndex(D, exact_max=1_500)
+    base = clustered(rng, 1_000)
+    index.add("m", np.arange(1_000), base)
+    errors: list[BaseException] = []
+    stop = threading.Event()
+
+    def searcher() -> None:
+        q = unit(np.random.default_rng(7), 4)
+        try:
+            while not stop.is_set():
+                sims, ids = index.search(q, 5, map_ids=["m"])
+                assert ids.shape == (4, 5) and (ids >= 0).all()
+        except BaseException as exc:  # noqa: BLE001 - reported below
+            errors.append(exc)
+
+    threads = [threading.Thread(target=searcher) for _ in range(4)]
+    for t in threads:
+        t.start()
+    extra = clustered(rng, 1_000)
+    for start in range(0, 1_000, 100):  # crosses exact_max: the switch to IVF happens mid-search
+        index.add("m", np.arange(1_000 + start, 1_100 + start), extra[start:start + 100])
+        index.remove("m", np.arange(start // 10, start // 10 + 5))
+    stop.set()
+    for t in threads:
+        t.join()
+    assert not errors, errors
+    assert index.kind("m") == "ivf" and len(index) == 2_000 - 50
