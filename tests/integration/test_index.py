@@ -107,6 +107,7 @@ def test_snapshot_then_replay_equals_rebuild(store, tmp_path, caplog):
     store.delete_fragment(frags[3].fragment_id)
     upload(store, rng, "lab", "r1", n=8)
     upload(store, rng, "yard", "r1", n=8)
+    caplog.clear()
     with caplog.at_level(logging.INFO, logger="sgalign_server.index.faiss_index"):
         reopened = FaissIndex.open(store, path, D, "v1", exact_max=100)
     assert [r.message.split(":")[0] for r in caplog.records] == [f"index loaded from {path} and replayed 3 changes to seq 33"]
