@@ -69,14 +69,16 @@ class MapClient:
         token: API token sent as ``authorization: Bearer <token>`` metadata (when the server checks one).
         timeout: default deadline per call, seconds.
         max_message_bytes: the server's unary limit; bigger fragments are streamed.
-        chunk_bytes: size of the streamed chunks.
+        chunk_bytes: size of the streamed chunks (default 1 MiB, at most half the limit).
         retry: the retry policy for idempotent calls.
         channel: an existing channel to use instead of opening one.
     """
 
     def __init__(self, target: str, *, token: str | None = None, timeout: float = 30.0,
-                 max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES, chunk_bytes: int = 1024 * 1024,
+                 max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES, chunk_bytes: int | None = None,
                  retry: RetryPolicy = RetryPolicy(), channel: grpc.Channel | None = None):
+        if chunk_bytes is None:
+            chunk_bytes = min(1024 * 1024, max_message_bytes // 2)
         if chunk_bytes < 1 or chunk_bytes >= max_message_bytes:
             raise ValueError(f"chunk_bytes must be in [1, max_message_bytes), got {chunk_bytes}")
         self.target, self.timeout, self.retry = target, float(timeout), retry

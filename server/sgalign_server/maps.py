@@ -186,7 +186,7 @@ class Maps:
         if max_results < 1:
             raise ValidationError("max_results", f"must be >= 1, got {max_results}")
         if isinstance(query, str):
-            loaded = self._load(parse_fragment_id(query, "query.fragment_id"))
+            loaded = self._load_at(query, "query.fragment_id")
             fragment, vectors, exclude = loaded.fragment, loaded.vectors, loaded.stored.fragment_id
         else:
             fragment, vectors, exclude = query, self._encode(query), None
@@ -194,8 +194,8 @@ class Maps:
 
     def align(self, source_id: str, reference_id: str, min_similarity: float | None = None) -> Alignment:
         """Mutual-nearest-neighbour matches, alignment score and registration of two stored fragments."""
-        src = self._load(parse_fragment_id(source_id, "source_fragment_id"))
-        ref = self._load(parse_fragment_id(reference_id, "reference_fragment_id"))
+        src = self._load_at(source_id, "source_fragment_id")
+        ref = self._load_at(reference_id, "reference_fragment_id")
         score, mutual, reg = self._compare(src.fragment, src.vectors, src.centroids, src.points, ref, min_similarity)
         matches = tuple(Correspondence(m.source, m.reference, m.similarity) for m in mutual)
         return Alignment(src.stored, ref.stored, matches, score, score >= self.config.overlap_threshold, reg)
@@ -238,7 +238,7 @@ class Maps:
     def _query(self, query: Query) -> tuple[list[str], np.ndarray, set[int]]:
         """(query node keys, their vectors float32 (N, D), stored node ids to leave out)."""
         if isinstance(query, str):
-            loaded = self._load(parse_fragment_id(query, "query.fragment_id"))
+            loaded = self._load_at(query, "query.fragment_id")
             return list(loaded.stored.node_keys), loaded.vectors, {int(i) for i in loaded.stored.node_ids}
         return [n.id for n in query.nodes], self._encode(query), set()
 
@@ -255,11 +255,7 @@ class Maps:
         if scope.fragment_ids:
             chosen: set[int] = set()
             for i, fid in enumerate(scope.fragment_ids):
-                path = f"scope.fragment_ids[{i}]"
-                try:
-                    s = self._load(parse_fragment_id(fid, path)).stored
-                except NotFound:
-                    raise NotFound(f"{path}: no fragment {fid!r}") from None
+                s = self._load_at(fid, f"scope.fragment_ids[{i}]").stored
                 if not scope.map_id or s.map_id == scope.map_id:
                     chosen.update(int(n) for n in s.node_ids)
             allowed = chosen if allowed is None else allowed & chosen
@@ -315,6 +311,14 @@ class Maps:
             reg = register_matches(np.nan_to_num(centroids), np.nan_to_num(ref.centroids), pairs, weights=weights,
                                    src_points=points, ref_points=ref.points, config=self.config.registration)
         return score, mutual, reg
+
+    def _load_at(self, fragment_id: str, field_path: str) -> _Loaded:
+        """:meth:`_load` of a wire id, errors naming the request field."""
+        fid = parse_fragment_id(fragment_id, field_path)
+        try:
+            return self._load(fid)
+        except NotFound:
+            raise NotFound(f"{field_path}: no fragment {fid}") from None
 
     def _load(self, fragment_id: int) -> _Loaded:
         """A stored fragment with its embeddings of the current model version (cached)."""

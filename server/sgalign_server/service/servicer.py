@@ -46,7 +46,7 @@ class MapServicer(pb_grpc.MapServiceServicer):
     def UploadFragment(self, request: pb.UploadFragmentRequest, context: grpc.ServicerContext):
         if not request.HasField("fragment"):
             raise ValidationError("fragment", "missing")
-        fragment = tr.fragment_from_upload(request.fragment, self.limits.fragment)
+        fragment = tr.decode_fragment(request.fragment, self.limits.fragment)
         return self._upload_reply(self.maps.upload(fragment))
 
     @rpc
@@ -63,7 +63,7 @@ class MapServicer(pb_grpc.MapServiceServicer):
                 raise ValidationError(f"header.{name}", f"{given!r} differs from the fragment's {inside!r}")
             if given and not inside:
                 setattr(msg, name, given)
-        fragment = tr.fragment_from_upload(msg, self.limits.fragment)
+        fragment = tr.decode_fragment(msg, self.limits.fragment)
         return self._upload_reply(self.maps.upload(fragment))
 
     def _reassemble(self, chunks: Iterator[pb.UploadFragmentChunk]) -> tuple[pb.UploadHeader, bytes]:

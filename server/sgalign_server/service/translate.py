@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from typing import Iterable
 
 import numpy as np
@@ -23,6 +24,25 @@ def scope_from_proto(msg: pb.Scope) -> Scope:
     return Scope(map_id=msg.map_id, sessions=tuple(msg.sessions), fragment_ids=tuple(msg.fragment_ids))
 
 
+def _check_boxes(msg: fragment_pb2.Fragment) -> None:
+    """Name the node of a non-finite box. (convert.node_from_proto builds the Box outside the
+    block that adds the node's path, so its error would say only ``box.center``.)"""
+    for i, node in enumerate(msg.nodes):
+        if node.HasField("box"):
+            path = f'nodes["{node.id}"]' if node.id else f"nodes[{i}]"
+            for name in ("center", "size"):
+                if not all(math.isfinite(v) for v in getattr(node.box, name)):
+                    raise ValidationError(f"{path}.box.{name}", "contains NaN or Inf")
+            if not math.isfinite(node.box.yaw):
+                raise ValidationError(f"{path}.box.yaw", "must be finite")
+
+
+def decode_fragment(msg: fragment_pb2.Fragment, limits: Limits) -> Fragment:
+    """Decode and validate an uploaded or inline fragment; errors name the field."""
+    _check_boxes(msg)
+    return fragment_from_proto(msg, limits)
+
+
 def query_from_proto(msg: pb.FragmentQuery, limits: Limits) -> Query:
     which = msg.WhichOneof("query")
     if which == "fragment_id":
@@ -31,7 +51,7 @@ def query_from_proto(msg: pb.FragmentQuery, limits: Limits) -> Query:
         return msg.fragment_id
     if which == "fragment":
         try:
-            return fragment_from_proto(msg.fragment, limits)
+            return decode_fragment(msg.fragment, limits)
         except ValidationError as e:
             raise type(e)(f"query.fragment.{e.field}", e.reason) from None
     raise ValidationError("query", "set fragment_id or fragment")
@@ -120,8 +140,3 @@ def map_info_to_proto(m) -> pb.MapInfo:  # noqa: ANN001 - a store.MapInfo
 
 def session_info_to_proto(s) -> pb.SessionInfo:  # noqa: ANN001 - a store.SessionInfo
     return pb.SessionInfo(session=s.session, num_fragments=int(s.num_fragments), num_nodes=int(s.num_nodes))
-
-
-def fragment_from_upload(fragment: fragment_pb2.Fragment, limits: Limits) -> Fragment:
-    """Decode an uploaded fragment (the field paths of errors are the fragment's own)."""
-    return fragment_from_proto(fragment, limits)
