@@ -140,18 +140,47 @@ def _generated(scans: list[Fragment], opts: EvalOptions, requested: frozenset[st
 
     derive = _to_derive(requested, scans, opts.dataset)
     negatives = len(scans) > 1
-    pairs = make_pairs(scans, opts.n_pairs, opts.seed, negatives=negatives, transform=opts.transform,
-                       derive=derive, text=text)
+    pairs = make_pairs(scans, opts.n_pairs, opts.seed, negatives=negatives, transform=opts.transform, text=text)
+    pairs = _derive_pairs(pairs, derive, np.random.default_rng(opts.seed))
     info = {"scans": len(scans), "negatives": negatives}
     return PairSet(pairs, _present(scans), frozenset().union(*(p.derived for p in pairs)) if pairs else frozenset(),
                    info)
+
+
+def _safe_derive(fragment: Fragment, letters: Sequence[str], rng: np.random.Generator) -> Fragment:
+    """``derive_fragment``, except that a sub-scan of at most 3 nodes gets its structure edges with
+    ``k_nearest = nodes - 1``: ``derive_structure_edges``' default (3 nearest) pairs a node with
+    itself in so small a fragment (a self-loop the domain model refuses). Local adapter until the
+    deriver guards it."""
+    from sgalign_server.data import derive as d
+    from sgalign_server.data.protocol import derive_fragment
+
+    if "S" in letters and not fragment.edges and 1 < len(fragment.nodes) <= 3:
+        fragment = d.derive_structure_edges(fragment, k_nearest=len(fragment.nodes) - 1)
+    return derive_fragment(fragment, letters, rng)
+
+
+def _derived_of(fragment: Fragment) -> frozenset[str]:
+    return frozenset(v.strip() for v in fragment.attributes.get("derived", "").split(",") if v.strip())
+
+
+def _derive_pairs(pairs: Sequence[ScenePair], letters: Sequence[str], rng: np.random.Generator) -> list[ScenePair]:
+    """Derive ``letters`` on each sub-scan after cropping (what each robot sees), like ``make_pairs(derive=...)``."""
+    if not letters:
+        return list(pairs)
+    out = []
+    for p in pairs:
+        src, ref = _safe_derive(p.source, letters, rng), _safe_derive(p.reference, letters, rng)
+        out.append(ScenePair(src, ref, p.correspondences, p.overlap, p.T_ref_from_src, p.scan_id,
+                             p.derived | _derived_of(src) | _derived_of(ref), p.meta))
+    return out
 
 
 def _three_rscan_pairs(opts: EvalOptions, requested: frozenset[str]) -> PairSet:
     """Two sub-scans of one scan in one frame; the random transform goes on B, once per seed."""
     from sgalign_client import geometry
     from sgalign_client.io.rscan import load_3rscan_points
-    from sgalign_server.data.protocol import derive_fragment, sample_transform
+    from sgalign_server.data.protocol import sample_transform
 
     if opts.data is None or opts.ref_data is None:
         raise ValueError("--dataset 3rscan-pair needs --data A.npy and --ref-data B.npy")
@@ -159,7 +188,7 @@ def _three_rscan_pairs(opts: EvalOptions, requested: frozenset[str]) -> PairSet:
     derive = _to_derive(requested, [a, b], opts.dataset)
     rng = np.random.default_rng(opts.seed)
     if derive:
-        a, b = derive_fragment(a, derive, rng), derive_fragment(b, derive, rng)
+        a, b = _safe_derive(a, derive, rng), _safe_derive(b, derive, rng)
     shared = tuple((i, i) for i in sorted(set(a.node_ids) & set(b.node_ids)))
     pairs = []
     for k in range(opts.n_pairs):
@@ -192,14 +221,7 @@ def load_pair_set(opts: EvalOptions) -> PairSet:
             pred, _ = _load_layout_scans(opts.ref_data, "all")
             pred = [p for p in pred if p.attributes.get("scan_id") in set(ids)]
             pairs = make_predicted_pairs(scans, pred, opts.n_pairs, opts.seed)
-            derive = _to_derive(requested, scans, opts.dataset)
-            if derive:
-                from sgalign_server.data.protocol import derive_fragment
-
-                rng = np.random.default_rng(opts.seed)
-                pairs = [ScenePair(derive_fragment(p.source, derive, rng), derive_fragment(p.reference, derive, rng),
-                                   p.correspondences, p.overlap, p.T_ref_from_src, p.scan_id,
-                                   p.derived | frozenset(derive), p.meta) for p in pairs]
+            pairs = _derive_pairs(pairs, _to_derive(requested, scans, opts.dataset), np.random.default_rng(opts.seed))
             ps = PairSet(pairs, _present(scans), frozenset().union(*(p.derived for p in pairs)) if pairs else frozenset(),
                          {"scans": len(scans), "mode": "predicted-vs-ground-truth"})
         else:
