@@ -277,3 +277,28 @@ def test_sqlite_file_settings_and_reopen(tmp_path):
         Store.open("mysql://nobody@nowhere/db")
     with pytest.raises(StoreError):
         Store.open("sqlite://")
+
+
+def test_concurrent_uploads_of_one_key_store_it_once(store):
+    """8 threads race the same key: one wins, every other gets DuplicateKey naming the winner."""
+    outcomes: list[object] = []
+    barrier = threading.Barrier(8)
+
+    def race(t: int) -> None:
+        rng = np.random.default_rng(200 + t)
+        frag = full_fragment(rng, key="contested", session=f"robot{t}", n=2)
+        barrier.wait()
+        try:
+            outcomes.append(store.add_fragment(frag, vectors(rng, 2), "v1", f"h{t}"))
+        except DuplicateKey as exc:
+            outcomes.append(exc)
+
+    threads = [threading.Thread(target=race, args=(t,)) for t in range(8)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    won = [o for o in outcomes if not isinstance(o, DuplicateKey)]
+    assert len(outcomes) == 8 and len(won) == 1
+    assert all(o.existing == won[0] for o in outcomes if isinstance(o, DuplicateKey))
+    assert store.list_fragments() == won and store.last_seq() == won[0].seq
