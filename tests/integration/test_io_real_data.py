@@ -13,6 +13,7 @@ from conftest import data_path
 from sgalign_client.cli import main
 from sgalign_client.io.dssg import load_3dssg_scan, load_3dssg_scans, load_3dssg_training_graphs, read_3dssg
 from sgalign_client.io.fragment_file import read_fragment
+from sgalign_client.io.matterport import load_matterport_house
 from sgalign_client.io.registry import detect_format, load_inputs
 from sgalign_client.io.rscan import RSCAN_DTYPE, load_3rscan_points, read_class_mapping
 from sgalign_client.io.scannet import NYU40_CLASSES, load_scannet_layout, load_scannet_points
@@ -172,3 +173,13 @@ def test_convert_cli_round_trip_on_real_files(tmp_path, capsys):
     for name in SPARK_FILES:
         assert main(["convert", "--from", "spark-dsg", str(data_path("spark-dsg", name)), "--out", str(tmp_path / "s.json")]) == 0
         assert read_fragment(tmp_path / "s.json").attributes["dataset"] == "spark-dsg"
+
+
+def test_every_matterport_house_loads():
+    files = sorted(data_path("spark-dsg").glob("*.house"))
+    assert len(files) == 3
+    for f in files:
+        header = next(line.split() for line in f.read_text().splitlines() if line.startswith("H "))
+        frag = load_matterport_house(f)
+        assert len(frag.nodes) == int(header[8]) > 0  # the header's object count
+        assert int(frag.attributes["regions"]) == int(header[10])
