@@ -290,26 +290,32 @@ def _sentence_map(text, scan_id: str) -> dict[str, list[str]]:
 def attach_real_text(fragment: Fragment, text, *, as_caption: bool = False) -> Fragment:
     """Attach the real human sentences (ScanRefer descriptions, Nr3D utterances) of each object.
 
-    ``text`` is a mapping ``{(scan_id, object_id): [sentences]}``, a mapping ``{scan_id:
-    {object_id: [sentences]}}``, a mapping ``{object_id: [sentences]}`` for this scan only, or an
-    object with ``for_scan(scan_id)`` returning one of those. Sentences become the node's
-    referrals (they place the object in its scene); with ``as_caption`` the first one also
-    becomes the caption when the node has none. Records ``real_text`` = "R" (and "T").
+    ``text`` is what :func:`sgalign_client.io.scannet_text.load_scannet_text` returns (then its
+    rule applies: the first ScanRefer description is the caption when the node has none, the
+    other sentences are referrals), or a plain mapping ``{(scan_id, object_id): [sentences]}``,
+    ``{scan_id: {object_id: [sentences]}}`` or ``{object_id: [sentences]}`` (this scan only), whose
+    sentences become referrals (they place the object in its scene); with ``as_caption`` the first
+    one also becomes the caption when the node has none. Existing referrals are kept first.
+    Records ``real_text`` = "R" (and "T" when captions were attached), not ``derived``.
     """
     scan_id = fragment.attributes.get("scan_id") or fragment.frame
-    sentences = _sentence_map(text, scan_id)
     lim = fragment.limits
+    if hasattr(text, "caption_and_referrals"):
+        per_node = {n.id: text.caption_and_referrals(scan_id, n.id) for n in fragment.nodes}
+    else:
+        sentences = _sentence_map(text, scan_id)
+        per_node = {oid: ((ss[0] if as_caption and ss else None), tuple(ss)) for oid, ss in sentences.items()}
     nodes, got = [], set()
     for n in fragment.nodes:
-        real = [s[: lim.max_string] for s in sentences.get(n.id, [])]
-        if not real:
-            nodes.append(n)
-            continue
-        changes: dict[str, object] = {"referrals": tuple(dict.fromkeys([*n.referrals, *real]))[: lim.max_referrals]}
-        got.add("R")
-        if as_caption and n.caption is None:
-            changes["caption"] = real[0]
+        caption, real = per_node.get(n.id, (None, ()))
+        real = [r[: lim.max_string] for r in real]
+        changes: dict[str, object] = {}
+        if real:
+            changes["referrals"] = tuple(dict.fromkeys([*n.referrals, *real]))[: lim.max_referrals]
+            got.add("R")
+        if caption and n.caption is None:
+            changes["caption"] = caption[: lim.max_string]
             got.add("T")
-        nodes.append(n.replace(**changes))
+        nodes.append(n.replace(**changes) if changes else n)
     out = fragment.replace(nodes=tuple(nodes))
     return mark_derived(out, got, attribute="real_text") if got else out
