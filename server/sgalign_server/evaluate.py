@@ -95,15 +95,19 @@ def _present(fragments: Sequence[Fragment]) -> frozenset[str]:
     return frozenset(out)
 
 
-def _to_derive(requested: frozenset[str], scans: Sequence[Fragment], dataset: str) -> tuple[str, ...]:
-    """Derivable letters that the scans lack; S means structure edges when the scans have none."""
+def _to_derive(requested: frozenset[str], scans: Sequence[Fragment], dataset: str,
+               real_only: frozenset[str] = frozenset()) -> tuple[str, ...]:
+    """Derivable letters the scans do not carry on every node (S: structure edges, when the scans
+    have none); the derivers fill only what is missing. ``real_only`` letters are never derived."""
     given = _present(scans)
     missing = sorted(requested - given - DERIVABLE)
     if missing:
         raise ValueError(f"--modalities: {','.join(missing)} not in the {dataset} data "
                          f"(it carries {','.join(_letters(given)) or 'none'}; derivable: S,T,R)")
-    has_edges = any(f.edges for f in scans)
-    return tuple(m for m in _letters(requested & DERIVABLE) if m not in given or (m == "S" and not has_edges))
+    nodes = [n for f in scans for n in f.nodes]
+    lacking = {"S": not any(f.edges for f in scans), "T": any(n.caption is None for n in nodes),
+               "R": any(not n.referrals for n in nodes)}
+    return tuple(m for m in _letters(requested & DERIVABLE - real_only) if lacking[m])
 
 
 def _sorted_files(folder: Path, suffix: str) -> list[Path]:
@@ -135,10 +139,11 @@ def _load_text(paths: Sequence[Path]):
     return load_scannet_text(refer, nr3d) if (refer or nr3d) else None
 
 
-def _generated(scans: list[Fragment], opts: EvalOptions, requested: frozenset[str], text=None) -> PairSet:
+def _generated(scans: list[Fragment], opts: EvalOptions, requested: frozenset[str], text=None,
+               real_only: frozenset[str] = frozenset()) -> PairSet:
     from sgalign_server.data.protocol import make_pairs
 
-    derive = _to_derive(requested, scans, opts.dataset)
+    derive = _to_derive(requested, scans, opts.dataset, real_only)
     negatives = len(scans) > 1
     pairs = make_pairs(scans, opts.n_pairs, opts.seed, negatives=negatives, transform=opts.transform, text=text)
     pairs = _derive_pairs(pairs, derive, np.random.default_rng(opts.seed))
@@ -220,7 +225,7 @@ def load_pair_set(opts: EvalOptions) -> PairSet:
 
             pred, _ = _load_layout_scans(opts.ref_data, "all")
             pred = [p for p in pred if p.attributes.get("scan_id") in set(ids)]
-            pairs = make_predicted_pairs(scans, pred, opts.n_pairs, opts.seed)
+            pairs = make_predicted_pairs(scans, pred, opts.n_pairs, opts.seed, transform=opts.transform)
             pairs = _derive_pairs(pairs, _to_derive(requested, scans, opts.dataset), np.random.default_rng(opts.seed))
             ps = PairSet(pairs, _present(scans), frozenset().union(*(p.derived for p in pairs)) if pairs else frozenset(),
                          {"scans": len(scans), "mode": "predicted-vs-ground-truth"})
@@ -237,9 +242,10 @@ def load_pair_set(opts: EvalOptions) -> PairSet:
         for npz in _sorted_files(folder, ".npz"):
             layout = layouts / f"{npz.stem}.json"
             scans.append(load_scannet_points(npz, layout if layout.exists() else None, text))
+        real_only: frozenset[str] = frozenset()
         if default and text is not None and any(n.referrals for s in scans for n in s.nodes):
-            requested = requested | {"R"}
-        ps = _generated(scans, opts, requested)
+            requested, real_only = requested | {"R"}, frozenset({"R"})  # R only from the real sentences
+        ps = _generated(scans, opts, requested, text=None, real_only=real_only)
         ps.info.update({"folder": str(folder), "text": [str(p) for p in opts.text]})
     elif opts.dataset == "3rscan-pair":
         ps = _three_rscan_pairs(opts, requested)

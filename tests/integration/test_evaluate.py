@@ -92,3 +92,32 @@ def test_unknown_split_scans_and_missing_folder_are_errors(tmp_path, capsys):
     assert "--split" in capsys.readouterr().err
     assert main(["evaluate", "--dataset", "scannet-layouts", "--data", str(tmp_path / "nope"), "--pairs", "2"]) == 2
     assert "not a folder" in capsys.readouterr().err
+
+
+def test_predicted_vs_ground_truth_mode(tmp_path):
+    predicted = pytest.importorskip("sgalign_server.data.predicted", reason="predicted layouts not committed yet")
+    gt, pred = tmp_path / "gt", tmp_path / "pred"
+    write_layouts(gt)
+    predicted.write_perturbed_layouts(gt, pred, seed=0)
+    out = tmp_path / "eval.json"
+    rc = main(["evaluate", "--dataset", "scannet-layouts", "--data", str(gt), "--ref-data", str(pred), "--split", "all",
+               "--pairs", "3", "--json", str(out)])
+    assert rc == 0
+    result = json.loads(out.read_text())
+    assert result["data"]["mode"] == "predicted-vs-ground-truth"
+    assert result["positive_pairs"] == 3 and result["anchors"] > 0
+
+
+def test_prepared_pairs_folder(tmp_path):
+    pairs_dir = pytest.importorskip("sgalign_server.data.pairs_dir", reason="the pairs folder reader is not committed yet")
+    from sgalign_client.io.scannet import load_scannet_layout
+    from sgalign_server.data.protocol import make_pairs
+
+    write_layouts(tmp_path / "layouts")
+    scans = [load_scannet_layout(p) for p in sorted((tmp_path / "layouts").iterdir())]
+    pairs_dir.write_pairs_dir(make_pairs(scans, 2, seed=0), tmp_path / "pairs")
+    out = tmp_path / "eval.json"
+    assert main(["evaluate", "--dataset", "pairs", "--data", str(tmp_path / "pairs"), "--json", str(out)]) == 0
+    result = json.loads(out.read_text())
+    assert (result["positive_pairs"], result["negative_pairs"]) == (2, 2)
+    assert result["modalities"]["source"] == "S" and result["registration"] is not None
