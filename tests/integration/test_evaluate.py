@@ -121,3 +121,34 @@ def test_prepared_pairs_folder(tmp_path):
     result = json.loads(out.read_text())
     assert (result["positive_pairs"], result["negative_pairs"]) == (2, 2)
     assert result["modalities"]["source"] == "S" and result["registration"] is not None
+
+
+def write_rscan(path: Path, object_ids: list[int], seed: int) -> None:
+    """A 3RScan-layout structured array (made up here): 120 points per object, one shared frame."""
+    from sgalign_client.io.rscan import RSCAN_DTYPE
+
+    rng = np.random.default_rng(seed)
+    rows = []
+    for oid in object_ids:
+        centre = np.array([np.cos(oid) * 2.0, np.sin(oid) * 2.0, 0.3 + 0.1 * oid])
+        extent = 0.2 + 0.1 * (oid % 4)
+        arr = np.zeros(120, dtype=RSCAN_DTYPE)
+        pts = centre + rng.uniform(-extent, extent, (120, 3))
+        arr["x"], arr["y"], arr["z"] = pts.T
+        arr["objectId"], arr["globalId"], arr["NYU40"] = oid, oid, 1 + oid % 30
+        rows.append(arr)
+    np.save(path, np.concatenate(rows))
+
+
+def test_3rscan_pair_repeats_the_transform_over_seeds(tmp_path):
+    write_rscan(tmp_path / "a.npy", [1, 2, 3, 4, 5, 6], seed=0)
+    write_rscan(tmp_path / "b.npy", [3, 4, 5, 6, 7, 8], seed=1)
+    out = tmp_path / "eval.json"
+    rc = main(["evaluate", "--dataset", "3rscan-pair", "--data", str(tmp_path / "a.npy"), "--ref-data",
+               str(tmp_path / "b.npy"), "--pairs", "3", "--json", str(out)])
+    assert rc == 0
+    result = json.loads(out.read_text())
+    assert (result["positive_pairs"], result["negative_pairs"]) == (3, 0)
+    assert result["anchors"] == 3 * 4  # objects 3..6 are shared
+    assert result["overlap"]["auc"] is None  # one class only: undefined, not made up
+    assert result["registration"]["pairs"] == 3
