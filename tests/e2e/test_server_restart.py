@@ -1,0 +1,93 @@
+"""Stop the server, start it on the same data: everything is found, with identical results.
+A model version change is refused until `sgalign-server reindex` re-encodes the store."""
+
+from __future__ import annotations
+
+import pytest
+
+from sgalign_server.cli import main as server_main
+from sgalign_server.matching.baseline import BaselineEncoder
+
+from conftest import make_fragment, make_room, running_server, sqlite_settings
+
+
+def _state(client, query_ids):  # noqa: ANN001, ANN202
+    """Everything a client can observe, as comparable values."""
+    def rows(reply):  # noqa: ANN001, ANN202
+        return [(r.node_key, [(m.node_id, m.fragment_id, round(m.similarity, 6)) for m in r.matches]) for r in reply.nodes]
+
+    return {
+        "maps": [(m.map_id, m.num_fragments, m.num_nodes) for m in client.list_maps()],
+        "fragments": [(f.fragment_id, f.key, f.content_hash, f.num_nodes) for f in client.list_fragments()],
+        "matches": [rows(client.match(q, top_k=4)) for q in query_ids],
+        "inline": rows(client.match(make_fragment(make_room(0), range(5, 12), seed=9, prefix="q"), map_id="lab")),
+        "overlap": [[(o.fragment_id, round(o.alignment_score, 6), o.mutual_matches, o.overlaps)
+                     for o in client.overlap(q).results] for q in query_ids],
+        "graph": [(n.cluster_id, n.members[0].node_key) for n in client.unified_graph("lab").nodes],
+    }
+
+
+def _fill(client) -> list[str]:  # noqa: ANN001
+    room, other = make_room(0), make_room(5)
+    ids = [client.upload(make_fragment(room, range(0, 20), session="r1", seed=1, prefix="a", key="a")),
+           client.upload(make_fragment(room, range(10, 30), session="r2", seed=2, prefix="b", key="b")),
+           client.upload(make_fragment(other, range(0, 25), session="r3", seed=3, prefix="c", key="c")),
+           client.upload(make_fragment(other, range(5, 15), map_id="hall", session="r4", seed=4, prefix="d"))]
+    client.delete_fragment(client.upload(make_fragment(room, range(3, 9), session="r5", seed=5)).fragment.fragment_id)
+    return [r.fragment.fragment_id for r in ids]
+
+
+def test_restart_finds_everything_with_identical_results(tmp_path, baseline_encoder) -> None:
+    settings = sqlite_settings(tmp_path / "data")
+    with running_server(settings, baseline_encoder) as r:
+        ids = _fill(r.client)
+        before = _state(r.client, ids)
+    assert settings.snapshot_path.exists()  # saved on the graceful stop
+    with running_server(settings, baseline_encoder) as r:  # snapshot + replay
+        assert _state(r.client, ids) == before
+        assert not r.client.upload(make_fragment(make_room(0), range(0, 20), session="r1", seed=1, prefix="a",
+                                                 key="a")).created
+        late = r.client.upload(make_fragment(make_room(7), range(8), session="r6", seed=6))
+    settings.snapshot_path.unlink()
+    with running_server(settings, baseline_encoder) as r:  # no snapshot: rebuilt from the store
+        after = _state(r.client, ids)
+        assert after["fragments"][:4] == before["fragments"]
+        assert after["fragments"][4][0] == late.fragment.fragment_id
+
+
+def test_snapshot_behind_the_store_is_caught_up(tmp_path, baseline_encoder) -> None:
+    settings = sqlite_settings(tmp_path / "data")
+    with running_server(settings, baseline_encoder) as r:
+        ids = _fill(r.client)
+    stale = settings.snapshot_path.read_bytes()
+    with running_server(settings, baseline_encoder) as r:
+        extra = r.client.upload(make_fragment(make_room(0), range(12, 20), session="r7", seed=8, prefix="e"))
+        expected = _state(r.client, ids)
+    settings.snapshot_path.write_bytes(stale)  # as if the process died before saving the index
+    with running_server(settings, baseline_encoder) as r:
+        assert _state(r.client, ids) == expected
+        hits = r.client.match(ids[0], map_id="lab", top_k=3, sessions=["r7"])
+        assert {m.fragment_id for row in hits.nodes for m in row.matches} == {extra.fragment.fragment_id}
+
+
+class _OtherVersion(BaselineEncoder):
+    """The baseline under another version name: stands for a retrained model."""
+
+    version = "baseline-previous"
+
+
+def test_model_version_change_needs_reindex(tmp_path, baseline_encoder, capsys) -> None:
+    settings = sqlite_settings(tmp_path / "data")
+    with running_server(settings, _OtherVersion()) as r:
+        ids = _fill(r.client)
+    with pytest.raises(RuntimeError, match="reindex"):
+        with running_server(settings, baseline_encoder):
+            pass
+    assert server_main(["reindex", "--data-dir", str(settings.data_dir), "--model", "baseline"]) == 0
+    assert "re-encoded 4 fragment(s)" in capsys.readouterr().out
+    with running_server(settings, baseline_encoder) as r:
+        reindexed = _state(r.client, ids)
+    fresh = sqlite_settings(tmp_path / "fresh")
+    with running_server(fresh, baseline_encoder) as r:
+        assert _fill(r.client) == ids
+        assert _state(r.client, ids) == reindexed  # same as encoding with the new version from the start
