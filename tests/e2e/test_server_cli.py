@@ -14,7 +14,7 @@ from grpc_health.v1 import health_pb2, health_pb2_grpc
 from sgalign_client.cli import main as sgalign
 from sgalign_client.io.fragment_file import write_fragment
 
-from conftest import make_fragment, make_room
+from map_fixtures import make_fragment, make_room
 
 
 def _run(capsys, server, *argv: str) -> str:  # noqa: ANN001

@@ -12,7 +12,7 @@ from sgalign.v1 import fragment_pb2 as fpb, map_service_pb2 as pb, map_service_p
 from sgalign_client.convert import fragment_to_proto
 from sgalign_client.fragment import Limits
 
-from conftest import make_fragment, make_room, running_server, sqlite_settings
+from map_fixtures import make_fragment, make_room, running_server, sqlite_settings
 
 INVALID, NOT_FOUND, EXHAUSTED = (grpc.StatusCode.INVALID_ARGUMENT, grpc.StatusCode.NOT_FOUND,
                                  grpc.StatusCode.RESOURCE_EXHAUSTED)

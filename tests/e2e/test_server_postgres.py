@@ -5,7 +5,7 @@ from __future__ import annotations
 import grpc
 import pytest
 
-from conftest import make_fragment, make_room, running_server, sqlite_settings
+from map_fixtures import make_fragment, make_room, running_server, sqlite_settings
 
 pytestmark = pytest.mark.postgres
 

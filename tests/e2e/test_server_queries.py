@@ -8,7 +8,7 @@ import pytest
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection_pb2, reflection_pb2_grpc
 
-from conftest import make_fragment, make_room
+from map_fixtures import make_fragment, make_room
 
 
 @pytest.fixture

@@ -8,7 +8,7 @@ import pytest
 from sgalign_server.cli import main as server_main
 from sgalign_server.matching.baseline import BaselineEncoder
 
-from conftest import make_fragment, make_room, running_server, sqlite_settings
+from map_fixtures import make_fragment, make_room, running_server, sqlite_settings
 
 
 def _state(client, query_ids):  # noqa: ANN001, ANN202

@@ -8,7 +8,7 @@ import pytest
 
 from sgalign_client.fragment import Fragment, Node
 
-from conftest import make_fragment, make_room, running_server, sqlite_settings
+from map_fixtures import make_fragment, make_room, running_server, sqlite_settings
 
 
 @pytest.mark.parametrize("modalities", ["P", "S", "T", "R", "PS", "TR", "PSTR", "PMSTR"])
