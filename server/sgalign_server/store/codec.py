@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import struct
 
 import numpy as np
 
@@ -57,11 +58,12 @@ def _json(value: object) -> str:
     return json.dumps(value, sort_keys=True, ensure_ascii=False)
 
 
-def node_row(node: Node, fragment_id: int, position: int) -> NodeRow:
+def node_values(node: Node, fragment_id: int, position: int) -> dict:
+    """The column values of a node's row (for a bulk insert)."""
     box = None
     if node.box is not None:
-        box = np.concatenate([node.box.center, node.box.size, [node.box.yaw]]).astype(F64).tobytes()
-    return NodeRow(
+        box = node.box.center.astype(F64).tobytes() + node.box.size.astype(F64).tobytes() + struct.pack("<d", node.box.yaw)
+    return dict(
         fragment_id=fragment_id,
         position=position,
         key=node.id,
@@ -80,11 +82,12 @@ def node_row(node: Node, fragment_id: int, position: int) -> NodeRow:
     )
 
 
-def edge_rows(fragment: Fragment, fragment_id: int) -> list[EdgeRow]:
+def edge_values(fragment: Fragment, fragment_id: int) -> list[dict]:
+    """The column values of a fragment's edge rows (for a bulk insert)."""
     position = {n.id: i for i, n in enumerate(fragment.nodes)}
     return [
-        EdgeRow(fragment_id=fragment_id, position=i, source=position[e.source], target=position[e.target],
-                relation=e.relation)
+        dict(fragment_id=fragment_id, position=i, source=position[e.source], target=position[e.target],
+             relation=e.relation)
         for i, e in enumerate(fragment.edges)
     ]
 

@@ -26,7 +26,7 @@ from dataclasses import dataclass
 from typing import Iterator, Sequence
 
 import numpy as np
-from sqlalchemy import Engine, delete, func, select
+from sqlalchemy import Engine, delete, func, insert, select
 from sqlalchemy.dialects.postgresql import insert as pg_insert
 from sqlalchemy.dialects.sqlite import insert as sqlite_insert
 from sqlalchemy.exc import IntegrityError
@@ -202,13 +202,16 @@ class Store:
                 )
                 s.add(frag)
                 s.flush()
-                nodes = [codec.node_row(n, frag.id, i) for i, n in enumerate(fragment.nodes)]
-                s.add_all(nodes)
-                s.flush()
-                node_ids = np.array([r.id for r in nodes], dtype=np.int64)
-                s.add_all(codec.edge_rows(fragment, frag.id))
+                node_ids = np.zeros(0, dtype=np.int64)
+                if fragment.nodes:  # one bulk INSERT ... RETURNING, ids in node order
+                    node_ids = np.array(s.scalars(
+                        insert(NodeRow).returning(NodeRow.id, sort_by_parameter_order=True),
+                        [codec.node_values(n, frag.id, i) for i, n in enumerate(fragment.nodes)],
+                    ).all(), dtype=np.int64)
+                if fragment.edges:
+                    s.execute(insert(EdgeRow), codec.edge_values(fragment, frag.id))
                 s.add(EmbeddingRow(
-                    fragment_id=frag.id, model_version=model_version, num_nodes=len(nodes),
+                    fragment_id=frag.id, model_version=model_version, num_nodes=len(node_ids),
                     dim=int(vectors.shape[1]), node_ids=codec.ids_to_blob(node_ids),
                     vectors=vectors.astype(codec.F32).tobytes(), created_at=now,
                 ))
