@@ -131,6 +131,12 @@ def test_switch_to_ivf_above_threshold_keeps_recall():
     allowed = ids[3_000:3_100]
     got = index.search(q, 5, map_ids=["big"], allowed_ids=allowed)
     assert_same_neighbours(got, brute_force(q, allowed, vecs[3_000:3_100], 5))
+    # A broader restriction (a fifth of the map, e.g. some sessions) keeps its recall too.
+    allowed = ids[3_000::5]
+    _, got = index.search(q, 10, map_ids=["big"], allowed_ids=allowed)
+    _, want = brute_force(q, allowed, vecs[3_000::5], 10)
+    recall = np.mean([len(set(g) & set(w)) / 10 for g, w in zip(got, want)])
+    assert recall >= 0.95, recall
 
 
 def test_snapshot_round_trip_and_corruption(tmp_path):

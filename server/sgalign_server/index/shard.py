@@ -23,8 +23,6 @@ TRAIN_POINTS_PER_LIST = 48
 TRAIN_ITERATIONS = 12
 #: Retrain an IVF shard once it holds this many times the vectors it was trained on.
 RETRAIN_GROWTH = 4.0
-#: Below this share of the shard, an allowed-ids search probes every list (exact over the ids).
-SELECTIVE_SHARE = 0.05
 
 
 def default_nlist(n: int) -> int:
@@ -133,8 +131,12 @@ class Shard:
             sel = faiss.IDSelectorBatch(len(allowed), faiss.swig_ptr(allowed))
         if self.trained_on:
             probe = nprobe
-            if allowed is not None and len(allowed) < SELECTIVE_SHARE * self.ntotal:
-                probe = self.nlist  # few candidates: scan every list, exact over the allowed ids
+            if allowed is not None:
+                # Only a share of each probed list is allowed: probe proportionally more lists so
+                # as many allowed candidates are scored as an unrestricted search scores (a small
+                # allowed set thus scans every list: exact over the allowed ids).
+                share = min(1.0, len(allowed) / max(1, self.ntotal))
+                probe = math.ceil(nprobe / share)
             params = faiss.SearchParametersIVF(nprobe=min(probe, self.nlist), sel=sel)
         else:
             params = faiss.SearchParameters(sel=sel) if sel is not None else None
