@@ -3,23 +3,13 @@ skip with a clear reason when it is absent. Nothing of it is ever copied into th
 
 from __future__ import annotations
 
-import os
 import random
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-REPO = Path(__file__).resolve().parents[1]
-DATA = Path(os.environ.get("SGALIGN_DATA", REPO.parent / "shared" / "data"))
-
-
-def data_path(*parts: str) -> Path:
-    """Path under the shared data folder, or skip the test with the reason."""
-    p = DATA.joinpath(*parts)
-    if not p.exists():
-        pytest.skip(f"real data not available: {p} is absent (set SGALIGN_DATA to the shared data folder)")
-    return p
+from shared_data import DATA, REPO, data_path  # noqa: F401 - re-exported for fixtures
 
 
 @pytest.fixture

@@ -9,7 +9,7 @@ import json
 import numpy as np
 import pytest
 
-from conftest import data_path
+from shared_data import data_path
 from sgalign_client.cli import main
 from sgalign_client.io.dssg import load_3dssg_scan, load_3dssg_scans, load_3dssg_training_graphs, read_3dssg
 from sgalign_client.io.fragment_file import read_fragment
