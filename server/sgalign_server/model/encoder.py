@@ -1,0 +1,71 @@
+"""The FragmentEncoder the service uses: Fragment -> float32 (N, D) L2-normalised joint embeddings."""
+
+from __future__ import annotations
+
+from importlib import resources
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+import torch
+
+from sgalign_client.fragment import Fragment
+from sgalign_server.model.checkpoint import load_checkpoint
+from sgalign_server.model.features import featurize_many
+from sgalign_server.model.text_encoder import TextEncoder
+
+SHIPPED_WEIGHTS = "sgaligner_pp.pt"
+
+
+def shipped_weights_path() -> Path:
+    """The checkpoint inside the package (model/weights/)."""
+    return Path(str(resources.files("sgalign_server.model").joinpath("weights", SHIPPED_WEIGHTS)))
+
+
+def resolve_device(device: str | torch.device) -> torch.device:
+    d = torch.device(device)
+    if d.type == "cuda" and not torch.cuda.is_available():
+        raise RuntimeError("device: CUDA was asked for but is not available")
+    return d
+
+
+class SGAlignerEncoder:
+    """Implements :class:`sgalign_server.encoding.FragmentEncoder` with a trained network.
+
+    Args:
+        model: SGAligner++ or the SGAligner baseline (eval mode). config: its ModelConfig.
+        version: the checkpoint content hash. text: the frozen text encoder (created if None).
+    """
+
+    def __init__(self, model: torch.nn.Module, config, version: str, device: str | torch.device = "cpu",
+                 text: TextEncoder | None = None, meta: dict | None = None):
+        self.device = resolve_device(device)
+        self.model = model.to(self.device).eval()
+        self.config = config
+        self.version = version
+        self.name = config.architecture
+        self.dim = int(config.dim)
+        self.meta = dict(meta or {})
+        self.text = text or TextEncoder(device=str(self.device), cache_size=config.text_cache_size)
+
+    @torch.no_grad()
+    def encode_many(self, fragments: Sequence[Fragment]) -> list[np.ndarray]:
+        fts = featurize_many(list(fragments), self.config, self.text)
+        out = []
+        for ft in fts:
+            if ft.n == 0:
+                out.append(np.zeros((0, self.dim), dtype=np.float32))
+                continue
+            res = self.model(ft.to(self.device))
+            out.append(res["joint"].float().cpu().numpy().astype(np.float32))
+        return out
+
+    def encode(self, fragment: Fragment) -> np.ndarray:
+        return self.encode_many([fragment])[0]
+
+
+def load_encoder(path: str | Path | None = None, device: str = "cpu") -> SGAlignerEncoder:
+    """The encoder of a checkpoint; ``None`` loads the weights shipped in the package."""
+    p = shipped_weights_path() if path is None else Path(path)
+    model, config, meta, digest = load_checkpoint(p, device="cpu")
+    return SGAlignerEncoder(model, config, version=digest[:16], device=device, meta=meta)

@@ -1,0 +1,133 @@
+"""Fragment -> the tensors every encoder reads (numpy work done once per fragment).
+
+Rows are nodes in ``fragment.nodes`` order; each modality keeps the positions of the nodes that
+carry it (``*_index``) and its inputs for those nodes only. Text is embedded by the frozen text
+encoder here, all strings of all given fragments in one batched call.
+"""
+
+from __future__ import annotations
+
+import zlib
+from dataclasses import dataclass
+from typing import Sequence
+
+import numpy as np
+import torch
+
+from sgalign_client.fragment import Fragment
+from sgalign_server.model.config import MODALITY_ORDER, ModelConfig
+from sgalign_server.model.point_encoder import POINT_CHANNELS, farthest_point_sample_batch, point_features, sample_mesh_surface
+from sgalign_server.model.structure_encoder import relation_bucket, structure_inputs
+from sgalign_server.model.text_encoder import TEXT_DIM, TextEncoder
+
+ATTRIBUTE_BUCKETS = 64  # hashed caption/attribute words (the SGAligner baseline's attribute vector)
+
+
+@dataclass
+class FragmentTensors:
+    """Model inputs of one fragment (N nodes). Shapes in the field comments; float32 unless int64/bool."""
+
+    n: int
+    mask: torch.Tensor  # bool (N, 5): node has P, M, S, T, R
+    p_index: torch.Tensor  # int64 (Np,)
+    p_points: torch.Tensor  # (Np, Kp, 7) canonical xyz, rgb, colour flag
+    p_logr: torch.Tensor  # (Np,) log radius
+    m_index: torch.Tensor  # int64 (Nm,)
+    m_points: torch.Tensor  # (Nm, Km, 7)
+    m_logr: torch.Tensor  # (Nm,)
+    s_index: torch.Tensor  # int64 (Ns,)
+    s_feat: torch.Tensor  # (Ns, Fs) rigid-invariant box features
+    edge_index: torch.Tensor  # int64 (2, E) rows of s_feat, both directions
+    edge_attr: torch.Tensor  # (E, Fe)
+    t_index: torch.Tensor  # int64 (Nt,)
+    t_emb: torch.Tensor  # (Nt, 384) caption embeddings
+    r_index: torch.Tensor  # int64 (Nr,)
+    r_emb: torch.Tensor  # (Nr, 384) mean referral embeddings
+    s_centroid: torch.Tensor  # (Ns, 3) box centre minus the fragment's mean (SGAligner baseline only)
+    rel_count: torch.Tensor  # (N, 2B) relation-type counts out/in (baseline)
+    attr_count: torch.Tensor  # (N, 64) hashed caption-word counts (the baseline's attribute vector)
+
+    def to(self, device: torch.device | str) -> "FragmentTensors":
+        return FragmentTensors(**{k: (v.to(device) if isinstance(v, torch.Tensor) else v) for k, v in self.__dict__.items()})
+
+
+def _words(text: str) -> list[str]:
+    return [w for w in "".join(c.lower() if c.isalnum() else " " for c in text).split() if len(w) > 2]
+
+
+def fragment_strings(fragment: Fragment) -> list[str]:
+    """Every caption and referral of a fragment (what the text encoder must embed)."""
+    out: list[str] = []
+    for n in fragment.nodes:
+        if n.caption is not None:
+            out.append(n.caption)
+        out.extend(n.referrals)
+    return out
+
+
+def featurize(fragment: Fragment, cfg: ModelConfig, text_vectors: dict[str, np.ndarray],
+              p_points: int | None = None, m_points: int | None = None) -> FragmentTensors:
+    """The tensors of one fragment; ``text_vectors`` maps every string of it to its embedding."""
+    nodes = fragment.nodes
+    n = len(nodes)
+    kp, km = p_points or cfg.p_points, m_points or cfg.m_points
+    mask = np.zeros((n, len(MODALITY_ORDER)), dtype=bool)
+    p_idx, p_pts, p_lr, m_idx, m_pts, m_lr = [], [], [], [], [], []
+    t_idx, t_emb, r_idx, r_emb = [], [], [], []
+    with_points = [i for i, node in enumerate(nodes) if node.points is not None and node.points.shape[0] > 0]
+    samples = farthest_point_sample_batch([nodes[i].points for i in with_points], kp, cfg.fps_presample)
+    for i, idx in zip(with_points, samples):
+        colors = nodes[i].colors if cfg.use_color else None
+        f, lr = point_features(nodes[i].points, colors, kp, cfg.fps_presample, cfg.yaw_canonical, idx=idx)
+        p_idx.append(i), p_pts.append(f), p_lr.append(lr)
+    for i, node in enumerate(nodes):
+        if node.mesh is not None:
+            pts = sample_mesh_surface(node.mesh.vertices, node.mesh.faces, km)
+            f, lr = point_features(pts, None, km, km, cfg.yaw_canonical, idx=np.arange(km))
+            m_idx.append(i), m_pts.append(f), m_lr.append(lr)
+        if node.caption is not None:
+            t_idx.append(i), t_emb.append(text_vectors[node.caption])
+        if node.referrals:
+            r_idx.append(i), r_emb.append(np.mean([text_vectors[r] for r in node.referrals], axis=0))
+    s_index, s_feat, edge_index, edge_attr = structure_inputs(fragment, cfg.knn, cfg.relation_buckets, cfg.use_layout_color)
+    for col, idx in ((0, p_idx), (1, m_idx), (2, s_index), (3, t_idx), (4, r_idx)):
+        mask[np.asarray(idx, dtype=np.int64), col] = True
+    # SGAligner baseline inputs
+    centers = np.stack([nodes[i].box.center for i in s_index]) if len(s_index) else np.zeros((0, 3))
+    s_centroid = centers - centers.mean(axis=0) if len(s_index) else centers
+    b = cfg.relation_buckets
+    rel = np.zeros((n, 2 * b), dtype=np.float32)
+    pos = {node.id: i for i, node in enumerate(nodes)}
+    for e in fragment.edges:
+        k = relation_bucket(e.relation, b)
+        rel[pos[e.source], k] += 1
+        rel[pos[e.target], b + k] += 1
+    attr = np.zeros((n, ATTRIBUTE_BUCKETS), dtype=np.float32)
+    for i, node in enumerate(nodes):
+        # caption words only: free attributes may hold frame-dependent values (e.g. "centroid")
+        words = _words(node.caption or "")
+        for w in words:
+            attr[i, zlib.crc32(w.encode()) % ATTRIBUTE_BUCKETS] += 1
+    t = lambda a, dt=torch.float32: torch.as_tensor(np.asarray(a), dtype=dt)  # noqa: E731
+    pc = POINT_CHANNELS
+    return FragmentTensors(
+        n=n, mask=t(mask, torch.bool),
+        p_index=t(p_idx, torch.int64), p_points=t(np.stack(p_pts) if p_pts else np.zeros((0, kp, pc))),
+        p_logr=t(p_lr), m_index=t(m_idx, torch.int64),
+        m_points=t(np.stack(m_pts) if m_pts else np.zeros((0, km, pc))), m_logr=t(m_lr),
+        s_index=t(s_index, torch.int64), s_feat=t(s_feat), edge_index=t(edge_index, torch.int64), edge_attr=t(edge_attr),
+        t_index=t(t_idx, torch.int64), t_emb=t(np.stack(t_emb) if t_emb else np.zeros((0, TEXT_DIM))),
+        r_index=t(r_idx, torch.int64), r_emb=t(np.stack(r_emb) if r_emb else np.zeros((0, TEXT_DIM))),
+        s_centroid=t(s_centroid), rel_count=t(rel), attr_count=t(attr),
+    )
+
+
+def featurize_many(fragments: Sequence[Fragment], cfg: ModelConfig, text: TextEncoder | None,
+                   p_points: int | None = None, m_points: int | None = None) -> list[FragmentTensors]:
+    """Featurize several fragments, embedding all their strings in one batched text call."""
+    strings = sorted({s for f in fragments for s in fragment_strings(f)})
+    if strings and text is None:
+        raise ValueError("fragments carry captions or referrals but no text encoder was given")
+    vecs = text.embed(strings) if strings else np.zeros((0, TEXT_DIM), np.float32)
+    table = dict(zip(strings, vecs))
+    return [featurize(f, cfg, table, p_points, m_points) for f in fragments]

@@ -1,0 +1,69 @@
+"""SGAligner++: five unimodal encoders + projection heads + masked attention fusion.
+
+Read bottom-up: point_encoder, structure_encoder, text_encoder -> heads -> fusion -> here.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from sgalign_server.model.config import MODALITY_ORDER, ModelConfig
+from sgalign_server.model.features import FragmentTensors
+from sgalign_server.model.fusion import MaskedAttentionFusion
+from sgalign_server.model.heads import ProjectionHead
+from sgalign_server.model.point_encoder import PointNet
+from sgalign_server.model.structure_encoder import StructureGAT, edge_feature_dim, node_feature_dim
+
+
+class SGAlignerPP(nn.Module):
+    """Shapes: FragmentTensors of N nodes (+ optional bool (N, 5) mask narrowing what is used)
+    -> {"phis": (N, 5, D) unit rows (zero where absent), "mask": (N, 5), "joint": (N, D) unit rows,
+    "weights": (N, 5)}. Nodes left with no modality get a zero joint row."""
+
+    modalities: tuple[str, ...] = MODALITY_ORDER
+
+    def __init__(self, cfg: ModelConfig):
+        super().__init__()
+        self.cfg = cfg
+        d, h = cfg.dim, cfg.head_hidden
+        self.point_p = PointNet(cfg.point_widths)
+        self.point_m = PointNet(cfg.point_widths)
+        self.structure = StructureGAT(node_feature_dim(cfg.knn, cfg.relation_buckets), edge_feature_dim(cfg.relation_buckets),
+                                      cfg.gat_hidden, cfg.gat_heads)
+        self.heads = nn.ModuleDict({
+            "P": ProjectionHead(self.point_p.out_dim, h, d, cfg.dropout),
+            "M": ProjectionHead(self.point_m.out_dim, h, d, cfg.dropout),
+            "S": ProjectionHead(self.structure.out_dim, h, d, cfg.dropout),
+            "T": ProjectionHead(cfg.text_dim, h, d, cfg.dropout),
+            "R": ProjectionHead(cfg.text_dim, h, d, cfg.dropout),
+        })
+        self.fusion = MaskedAttentionFusion(len(MODALITY_ORDER), d, cfg.fusion_hidden)
+
+    def unimodal(self, ft: FragmentTensors, mask: torch.Tensor) -> torch.Tensor:
+        """(N, 5, D): each modality's embedding, computed only where ``mask`` has it."""
+        phis = ft.mask.new_zeros((ft.n, len(MODALITY_ORDER), self.cfg.dim), dtype=torch.float32)
+        if ft.n == 0:
+            return phis
+        wanted = [m in self.cfg.modalities for m in MODALITY_ORDER]
+        if wanted[0] and mask[:, 0].any():
+            phis[ft.p_index, 0] = self.heads["P"](self.point_p(ft.p_points, ft.p_logr))
+        if wanted[1] and mask[:, 1].any():
+            phis[ft.m_index, 1] = self.heads["M"](self.point_m(ft.m_points, ft.m_logr))
+        if wanted[2] and mask[:, 2].any():
+            phis[ft.s_index, 2] = self.heads["S"](self.structure(ft.s_feat, ft.edge_index, ft.edge_attr))
+        if wanted[3] and mask[:, 3].any():
+            phis[ft.t_index, 3] = self.heads["T"](ft.t_emb)
+        if wanted[4] and mask[:, 4].any():
+            phis[ft.r_index, 4] = self.heads["R"](ft.r_emb)
+        return phis
+
+    def forward(self, ft: FragmentTensors, mask: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+        mask = ft.mask if mask is None else (mask & ft.mask)
+        allowed = torch.tensor([m in self.cfg.modalities for m in MODALITY_ORDER], device=mask.device)
+        mask = mask & allowed[None, :]
+        phis = self.unimodal(ft, mask)
+        phis = phis * mask.unsqueeze(-1)
+        joint, weights = self.fusion(phis, mask)
+        joint = joint * mask.any(1, keepdim=True)
+        return {"phis": phis, "mask": mask, "joint": joint, "weights": weights}

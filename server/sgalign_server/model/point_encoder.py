@@ -1,0 +1,164 @@
+"""P and M: object point sampling, canonicalisation and a small PointNet.
+
+PointNet (Qi et al., CVPR 2017): a shared per-point MLP, then a symmetric max-pool over points.
+Every object is centred on its own points and scaled to the unit sphere, so the embedding depends
+on shape, not on where the object stands; the log radius is kept as a global feature (size
+matters for telling objects apart). With ``yaw_canonical`` each object is turned to its PCA yaw
+(principal horizontal axis along +x, sign fixed by the third moment), so a rotation of the
+fragment about gravity leaves the input unchanged. Sampling is deterministic (it depends on the
+point count and the geometry only) so a rigidly moved copy yields the same samples.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+from torch import nn
+
+#: Channels of one point fed to the PointNet: canonical xyz, rgb in [0, 1], a colour flag.
+POINT_CHANNELS = 7
+
+
+def _presample(n: int, presample: int) -> np.ndarray:
+    if n > presample:
+        return np.sort(np.random.default_rng(n).choice(n, presample, replace=False))
+    return np.arange(n)
+
+
+def farthest_point_sample_batch(clouds: list[np.ndarray], k: int, presample: int = 8192) -> list[np.ndarray]:
+    """Farthest point sampling of several clouds at once: indices (k,) int64 into each float (N_b, 3).
+
+    Deterministic: clouds above ``presample`` are first subsampled with a generator seeded by N;
+    the first point is the one farthest from the centroid. With N <= k every point is kept and
+    indices repeat (a PointNet max-pool ignores duplicates).
+    """
+    out: list[np.ndarray | None] = [None] * len(clouds)
+    todo = []
+    for b, pts in enumerate(clouds):
+        n = pts.shape[0]
+        if n == 0:
+            raise ValueError("farthest_point_sample: empty point cloud")
+        base = _presample(n, presample)
+        if base.shape[0] <= k:
+            out[b] = base[np.resize(np.arange(base.shape[0]), k)]
+        else:
+            todo.append((b, base))
+    if todo:
+        m = max(base.shape[0] for _, base in todo)
+        P = np.zeros((3, len(todo), m))  # (3, B, M) padded; per-axis planes keep every op contiguous
+        valid = np.zeros((len(todo), m), dtype=bool)
+        for r, (b, base) in enumerate(todo):
+            pts = clouds[b][base].astype(np.float64)
+            P[:, r, :len(base)] = (pts - pts.mean(axis=0)).T  # centred: rounding independent of the frame
+            valid[r, :len(base)] = True
+        X, Y, Z = P
+        dist = np.where(valid, X * X + Y * Y + Z * Z, -1.0)  # (B, M); padding never wins the argmax
+        cur = dist.argmax(axis=1)  # (B,) the point farthest from the centroid
+        dist = np.where(valid, np.inf, -1.0)
+        rows = np.arange(len(todo))
+        chosen = np.empty((len(todo), k), dtype=np.int64)
+        for i in range(k):
+            chosen[:, i] = cur
+            dx = X - X[rows, cur][:, None]
+            dy = Y - Y[rows, cur][:, None]
+            dz = Z - Z[rows, cur][:, None]
+            np.minimum(dist, dx * dx + dy * dy + dz * dz, out=dist)
+            cur = dist.argmax(axis=1)
+        for r, (b, base) in enumerate(todo):
+            out[b] = base[chosen[r]]
+    return out  # type: ignore[return-value]
+
+
+def farthest_point_sample(points: np.ndarray, k: int, presample: int = 8192) -> np.ndarray:
+    """Indices (k,) int64 into ``points`` float (N, 3): see :func:`farthest_point_sample_batch`."""
+    return farthest_point_sample_batch([points], k, presample)[0]
+
+
+def sample_mesh_surface(vertices: np.ndarray, faces: np.ndarray, k: int) -> np.ndarray:
+    """k points float32 (k, 3) drawn uniformly by area on a triangle mesh (seeded, deterministic)."""
+    v = vertices.astype(np.float64)
+    if faces.shape[0] == 0:
+        return v[np.resize(np.arange(v.shape[0]), k)].astype(np.float32)
+    tri = v[faces]  # (F, 3, 3)
+    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    total = area.sum()
+    rng = np.random.default_rng(faces.shape[0])
+    if not np.isfinite(total) or total <= 0:
+        return v[np.resize(np.arange(v.shape[0]), k)].astype(np.float32)
+    f = rng.choice(faces.shape[0], size=k, p=area / total)
+    u, w = rng.random(k), rng.random(k)
+    flip = u + w > 1
+    u[flip], w[flip] = 1 - u[flip], 1 - w[flip]
+    t = tri[f]
+    out = t[:, 0] + u[:, None] * (t[:, 1] - t[:, 0]) + w[:, None] * (t[:, 2] - t[:, 0])
+    return out.astype(np.float32)
+
+
+def canonicalize(points: np.ndarray, yaw_canonical: bool = True) -> tuple[np.ndarray, float]:
+    """Centre, PCA-yaw align and unit-sphere scale an object; returns (float32 (K, 3), log radius)."""
+    p = points.astype(np.float64) - points.astype(np.float64).mean(axis=0)
+    if yaw_canonical and p.shape[0] >= 2:
+        xy = p[:, :2]
+        cov = xy.T @ xy / p.shape[0]
+        evals, evecs = np.linalg.eigh(cov)
+        axis = evecs[:, 1]  # principal horizontal direction
+        proj = xy @ axis
+        if (proj ** 3).sum() < 0:
+            axis = -axis
+        c, s = axis[0], axis[1]
+        rot = np.array([[c, s], [-s, c]])  # turns `axis` onto +x
+        p = np.concatenate([xy @ rot.T, p[:, 2:3]], axis=1)
+    r = float(np.sqrt((p ** 2).sum(axis=1).max())) if p.shape[0] else 0.0
+    scale = r if r > 1e-9 else 1.0
+    return (p / scale).astype(np.float32), math.log(max(r, 1e-4))
+
+
+def point_features(points: np.ndarray, colors: np.ndarray | None, k: int, presample: int = 8192,
+                   yaw_canonical: bool = True, idx: np.ndarray | None = None) -> tuple[np.ndarray, float]:
+    """One object's PointNet input: float32 (k, 7) [xyz, rgb, has_rgb] and its log radius.
+
+    ``idx`` (k,) are precomputed sample indices (e.g. from :func:`farthest_point_sample_batch`)."""
+    if idx is None:
+        idx = farthest_point_sample(points, k, presample)
+    xyz, log_r = canonicalize(points[idx], yaw_canonical)
+    feat = np.zeros((k, POINT_CHANNELS), dtype=np.float32)
+    feat[:, :3] = xyz
+    if colors is not None:
+        feat[:, 3:6] = colors[idx].astype(np.float32) / 255.0
+        feat[:, 6] = 1.0
+    return feat, log_r
+
+
+class PointNet(nn.Module):
+    """Shared per-point MLP + max-pool, then the object's log radius appended.
+
+    Args:
+        widths: per-point layer widths, e.g. (64, 128, 256); the output has ``widths[-1] + 1``.
+        in_channels: channels per point (default 7: xyz, rgb, colour flag).
+
+    Shapes:
+        points (B, K, C), log_radius (B,) -> (B, widths[-1] + 1).
+    """
+
+    def __init__(self, widths: tuple[int, ...] = (64, 128, 256), in_channels: int = POINT_CHANNELS):
+        super().__init__()
+        layers: list[nn.Module] = []
+        c = in_channels
+        for i, w in enumerate(widths):
+            layers.append(nn.Linear(c, w))
+            if i < len(widths) - 1:
+                # LayerNorm per point: unlike BatchNorm it behaves the same in train and eval and
+                # with one small fragment per step (SGAligner computed BatchNorm and dropped it).
+                layers += [nn.LayerNorm(w), nn.ReLU()]
+            c = w
+        self.mlp = nn.Sequential(*layers)
+        self.out_dim = widths[-1] + 1
+
+    def forward(self, points: torch.Tensor, log_radius: torch.Tensor) -> torch.Tensor:
+        if points.shape[0] == 0:
+            return points.new_zeros((0, self.out_dim))
+        h = self.mlp(points)  # (B, K, W)
+        pooled = h.max(dim=1).values  # (B, W)
+        return torch.cat([pooled, log_radius[:, None]], dim=1)  # (B, W + 1)

@@ -1,0 +1,137 @@
+"""The whole encoder: Fragment -> (N, D) unit rows; invariance, subsets, empty input, checkpoints."""
+
+from __future__ import annotations
+
+import dataclasses
+import itertools
+
+import numpy as np
+import pytest
+import torch
+
+from sgalign_client.fragment import Box, Edge, Fragment, Mesh, Node
+from sgalign_client.geometry import transform_fragment, yaw_transform
+from sgalign_server.encoding import FragmentEncoder
+from sgalign_server.model.checkpoint import build_model, load_checkpoint, save_checkpoint
+from sgalign_server.model.config import ModelConfig
+from sgalign_server.model.encoder import SGAlignerEncoder, load_encoder
+from sgalign_server.model.text_encoder import TextEncoder
+
+SMALL = ModelConfig(dim=32, head_hidden=32, fusion_hidden=32, point_widths=(16, 32), p_points=64, m_points=128,
+                    gat_hidden=16)
+
+
+def make_fragment(n: int = 8, seed: int = 0) -> Fragment:
+    """Hand-made objects with all five modalities and a few edges."""
+    rng = np.random.default_rng(seed)
+    cube_v = np.array([[x, y, z] for x in (0, 1) for y in (0, 1) for z in (0, 1)], np.float32) - 0.5
+    cube_f = np.array([[0, 1, 3], [0, 3, 2], [4, 6, 7], [4, 7, 5], [0, 4, 5], [0, 5, 1],
+                       [2, 3, 7], [2, 7, 6], [0, 2, 6], [0, 6, 4], [1, 5, 7], [1, 7, 3]], np.int32)
+    nodes = []
+    for i in range(n):
+        size = rng.uniform(0.2, 1.2, 3)
+        centre = np.array([rng.uniform(-3, 3), rng.uniform(-3, 3), size[2] / 2])
+        pts = (rng.uniform(-0.5, 0.5, (int(rng.integers(80, 400)), 3)) * size + centre).astype(np.float32)
+        nodes.append(Node(id=f"obj{i}", points=pts, colors=rng.integers(0, 255, (len(pts), 3)).astype(np.uint8),
+                          mesh=Mesh((cube_v * size + centre).astype(np.float32), cube_f),
+                          caption=f"a {['red', 'blue', 'green'][i % 3]} box number {i}",
+                          referrals=(f"the box near box {i + 1}", "the box on the floor"),
+                          box=Box(center=centre, size=size, yaw=float(rng.uniform(0, 3)))))
+    edges = tuple(Edge(f"obj{i}", f"obj{(i + 1) % n}", "close by") for i in range(n - 1))
+    return Fragment(nodes=tuple(nodes), edges=edges)
+
+
+@pytest.fixture(scope="module")
+def text() -> TextEncoder:
+    return TextEncoder()
+
+
+@pytest.fixture(scope="module")
+def encoder(text) -> SGAlignerEncoder:
+    torch.manual_seed(0)
+    return SGAlignerEncoder(build_model(SMALL), SMALL, version="test", text=text)
+
+
+def test_is_a_fragment_encoder_with_unit_rows(encoder):
+    assert isinstance(encoder, FragmentEncoder)
+    f = make_fragment()
+    e = encoder.encode(f)
+    assert e.shape == (8, 32) and e.dtype == np.float32
+    assert np.allclose(np.linalg.norm(e, axis=1), 1.0, atol=1e-5)
+    many = encoder.encode_many([f, make_fragment(3, 1)])
+    assert np.allclose(many[0], e, atol=1e-6) and many[1].shape == (3, 32)
+
+
+def test_empty_fragment(encoder):
+    assert encoder.encode(Fragment(nodes=())).shape == (0, 32)
+
+
+def test_joint_embedding_is_invariant_to_yaw_and_translation(encoder):
+    f = make_fragment()
+    e = encoder.encode(f)
+    for yaw, t in ((0.9, (4.0, -3.0, 0.2)), (3.0, (-10.0, 2.0, -1.0))):
+        moved = encoder.encode(transform_fragment(yaw_transform(yaw, t), f))
+        assert (e * moved).sum(axis=1).min() >= 0.99
+
+
+@pytest.mark.parametrize("subset", ["".join(c) for r in range(1, 6) for c in itertools.combinations("PMSTR", r)])
+def test_any_modality_subset_embeds(encoder, subset):
+    e = encoder.encode(make_fragment(4).with_modalities(subset))
+    assert e.shape == (4, 32) and np.isfinite(e).all()
+    assert np.allclose(np.linalg.norm(e, axis=1), 1.0, atol=1e-5)
+
+
+def test_single_modality_nodes_share_the_space(encoder):
+    f = make_fragment(4)
+    only_t = encoder.encode(f.with_modalities("T"))
+    mixed = Fragment(nodes=(f.nodes[0].replace(points=None, colors=None, mesh=None, box=None, referrals=()),
+                            f.nodes[1]))
+    e = encoder.encode(mixed)
+    assert np.allclose(e[0], only_t[0], atol=1e-5)  # a T-only node ignores its neighbours' modalities
+
+
+def test_checkpoint_round_trip_and_version(tmp_path, text):
+    torch.manual_seed(1)
+    model = build_model(SMALL)
+    path = tmp_path / "w.pt"
+    digest = save_checkpoint(path, model, SMALL, {"note": "x"})
+    loaded, cfg, meta, digest2 = load_checkpoint(path)
+    assert cfg == SMALL and meta == {"note": "x"} and digest == digest2
+    enc = load_encoder(path)
+    assert enc.version == digest[:16] and enc.dim == 32
+    ref = SGAlignerEncoder(model.eval(), SMALL, version="x", text=text).encode(make_fragment())
+    assert np.allclose(enc.encode(make_fragment()), ref, atol=1e-6)
+    torch.manual_seed(2)
+    assert save_checkpoint(tmp_path / "w2.pt", build_model(SMALL), SMALL) != digest
+
+
+def test_checkpoint_rejects_edits_and_other_formats(tmp_path):
+    path = tmp_path / "w.pt"
+    save_checkpoint(path, build_model(SMALL), SMALL)
+    payload = torch.load(path, weights_only=True)
+    name = sorted(payload["state_dict"])[0]
+    payload["state_dict"][name] = payload["state_dict"][name] + 1
+    torch.save(payload, tmp_path / "edited.pt")
+    with pytest.raises(ValueError, match="hash"):
+        load_checkpoint(tmp_path / "edited.pt")
+    payload["format_version"] = 99
+    torch.save(payload, tmp_path / "future.pt")
+    with pytest.raises(ValueError, match="format_version"):
+        load_checkpoint(tmp_path / "future.pt")
+    with pytest.raises(FileNotFoundError):
+        load_checkpoint(tmp_path / "absent.pt")
+
+
+def test_baseline_configuration_encodes(text):
+    cfg = dataclasses.replace(SMALL, architecture="sgaligner", yaw_canonical=False)
+    torch.manual_seed(0)
+    enc = SGAlignerEncoder(build_model(cfg), cfg, version="b", text=text)
+    e = enc.encode(make_fragment())
+    assert e.shape == (8, 32) and np.allclose(np.linalg.norm(e, axis=1), 1.0, atol=1e-5)
+
+
+def test_cuda_asked_but_absent_is_an_error(encoder):
+    if torch.cuda.is_available():
+        pytest.skip("CUDA present")
+    with pytest.raises(RuntimeError, match="CUDA"):
+        SGAlignerEncoder(encoder.model, SMALL, version="x", device="cuda", text=encoder.text)

@@ -1,0 +1,156 @@
+"""Model parts on their own: point sampling and PointNet, structure features and GAT, heads,
+masked fusion, losses."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from sgalign_client.fragment import Box, Edge, Fragment, Node
+from sgalign_client.geometry import apply, transform_fragment, yaw_transform
+from sgalign_server.model.fusion import MaskedAttentionFusion, masked_modality_weights
+from sgalign_server.model.heads import ProjectionHead
+from sgalign_server.model.losses import UncertaintyWeighting, ial_loss, icl_loss
+from sgalign_server.model.point_encoder import (
+    PointNet, canonicalize, farthest_point_sample, farthest_point_sample_batch, point_features, sample_mesh_surface,
+)
+from sgalign_server.model.structure_encoder import StructureGAT, edge_feature_dim, node_feature_dim, structure_inputs
+
+
+def _cloud(n: int, seed: int = 0) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    return (rng.normal(size=(n, 3)) * [1.0, 0.3, 0.5] + [2.0, -1.0, 0.4]).astype(np.float32)
+
+
+# -- points -------------------------------------------------------------------------------------
+@pytest.mark.parametrize("n", [1, 64, 300, 20_000])
+def test_fps_returns_k_valid_indices_for_any_count(n):
+    idx = farthest_point_sample(_cloud(n), 128)
+    assert idx.shape == (128,) and idx.min() >= 0 and idx.max() < n
+    if n >= 128:
+        assert len(np.unique(idx)) == 128
+
+
+def test_fps_batch_equals_single_and_is_rigid_invariant():
+    clouds = [_cloud(500, 1), _cloud(90, 2), _cloud(2000, 3)]
+    batch = farthest_point_sample_batch(clouds, 64)
+    for c, b in zip(clouds, batch):
+        assert np.array_equal(farthest_point_sample(c, 64), b)
+    T = yaw_transform(1.3, (5.0, -2.0, 0.3))
+    moved = apply(T, clouds[2])
+    assert np.array_equal(farthest_point_sample(moved, 64), batch[2])
+
+
+def test_fps_rejects_empty_cloud():
+    with pytest.raises(ValueError):
+        farthest_point_sample(np.zeros((0, 3), np.float32), 8)
+
+
+def test_canonicalize_is_centred_unit_and_yaw_invariant():
+    pts = _cloud(400)
+    a, lr = canonicalize(pts)
+    assert np.allclose(a.mean(axis=0), 0, atol=1e-5)
+    assert math.isclose(float(np.linalg.norm(a, axis=1).max()), 1.0, rel_tol=1e-5)
+    b, lr2 = canonicalize(apply(yaw_transform(2.2, (1, 2, 3)), pts))
+    assert np.allclose(a, b, atol=1e-4) and math.isclose(lr, lr2, rel_tol=1e-6)
+
+
+def test_mesh_sampling_is_on_the_surface_and_deterministic():
+    v = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]], np.float32)
+    f = np.array([[0, 1, 2], [0, 1, 3]], np.int32)
+    s = sample_mesh_surface(v, f, 2048)
+    assert s.shape == (2048, 3)
+    assert np.all((np.abs(s[:, 2]) < 1e-6) | (np.abs(s[:, 1]) < 1e-6))  # on one of the two faces
+    assert np.array_equal(s, sample_mesh_surface(v, f, 2048))
+
+
+def test_pointnet_shapes_and_empty_batch():
+    net = PointNet((16, 32))
+    feat, lr = point_features(_cloud(100), None, 64)
+    out = net(torch.from_numpy(feat)[None], torch.tensor([lr]))
+    assert out.shape == (1, 33)
+    assert net(torch.zeros(0, 64, 7), torch.zeros(0)).shape == (0, 33)
+
+
+# -- structure ---------------------------------------------------------------------------------
+def _boxes_fragment(with_edges: bool = True) -> Fragment:
+    rng = np.random.default_rng(0)
+    nodes = [Node(id=f"o{i}", box=Box(center=rng.uniform(-2, 2, 3) + [0, 0, 2], size=rng.uniform(0.2, 1.0, 3),
+                                      yaw=float(rng.uniform(0, 3))), attributes={"rgb": "10,20,30"}) for i in range(6)]
+    edges = (Edge("o0", "o1", "standing on"), Edge("o2", "o1", "close by"), Edge("o3", "o4", "attached to")) if with_edges else ()
+    return Fragment(nodes=tuple(nodes), edges=edges)
+
+
+def test_structure_features_are_rigid_invariant():
+    f = _boxes_fragment()
+    a = structure_inputs(f)
+    b = structure_inputs(transform_fragment(yaw_transform(0.7, (3, -1, 0.5)), f))
+    for x, y in zip(a, b):
+        assert np.allclose(x, y, atol=1e-5)
+    assert a[1].shape == (6, node_feature_dim(4, 16)) and a[2].shape == (2, 6) and a[3].shape == (6, edge_feature_dim(16))
+
+
+def test_structure_without_boxes_or_edges():
+    empty = Fragment(nodes=(Node(id="t", caption="a chair"),))
+    s_index, feats, ei, ea = structure_inputs(empty)
+    assert s_index.shape == (0,) and feats.shape[0] == 0 and ei.shape == (2, 0)
+    s_index, feats, ei, ea = structure_inputs(_boxes_fragment(with_edges=False))
+    gat = StructureGAT(feats.shape[1], ea.shape[1], hidden=32, heads=2)
+    out = gat(torch.from_numpy(feats), torch.from_numpy(ei), torch.from_numpy(ea))
+    assert out.shape == (6, 32) and torch.isfinite(out).all()
+    assert gat(torch.zeros(0, feats.shape[1]), torch.zeros(2, 0, dtype=torch.long), torch.zeros(0, ea.shape[1])).shape == (0, 32)
+
+
+# -- heads, fusion --------------------------------------------------------------------------------
+def test_projection_head_unit_rows():
+    out = ProjectionHead(10, 16, 8)(torch.randn(5, 10))
+    assert out.shape == (5, 8) and torch.allclose(out.norm(dim=1), torch.ones(5), atol=1e-5)
+
+
+def test_masked_weights_renormalise_over_present_modalities():
+    w = torch.tensor([0.0, 1.0, 2.0, 0.5, -1.0])
+    mask = torch.tensor([[True] * 5, [False, False, True, False, False], [True, False, False, True, False], [False] * 5])
+    a = masked_modality_weights(w, mask)
+    assert torch.allclose(a[:3].sum(1), torch.ones(3)) and float(a[3].sum()) == 0.0
+    assert float(a[1, 2]) == 1.0 and float(a[2, 1]) == 0.0
+
+
+def test_fusion_ignores_missing_rows_any_subset():
+    torch.manual_seed(0)
+    fusion = MaskedAttentionFusion(5, 8, 16)
+    phis = torch.nn.functional.normalize(torch.randn(1, 5, 8), dim=-1)
+    for mask_bits in range(1, 32):
+        mask = torch.tensor([[bool(mask_bits >> k & 1) for k in range(5)]])
+        out, _ = fusion(phis, mask)
+        garbage = phis.clone()
+        garbage[~mask] = 100.0  # whatever sits in an absent modality's row must not matter
+        out2, _ = fusion(garbage, mask)
+        assert torch.allclose(out, out2, atol=1e-6) and math.isclose(float(out.norm()), 1.0, rel_tol=1e-5)
+
+
+# -- losses ------------------------------------------------------------------------------------
+def test_icl_is_low_for_perfect_matches_and_high_for_swaps():
+    e = torch.nn.functional.normalize(torch.randn(6, 16), dim=1)
+    anchors = torch.tensor([[0, 0], [1, 1], [2, 2]])
+    good = icl_loss(e, e.clone(), anchors)
+    swapped = icl_loss(e, e[[1, 0, 2, 3, 4, 5]], anchors)
+    assert float(good) < float(swapped)
+    assert icl_loss(e, e, torch.zeros(0, 2, dtype=torch.long)) is None
+
+
+def test_ial_is_zero_when_modality_equals_joint_and_uses_log_probabilities():
+    e = torch.nn.functional.normalize(torch.randn(5, 8), dim=1)
+    valid = torch.ones(5, dtype=torch.bool)
+    anchors = torch.tensor([[0, 0], [1, 1]])
+    assert abs(float(ial_loss(e, e, e, e, anchors, valid, valid))) < 1e-6
+    other = torch.nn.functional.normalize(torch.randn(5, 8), dim=1)
+    assert float(ial_loss(other, other, e, e, anchors, valid, valid)) > 0  # a true KL is >= 0
+
+
+def test_uncertainty_weighting_skips_missing_terms():
+    w = UncertaintyWeighting(["a", "b"])
+    total = w({"a": torch.tensor(2.0), "b": None})
+    assert math.isclose(float(total), 2.0)

@@ -1,0 +1,74 @@
+"""The trainer: augmentation, schedule, a real (tiny) run on synthetic scenes, resume, the CLI."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+
+import pytest
+import torch
+
+from sgalign_server.model.checkpoint import load_checkpoint
+from sgalign_server.model.config import ModelConfig, TrainConfig
+from sgalign_server.model.features import featurize
+from sgalign_server.train import _lr_at, augment, load_train_config, train
+
+SMALL = ModelConfig(dim=32, head_hidden=32, fusion_hidden=32, point_widths=(16, 32), p_points=64, m_points=128,
+                    gat_hidden=16)
+TINY = TrainConfig(epochs=1, synthetic_scenes=2, synthetic_pairs=3, scannet_scans=0, scene0000_pairs=0,
+                   val_synthetic_scenes=1, val_synthetic_pairs=1, batch_pairs=2, warmup_steps=1,
+                   train_p_points=32, train_m_points=32, model=SMALL)
+
+
+@pytest.fixture
+def cache(tmp_path, monkeypatch):
+    monkeypatch.setenv("SGALIGN_CACHE", str(tmp_path / "cache"))
+    return tmp_path
+
+
+def test_augment_keeps_something_and_subsamples():
+    from test_model_encoder import make_fragment
+
+    ft = featurize(make_fragment(6), SMALL, {s: torch.zeros(384).numpy() for n in make_fragment(6).nodes
+                                              for s in (n.caption, *n.referrals)})
+    gen = torch.Generator().manual_seed(0)
+    cfg = dataclasses.replace(TINY, modality_dropout=1.0, node_dropout=0.5)
+    for _ in range(20):
+        new, mask = augment(ft, cfg, gen)
+        assert mask.any() and bool((mask <= ft.mask).all())
+        assert new.p_points.shape[1] == 32 and new.m_points.shape[1] == 32
+    assert ft.p_points.shape[1] == 64  # the cached inputs are untouched
+
+
+def test_lr_warms_up_then_decays():
+    cfg = dataclasses.replace(TINY, lr=1e-3, warmup_steps=10)
+    assert _lr_at(0, 100, cfg) == pytest.approx(1e-4)
+    assert _lr_at(10, 100, cfg) == pytest.approx(1e-3)
+    assert _lr_at(99, 100, cfg) < 1e-5
+
+
+def test_tiny_run_writes_weights_summary_and_resumes(cache):
+    out = cache / "w.pt"
+    s1 = train(TINY, out, data_root=cache / "no-data", run_dir=cache / "run", progress=False, command="test")
+    model, cfg, meta, digest = load_checkpoint(out)
+    assert cfg == SMALL and meta["command"] == "test" and s1["content_hash"] == digest
+    summary = json.loads(out.with_suffix(".json").read_text())
+    assert "synthetic" in summary["validation"] and "synthetic" in summary["check_set"]["figures"]
+    assert 0 < summary["validation"]["synthetic"]["mrr"] <= 1
+    # resume from the saved state and run one more epoch
+    s2 = train(dataclasses.replace(TINY, epochs=2), cache / "w2.pt", data_root=cache / "no-data", run_dir=cache / "run",
+               resume=cache / "run" / "train_state.pt", progress=False, check=False)
+    assert [h["epoch"] for h in s2["history"]] == [1, 2]
+    # the same seed gives the same weights
+    train(TINY, cache / "w3.pt", data_root=cache / "no-data", run_dir=cache / "run3", progress=False, command="test",
+          check=False)
+    assert load_checkpoint(cache / "w3.pt")[3] == digest
+
+
+def test_config_files(tmp_path):
+    (tmp_path / "c.toml").write_text('epochs = 3\n[model]\ndim = 64\npoint_widths = [8, 16]\n')
+    cfg = load_train_config(tmp_path / "c.toml")
+    assert cfg.epochs == 3 and cfg.model.dim == 64 and cfg.model.point_widths == (8, 16)
+    (tmp_path / "bad.json").write_text('{"epoch": 3}')
+    with pytest.raises(ValueError, match="epoch"):
+        load_train_config(tmp_path / "bad.json")
