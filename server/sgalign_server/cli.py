@@ -15,6 +15,7 @@ COMMAND_MODULES: list[str] = [
     "sgalign_server.commands.serve",
     "sgalign_server.commands.reindex",
     "sgalign_server.commands.evaluate",
+    "sgalign_server.commands.train",
 ]
 
 
