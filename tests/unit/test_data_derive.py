@@ -105,3 +105,12 @@ def test_attach_real_text_all_forms():
     assert nested.node("bed").referrals == ("nested",)
     with pytest.raises(TypeError, match="text"):
         attach_real_text(room(), ["not", "a", "mapping"])
+
+
+def test_small_fragments_get_no_self_loops():
+    two = Fragment(nodes=room().nodes[7:9])
+    g = derive_structure_edges(two, k_nearest=3)
+    assert {(e.source, e.target) for e in g.edges} == {("chair1", "chair2"), ("chair2", "chair1")}
+    one = Fragment(nodes=room().nodes[:1])
+    assert derive_structure_edges(one).edges == ()
+    assert derive_referrals(one, np.random.default_rng(0)).node("floor").referrals == ()

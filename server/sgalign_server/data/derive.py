@@ -33,15 +33,25 @@ from sgalign_server.data.spatial import between_triples, node_extent, spatial_la
 DERIVED_ATTRIBUTE = "derived"
 
 
+def _marked(attributes, letters: Iterable[str], attribute: str = DERIVED_ATTRIBUTE) -> dict[str, str]:
+    attrs = dict(attributes)
+    have = {v.strip() for v in attrs.get(attribute, "").split(",") if v.strip()}
+    attrs[attribute] = ",".join(sorted(have | set(letters)))
+    return attrs
+
+
 def mark_derived(fragment: Fragment, letters: Iterable[str], attribute: str = DERIVED_ATTRIBUTE) -> Fragment:
     """``fragment`` with ``letters`` added to its comma-separated attribute ``attribute``."""
-    have = {v.strip() for v in fragment.attributes.get(attribute, "").split(",") if v.strip()}
-    new = have | set(letters)
-    if new == have:
-        return fragment
-    attrs = dict(fragment.attributes)
-    attrs[attribute] = ",".join(sorted(new))
-    return fragment.replace(attributes=attrs)
+    attrs = _marked(fragment.attributes, letters, attribute)
+    return fragment if attrs == dict(fragment.attributes) else fragment.replace(attributes=attrs)
+
+
+def _with(fragment: Fragment, letters: Iterable[str], attribute: str = DERIVED_ATTRIBUTE, **changes) -> Fragment:
+    """One validated copy with ``changes`` and the letters marked (validation is the costly part)."""
+    letters = set(letters)
+    if letters:
+        changes["attributes"] = _marked(fragment.attributes, letters, attribute)
+    return fragment.replace(**changes) if changes else fragment
 
 
 # -- S: structure edges ----------------------------------------------------------------------------
@@ -92,14 +102,14 @@ def derive_structure_edges(fragment: Fragment, *, k_nearest: int = 3, touch_gap:
             edges.append(Edge(lay.ids[i], lay.ids[j], "touching"))
         linked[i, j] = linked[j, i] = True
     if k > 1 and k_nearest > 0:
-        order = np.argsort(lay.dist + np.eye(k) * 1e12, axis=1, kind="stable")[:, :k_nearest]
+        order = np.argsort(lay.dist + np.eye(k) * 1e12, axis=1, kind="stable")[:, :min(k_nearest, k - 1)]
         for i in range(k):
             for j in order[i]:
                 if not linked[i, j]:
                     edges.append(Edge(lay.ids[i], lay.ids[int(j)], "close by"))
                     linked[i, j] = True
     limit = fragment.limits.max_edges
-    return mark_derived(fragment.replace(edges=tuple(edges[:limit])), "S")
+    return _with(fragment, "S", edges=tuple(edges[:limit]))
 
 
 # -- R: referrals ----------------------------------------------------------------------------------
@@ -193,8 +203,7 @@ def derive_referrals(fragment: Fragment, rng: np.random.Generator, *, per_node: 
                 break
         nodes.append(n.replace(referrals=tuple(sentences[: fragment.limits.max_referrals])))
         derived = True
-    out = fragment.replace(nodes=tuple(nodes))
-    return mark_derived(out, "R") if derived else out
+    return _with(fragment, "R", nodes=tuple(nodes)) if derived else fragment
 
 
 # -- T: captions -----------------------------------------------------------------------------------
@@ -259,8 +268,7 @@ def derive_captions(fragment: Fragment, rng: np.random.Generator, *, overwrite: 
         label = (n.label or "object").strip() or "object"
         nodes.append(n.replace(caption=_caption(label, adjectives, rng, n.attributes.get("affordance", ""))))
         derived = True
-    out = fragment.replace(nodes=tuple(nodes))
-    return mark_derived(out, "T") if derived else out
+    return _with(fragment, "T", nodes=tuple(nodes)) if derived else fragment
 
 
 # -- real text -------------------------------------------------------------------------------------
@@ -317,5 +325,4 @@ def attach_real_text(fragment: Fragment, text, *, as_caption: bool = False) -> F
             changes["caption"] = caption[: lim.max_string]
             got.add("T")
         nodes.append(n.replace(**changes) if changes else n)
-    out = fragment.replace(nodes=tuple(nodes))
-    return mark_derived(out, got, attribute="real_text") if got else out
+    return _with(fragment, got, attribute="real_text", nodes=tuple(nodes)) if got else fragment

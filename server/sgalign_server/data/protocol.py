@@ -240,9 +240,12 @@ def _derived_letters(fragment: Fragment) -> frozenset[str]:
 DERIVE_ORDER = ("S", "T", "R")  # structure first: referrals read the same geometry, captions do not need it
 
 
-def derive_fragment(fragment: Fragment, letters: Iterable[str], rng: np.random.Generator, text=None) -> Fragment:
+def derive_fragment(fragment: Fragment, letters: Iterable[str], rng: np.random.Generator, text=None, *,
+                    overwrite: bool = False) -> Fragment:
     """Apply the derivers named by ``letters`` (S structure edges, T captions, R referrals) and,
-    when ``text`` is given, attach the real sentences (see :mod:`.derive`)."""
+    when ``text`` is given, attach the real sentences (see :mod:`.derive`). With ``overwrite``
+    the derivers replace what the fragment already has (e.g. whole-scene referrals of a
+    synthetic scene, re-derived from what one sub-scan sees)."""
     from sgalign_server.data import derive as d  # the derivers are optional for the protocol
 
     wanted = {str(x).upper() for x in letters}
@@ -252,19 +255,20 @@ def derive_fragment(fragment: Fragment, letters: Iterable[str], rng: np.random.G
     if text is not None:
         fragment = d.attach_real_text(fragment, text)
     if "S" in wanted:
-        fragment = d.derive_structure_edges(fragment)
+        fragment = d.derive_structure_edges(fragment, overwrite=overwrite)
     if "T" in wanted:
-        fragment = d.derive_captions(fragment, rng)
+        fragment = d.derive_captions(fragment, rng, overwrite=overwrite)
     if "R" in wanted:
-        fragment = d.derive_referrals(fragment, rng)
+        fragment = d.derive_referrals(fragment, rng, overwrite=overwrite)
     return fragment
 
 
-def _with_derived(pair: ScenePair, letters: Sequence[str], rng: np.random.Generator, text) -> ScenePair:
+def _with_derived(pair: ScenePair, letters: Sequence[str], rng: np.random.Generator, text,
+                  overwrite: bool = False) -> ScenePair:
     if not letters and text is None:
         return pair
-    source = derive_fragment(pair.source, letters, rng, text)
-    reference = derive_fragment(pair.reference, letters, rng, text)
+    source = derive_fragment(pair.source, letters, rng, text, overwrite=overwrite)
+    reference = derive_fragment(pair.reference, letters, rng, text, overwrite=overwrite)
     return ScenePair(source=source, reference=reference, correspondences=pair.correspondences, overlap=pair.overlap,
                      T_ref_from_src=pair.T_ref_from_src, scan_id=pair.scan_id,
                      derived=_derived_letters(source) | _derived_letters(reference), meta=pair.meta)
@@ -273,14 +277,16 @@ def _with_derived(pair: ScenePair, letters: Sequence[str], rng: np.random.Genera
 def make_pairs(scans: Sequence[Fragment], n_pairs: int, seed: int, *, negatives: bool = True,
                transform: str = "random", derive: Iterable[str] = (), text=None, noise: float = 0.0,
                min_points: int = DEFAULT_MIN_POINTS, min_volume_share: float = DEFAULT_MIN_VOLUME_SHARE,
-               overlap_range: tuple[float, float] = DEFAULT_OVERLAP_RANGE, max_attempts: int | None = None) -> list[ScenePair]:
+               overlap_range: tuple[float, float] = DEFAULT_OVERLAP_RANGE, max_attempts: int | None = None,
+               overwrite_derived: bool = False) -> list[ScenePair]:
     """``n_pairs`` positives (scans drawn in a seeded order, retried until enough) followed by as
     many negatives (two different scans each) when ``negatives``.
 
     ``derive`` names modalities (letters S, T, R) derived per sub-scan after cropping, i.e. from
     what each robot actually sees; ``text`` (a mapping ``{(scan_id, object_id): [sentences]}`` or
     what ``load_scannet_text`` returns) attaches real sentences. Each pair records the derived
-    letters in ``ScenePair.derived``. Deterministic for ``seed``.
+    letters in ``ScenePair.derived``; ``overwrite_derived`` lets the derivers replace what the
+    sub-scans already carry. Deterministic for ``seed``.
 
     Raises ValueError when the scans cannot give ``n_pairs`` positives in ``max_attempts`` draws
     (default ``50 * n_pairs + 100``), or negatives are asked for fewer than two distinct scans.
@@ -304,7 +310,7 @@ def make_pairs(scans: Sequence[Fragment], n_pairs: int, seed: int, *, negatives:
         attempts += 1
         pair = make_subscan_pair(scan, rng, overlap_range=overlap_range, **opts)
         if pair is not None:
-            positives.append(_with_derived(pair, letters, rng, text))
+            positives.append(_with_derived(pair, letters, rng, text, overwrite_derived))
     out = positives
     if negatives and n_pairs:
         ids = [scan_id_of(s) for s in ordered]
@@ -316,5 +322,5 @@ def make_pairs(scans: Sequence[Fragment], n_pairs: int, seed: int, *, negatives:
                 if ids[i] != ids[j]:
                     break
             pair = make_negative_pair(ordered[i], ordered[j], rng, **opts)
-            out.append(_with_derived(pair, letters, rng, text))
+            out.append(_with_derived(pair, letters, rng, text, overwrite_derived))
     return out

@@ -366,6 +366,22 @@ def generate_scene(seed: int, *, n_objects: tuple[int, int] = (12, 30), room_typ
     return frag.replace(attributes=attrs)
 
 
-def generate_scenes(n: int, seed: int, **kwargs) -> list[Fragment]:
-    """``n`` scenes with seeds derived from ``seed`` (scene i uses ``seed * 100_003 + i``)."""
-    return [generate_scene(seed * 100_003 + i, **kwargs) for i in range(n)]
+def scene_seeds(n: int, seed: int) -> list[int]:
+    """The per-scene seeds of :func:`generate_scenes`: scene i uses ``seed * 100_003 + i``."""
+    return [seed * 100_003 + i for i in range(n)]
+
+
+def _generate_one(args: tuple[int, dict]) -> Fragment:
+    return generate_scene(args[0], **args[1])
+
+
+def generate_scenes(n: int, seed: int, *, workers: int = 1, **kwargs) -> list[Fragment]:
+    """``n`` scenes with seeds from :func:`scene_seeds`; ``workers`` > 1 generates them in that
+    many processes (same scenes, same order)."""
+    seeds = scene_seeds(n, seed)
+    if workers <= 1 or n < 2:
+        return [generate_scene(s, **kwargs) for s in seeds]
+    import multiprocessing
+
+    with multiprocessing.get_context("spawn").Pool(workers) as pool:
+        return pool.map(_generate_one, [(s, kwargs) for s in seeds], chunksize=max(1, n // (4 * workers)))
