@@ -119,6 +119,7 @@ class MapsConfig:
 
     overlap_threshold: float = 0.4  # alignment score at which two fragments are said to overlap
     summary_size: int = 3  # stored fragments in an upload's overlap summary
+    summary_icp: bool = False  # refine the summary's registrations by ICP (ScoreOverlap/AlignFragments always do)
     candidate_k: int = 10  # index hits per query node when looking for candidate fragments
     max_candidates: int = 20  # fragments scored exactly per overlap query (at least max_results)
     max_top_k: int = 1_000

@@ -106,6 +106,7 @@ class Maps:
         except DuplicateKey as dup:  # a concurrent upload with the same key won the race
             return self._replay(dup.existing, digest)
         self.index.sync(self.store)
+        self._remember(_Loaded(stored, fragment, vectors, _centroids(fragment), tuple(n.points for n in fragment.nodes)))
         overlaps = self._summary(stored, fragment, vectors)
         log.info("stored fragment %s (%d nodes) in map %r", stored.fragment_id, len(stored.node_ids), stored.map_id)
         return UploadResult(stored, True, overlaps)
@@ -117,7 +118,8 @@ class Maps:
         return UploadResult(existing, False, self._summary(existing, loaded.fragment, loaded.vectors))
 
     def _summary(self, stored: StoredFragment, fragment: Fragment, vectors: np.ndarray) -> tuple[OverlapScore, ...]:
-        scores = self._score(fragment, vectors, Scope(map_id=stored.map_id), stored.fragment_id, self.config.summary_size)
+        scores = self._score(fragment, vectors, Scope(map_id=stored.map_id), stored.fragment_id,
+                             self.config.summary_size, icp=self.config.summary_icp)
         return tuple(scores)
 
     def delete_fragment(self, fragment_id: str) -> int:
@@ -196,7 +198,8 @@ class Maps:
         """Mutual-nearest-neighbour matches, alignment score and registration of two stored fragments."""
         src = self._load_at(source_id, "source_fragment_id")
         ref = self._load_at(reference_id, "reference_fragment_id")
-        score, mutual, reg = self._compare(src.fragment, src.vectors, src.centroids, src.points, ref, min_similarity)
+        score, mutual = self._similarity(src.vectors, ref, min_similarity)
+        reg = self._register(src.centroids, src.points, ref, mutual)
         matches = tuple(Correspondence(m.source, m.reference, m.similarity) for m in mutual)
         return Alignment(src.stored, ref.stored, matches, score, score >= self.config.overlap_threshold, reg)
 
@@ -271,7 +274,8 @@ class Maps:
         return self.index.search(np.ascontiguousarray(vectors, dtype=np.float32), k, map_ids=map_ids,
                                  allowed_ids=allowed_ids)
 
-    def _score(self, fragment: Fragment, vectors: np.ndarray, scope: Scope, exclude: int | None, limit: int) -> list[OverlapScore]:
+    def _score(self, fragment: Fragment, vectors: np.ndarray, scope: Scope, exclude: int | None, limit: int,
+               icp: bool = True) -> list[OverlapScore]:
         map_ids, allowed = self._resolve(scope)
         if not len(vectors):
             return []
@@ -284,33 +288,41 @@ class Maps:
                 votes.setdefault(int(r.fragment_id), []).append(float(s))
         ranked = sorted(votes, key=lambda f: (-len(votes[f]), -max(votes[f]), f))
         ranked = ranked[: max(limit, self.config.max_candidates)]
-        q_centroids = _centroids(fragment)
-        q_points = tuple(n.points for n in fragment.nodes)
-        out = []
+        scored = []
         for fid in ranked:
             try:
                 ref = self._load(fid)
             except NotFound:  # deleted since the search
                 continue
-            score, mutual, reg = self._compare(fragment, vectors, q_centroids, q_points, ref, None)
-            out.append(OverlapScore(ref.stored, score, len(mutual), score >= self.config.overlap_threshold, reg))
-        out.sort(key=lambda o: (-o.alignment_score, -o.mutual_matches, o.fragment.fragment_id))
-        return out[:limit]
+            score, mutual = self._similarity(vectors, ref, None)
+            scored.append((score, mutual, ref))
+        scored.sort(key=lambda x: (-x[0], -len(x[1]), x[2].stored.fragment_id))
+        q_centroids, q_points = _centroids(fragment), tuple(n.points for n in fragment.nodes)
+        return [  # registration (the costly part) only for the fragments returned
+            OverlapScore(ref.stored, score, len(mutual), score >= self.config.overlap_threshold,
+                         self._register(q_centroids, q_points if icp else None, ref, mutual))
+            for score, mutual, ref in scored[:limit]
+        ]
 
-    def _compare(self, fragment: Fragment, vectors: np.ndarray, centroids: np.ndarray,
-                 points: Sequence[np.ndarray | None], ref: _Loaded, min_similarity: float | None):
-        """(alignment score, mutual matches, registration or None) of a query against a stored fragment."""
+    @staticmethod
+    def _similarity(vectors: np.ndarray, ref: _Loaded, min_similarity: float | None) -> tuple[float, list]:
+        """(alignment score, mutual nearest-neighbour matches) of query vectors against a stored fragment."""
         score = alignment_score(vectors, ref.vectors)
         mutual = mutual_nearest_neighbours(cosine_similarity(vectors, ref.vectors),
                                            -np.inf if min_similarity is None else min_similarity)
+        return score, mutual
+
+    def _register(self, centroids: np.ndarray, points: Sequence[np.ndarray | None] | None, ref: _Loaded, mutual: list):
+        """The registration of the mutual matches that have positions on both sides, or None
+        (refined by ICP when ``points`` are given and both sides have them)."""
         placed = [m for m in mutual if np.isfinite(centroids[m.source]).all() and np.isfinite(ref.centroids[m.reference]).all()]
-        reg = None
-        if placed:
-            pairs = np.array([[m.source, m.reference] for m in placed], dtype=np.int64)
-            weights = np.array([max(m.similarity, 1e-3) for m in placed])
-            reg = register_matches(np.nan_to_num(centroids), np.nan_to_num(ref.centroids), pairs, weights=weights,
-                                   src_points=points, ref_points=ref.points, config=self.config.registration)
-        return score, mutual, reg
+        if not placed:
+            return None
+        pairs = np.array([[m.source, m.reference] for m in placed], dtype=np.int64)
+        weights = np.array([max(m.similarity, 1e-3) for m in placed])
+        return register_matches(np.nan_to_num(centroids), np.nan_to_num(ref.centroids), pairs, weights=weights,
+                                src_points=points, ref_points=None if points is None else ref.points,
+                                config=self.config.registration)
 
     def _load_at(self, fragment_id: str, field_path: str) -> _Loaded:
         """:meth:`_load` of a wire id, errors naming the request field."""
@@ -335,13 +347,16 @@ class Maps:
             raise RuntimeError(f"fragment {fragment_id} has no {self.model_version} embeddings for {len(missing)} "
                                "nodes; run `sgalign-server reindex`")
         vectors = np.asarray(vecs, dtype=np.float32)[[order[int(i)] for i in stored.node_ids]]
-        loaded = _Loaded(stored, fragment, vectors, _centroids(fragment),
-                         tuple(n.points for n in fragment.nodes))
+        loaded = _Loaded(stored, fragment, vectors, _centroids(fragment), tuple(n.points for n in fragment.nodes))
+        self._remember(loaded)
+        return loaded
+
+    def _remember(self, loaded: _Loaded) -> None:
         with self._cache_lock:
-            self._cache[fragment_id] = loaded
+            self._cache[loaded.stored.fragment_id] = loaded
+            self._cache.move_to_end(loaded.stored.fragment_id)
             while len(self._cache) > self.config.cache_fragments:
                 self._cache.popitem(last=False)
-        return loaded
 
     def _forget(self, fragment_ids: Sequence[int]) -> None:
         with self._cache_lock:

@@ -111,6 +111,9 @@ def create_server(settings: Settings, encoder: FragmentEncoder | None = None) ->
     from sgalign_server.store.repository import Store
 
     settings.data_dir.mkdir(parents=True, exist_ok=True)
+    import faiss
+
+    faiss.omp_set_num_threads(max(1, settings.faiss_threads))
     encoder = encoder if encoder is not None else load_model(settings.model)
     store = Store.open(settings.db_url)
     try:

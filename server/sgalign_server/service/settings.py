@@ -42,6 +42,9 @@ class Settings:
             calibrated value (or 0.4, SGAligner's, when it has none).
         grace_s: seconds in-flight calls get to finish on shutdown.
         index_snapshot: the FAISS snapshot file; empty = ``<data_dir>/index.faiss``.
+        faiss_threads: OpenMP threads per FAISS search. 1 by default: requests already run in
+            parallel, and on a small shared machine OpenMP's spinning threads made one 30-query
+            search over 1,200 vectors 40x slower (30 ms instead of 0.7 ms, 2 cores).
     """
 
     data_dir: Path = Path("./sgalign-data")
@@ -56,6 +59,7 @@ class Settings:
     overlap_threshold: float | None = None
     grace_s: float = 10.0
     index_snapshot: str = ""
+    faiss_threads: int = 1
 
     @property
     def db_url(self) -> str:
