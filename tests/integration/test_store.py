@@ -302,3 +302,12 @@ def test_concurrent_uploads_of_one_key_store_it_once(store):
     assert len(outcomes) == 8 and len(won) == 1
     assert all(o.existing == won[0] for o in outcomes if isinstance(o, DuplicateKey))
     assert store.list_fragments() == won and store.last_seq() == won[0].seq
+
+
+def test_empty_fragment_round_trips(store):
+    empty = Fragment(nodes=(), map_id="lab", session="r1", key="nothing-seen")
+    stored = store.add_fragment(empty, np.zeros((0, D), np.float32), "v1", "h")
+    assert stored.node_ids == () and store.get_fragment(stored.fragment_id)[1] == empty
+    ids, vecs = store.fragment_embeddings(stored.fragment_id, "v1")
+    assert ids.shape == (0,) and vecs.shape == (0, D)
+    assert [c.node_ids.size for c in store.changes_since(0, "v1")] == [0]
