@@ -20,6 +20,7 @@ import tempfile
 import time
 from pathlib import Path
 
+import faiss
 import numpy as np
 
 from sgalign_client.fragment import Box, Fragment, Node
@@ -145,6 +146,7 @@ def run_size(n: int, args: argparse.Namespace, workdir: Path) -> dict:
     result["cold_start_s"] = round(time.perf_counter() - t, 2)
     assert len(reopened) == n + len(extra)
     store.close()
+    result["load_average_1m"] = round(os.getloadavg()[0], 2)  # the machine is shared: context
     return result
 
 
@@ -156,15 +158,19 @@ def main() -> None:
     parser.add_argument("--exact-max", type=int, default=50_000, help="IVF above this many vectors per map")
     parser.add_argument("--nprobes", type=int, nargs="+", default=[8, 16, 32])
     parser.add_argument("--queries", type=int, default=200, help="30-node query batches per measurement")
+    parser.add_argument("--threads", type=int, default=0, help="FAISS OpenMP threads (0: FAISS's default)")
     parser.add_argument("--out", type=Path, default=None, help="also write the results as JSON here")
     args = parser.parse_args()
+    if args.threads:
+        faiss.omp_set_num_threads(args.threads)
     results = []
     with tempfile.TemporaryDirectory(prefix="sgalign-bench-") as tmp:
         for n in args.sizes:
             res = run_size(n, args, Path(tmp))
             print(json.dumps(res), flush=True)
             results.append(res)
-    meta = {"machine": f"{platform.machine()}, {os.cpu_count()} cpus", "python": platform.python_version()}
+    meta = {"machine": f"{platform.machine()}, {os.cpu_count()} cpus", "python": platform.python_version(),
+            "faiss_threads": faiss.omp_get_max_threads(), "load_average": os.getloadavg()}
     if args.out:
         args.out.write_text(json.dumps({"meta": meta, "results": results}, indent=2))
 
