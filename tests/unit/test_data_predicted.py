@@ -94,3 +94,15 @@ def test_predicted_pairs_correspondences_by_iou_and_distractors_kept():
         assert not p.overlap and not p.correspondences and p.T_ref_from_src is None
     with pytest.raises(ValueError, match="pred_scans"):
         make_predicted_pairs(gts, [grid("other")], 1, seed=0)
+
+
+def test_iou_matrix_fast_path_equals_exact_clipping():
+    from sgalign_server.data.predicted import iou_matrix
+
+    rng = np.random.default_rng(0)
+    gt = boxes(*[(f"g{i}", rng.uniform(0, 2, 3), rng.uniform(0.3, 1.0, 3), 0.0) for i in range(8)])
+    pred = boxes(*[(f"p{i}", rng.uniform(0, 2, 3), rng.uniform(0.3, 1.0, 3), 0.0 if i % 2 else 0.3) for i in range(8)])
+    m = iou_matrix(gt, pred)
+    exact = np.array([[box_iou(a.box, b.box) for b in pred.nodes] for a in gt.nodes])
+    np.testing.assert_allclose(m, exact, atol=1e-12)
+    assert (m > 0).sum() > 8

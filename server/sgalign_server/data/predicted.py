@@ -51,25 +51,32 @@ def box_iou(a: Box, b: Box) -> float:
 
 def iou_matrix(gt: Fragment, pred: Fragment) -> np.ndarray:
     """float64 (G, P) IoU between the boxed nodes of ``gt`` and ``pred`` (fragment order; a node
-    without a box has IoU 0 with everything)."""
+    without a box has IoU 0 with everything). Only pairs whose bounding boxes meet are clipped."""
     out = np.zeros((len(gt.nodes), len(pred.nodes)))
-    ga = [_aabb(n.box) for n in gt.nodes]
-    pa = [_aabb(n.box) for n in pred.nodes]
-    for i, g in enumerate(gt.nodes):
-        for j, p in enumerate(pred.nodes):
-            if ga[i] is None or pa[j] is None:
-                continue
-            if (ga[i][0] >= pa[j][1]).any() or (pa[j][0] >= ga[i][1]).any():  # disjoint bounding boxes
-                continue
-            out[i, j] = box_iou(g.box, p.box)
+    g_lo, g_hi, g_ok = _aabbs(gt)
+    p_lo, p_hi, p_ok = _aabbs(pred)
+    meet = ((g_lo[:, None] < p_hi[None]) & (p_lo[None] < g_hi[:, None])).all(axis=-1) & g_ok[:, None] & p_ok[None]
+    g_aligned = np.array([n.box is not None and n.box.yaw == 0.0 for n in gt.nodes], dtype=bool)
+    p_aligned = np.array([n.box is not None and n.box.yaw == 0.0 for n in pred.nodes], dtype=bool)
+    both = meet & g_aligned[:, None] & p_aligned[None]
+    if both.any():  # axis-aligned pairs (all of ScanNet): the boxes are their own bounding boxes
+        inter = np.prod(np.clip(np.minimum(g_hi[:, None], p_hi[None]) - np.maximum(g_lo[:, None], p_lo[None]), 0, None), axis=-1)
+        union = np.prod(g_hi - g_lo, axis=1)[:, None] + np.prod(p_hi - p_lo, axis=1)[None] - inter
+        out[both] = (inter / np.maximum(union, 1e-12))[both]
+    for i, j in zip(*np.nonzero(meet & ~both)):
+        out[i, j] = box_iou(gt.nodes[i].box, pred.nodes[j].box)
     return out
 
 
-def _aabb(box: Box | None):
-    if box is None:
-        return None
-    c = box.corners()
-    return c.min(axis=0), c.max(axis=0)
+def _aabbs(fragment: Fragment) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(lo (N, 3), hi (N, 3), has_box (N,) bool) of each node's box corners."""
+    n = len(fragment.nodes)
+    lo, hi, ok = np.zeros((n, 3)), np.zeros((n, 3)), np.zeros(n, dtype=bool)
+    for i, node in enumerate(fragment.nodes):
+        if node.box is not None:
+            c = node.box.corners()
+            lo[i], hi[i], ok[i] = c.min(axis=0), c.max(axis=0), True
+    return lo, hi, ok
 
 
 def match_boxes_iou(gt: Fragment, pred: Fragment, min_iou: float = 0.25) -> list[tuple[str, str]]:
