@@ -150,3 +150,17 @@ def test_set_seed_seeds_numpy():
     a = np.random.rand()
     set_seed(3)
     assert np.random.rand() == a
+
+
+def test_node_order_gives_nothing_away():
+    scan = box_scan()
+    p = _pair(scan, 0)
+    shared = {s for s, _ in p.correspondences}
+    src_order = [i for i in p.source.node_ids if i in shared]
+    ref_order = [i for i in p.reference.node_ids if i in shared]
+    assert sorted(src_order) == sorted(ref_order)
+    assert len(shared) < 3 or src_order != ref_order
+    orders = {tuple(_pair(scan, s).source.node_ids) for s in range(4)}
+    assert any(list(o) != sorted(o, key=int) for o in orders)
+    kept = _pair(scan, 0, shuffle=False)
+    assert kept.source.node_ids == sorted(kept.source.node_ids, key=int)

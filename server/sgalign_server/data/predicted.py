@@ -213,7 +213,8 @@ def make_predicted_pair(gt: Fragment, pred: Fragment, rng: np.random.Generator, 
         if not corr or not (lo <= overlap <= hi):
             continue
         T = P.sample_transform(rng, transform)
-        reference = geometry.transform_fragment(T, reference)
+        reference = P.shuffle_nodes(geometry.transform_fragment(T, reference), rng)
+        source = P.shuffle_nodes(source, rng)
         meta = {"overlap": overlap, "direction": [float(v) for v in src_slab.direction], "cut_source": src_slab.hi,
                 "cut_reference": ref_slab.lo, "transform": transform, "mode": "predicted", "min_iou": min_iou,
                 "reference_source": pred.attributes.get("source", "")}

@@ -17,7 +17,9 @@ From one whole scan (a :class:`Fragment`: synthetic, ScanNet layouts, point clou
    axis; ``"identity"``; ``"so3"`` a uniform rotation in SO(3) (boxes then become the
    gravity-aligned boxes of their rotated corners). Optional Gaussian point noise (std metres).
 5. **Ground truth.** Node ids stay the scan's object ids, so the correspondences are ``(id, id)``
-   for every id present in both sub-scans. Edges are restricted to surviving nodes.
+   for every id present in both sub-scans. Edges are restricted to surviving nodes. Each
+   sub-scan's nodes come in a random order (``shuffle=True``): shared objects must not line up
+   by position. Matchers must never compare node ids.
 
 Negatives are sub-scans of two different scans: no correspondences, ``T_ref_from_src`` None.
 Everything is deterministic for a seed: one ``np.random.Generator`` drives every choice and the
@@ -114,6 +116,14 @@ def _add_noise(fragment: Fragment, rng: np.random.Generator, noise: float) -> Fr
     return fragment.replace(nodes=tuple(nodes))
 
 
+def shuffle_nodes(fragment: Fragment, rng: np.random.Generator) -> Fragment:
+    """The fragment with its nodes in a random order (edges keep their order), so that node order
+    never gives a correspondence away (both sub-scans would otherwise list shared objects in the
+    same order, and an index tie-break would score them)."""
+    order = rng.permutation(len(fragment.nodes))
+    return fragment.replace(nodes=tuple(fragment.nodes[int(i)] for i in order))
+
+
 def crop_scan(scan: Fragment, slab: Slab, role: str, *, min_points: int = DEFAULT_MIN_POINTS,
               min_volume_share: float = DEFAULT_MIN_VOLUME_SHARE) -> Fragment:
     """The sub-scan of ``scan`` inside ``slab`` (objects cropped, size floor applied)."""
@@ -164,7 +174,7 @@ def _overlap(scan: Fragment, src_slab: Slab, ref_slab: Slab, src_ids: set[str], 
 def make_subscan_pair(scan: Fragment, rng: np.random.Generator, *, transform: str = "random", noise: float = 0.0,
                       min_points: int = DEFAULT_MIN_POINTS, min_volume_share: float = DEFAULT_MIN_VOLUME_SHARE,
                       overlap_range: tuple[float, float] = DEFAULT_OVERLAP_RANGE, min_nodes: int = 2,
-                      tries: int = 4) -> ScenePair | None:
+                      tries: int = 4, shuffle: bool = True) -> ScenePair | None:
     """Two overlapping sub-scans of ``scan`` and their ground truth, or None.
 
     Up to ``tries`` region splits are drawn; the first whose overlap lies in ``overlap_range``
@@ -191,6 +201,8 @@ def make_subscan_pair(scan: Fragment, rng: np.random.Generator, *, transform: st
         T = sample_transform(rng, transform)
         source = _add_noise(source, rng, noise)
         reference = geometry.transform_fragment(T, _add_noise(reference, rng, noise))
+        if shuffle:
+            source, reference = shuffle_nodes(source, rng), shuffle_nodes(reference, rng)
         meta = {"overlap": overlap, "direction": [float(v) for v in src_slab.direction],
                 "cut_source": src_slab.hi, "cut_reference": ref_slab.lo, "transform": transform,
                 "noise": noise}
@@ -217,7 +229,8 @@ def _half_scan(scan: Fragment, rng: np.random.Generator, role: str, min_points: 
 
 def make_negative_pair(scan_a: Fragment, scan_b: Fragment, rng: np.random.Generator, *, transform: str = "random",
                        noise: float = 0.0, min_points: int = DEFAULT_MIN_POINTS,
-                       min_volume_share: float = DEFAULT_MIN_VOLUME_SHARE, min_nodes: int = 2) -> ScenePair:
+                       min_volume_share: float = DEFAULT_MIN_VOLUME_SHARE, min_nodes: int = 2,
+                       shuffle: bool = True) -> ScenePair:
     """A non-overlapping pair: a sub-scan of ``scan_a`` against a (transformed) sub-scan of ``scan_b``."""
     ida, idb = scan_id_of(scan_a), scan_id_of(scan_b)
     if ida == idb:
@@ -225,6 +238,8 @@ def make_negative_pair(scan_a: Fragment, scan_b: Fragment, rng: np.random.Genera
     source = _add_noise(_half_scan(scan_a, rng, "source", min_points, min_volume_share, min_nodes), rng, noise)
     reference = _add_noise(_half_scan(scan_b, rng, "reference", min_points, min_volume_share, min_nodes), rng, noise)
     reference = geometry.transform_fragment(sample_transform(rng, transform), reference)
+    if shuffle:
+        source, reference = shuffle_nodes(source, rng), shuffle_nodes(reference, rng)
     return ScenePair(source=source, reference=reference, correspondences=(), overlap=False, T_ref_from_src=None,
                      scan_id=f"{ida}|{idb}", derived=_derived_letters(source) | _derived_letters(reference),
                      meta={"overlap": 0.0, "transform": transform, "noise": noise})

@@ -132,20 +132,20 @@ def between_triples(layout: SpatialLayout, *, candidates: int = 6, max_span: flo
         if not usable[t] or long_[t]:
             continue
         c = layout.centre[t, :2]
-        near = [int(j) for j in np.argsort(layout.gap[t], kind="stable") if j != t and usable[j]][:candidates]
-        pts = {j: np.clip(c, lo[j], hi[j]) for j in near}
-        for ai in range(len(near)):
-            for bi in range(ai + 1, len(near)):
-                a, b = near[ai], near[bi]
-                if long_[a] and long_[b]:
-                    continue
-                pa, pb = pts[a], pts[b]
-                seg = pb - pa
-                length = float(np.linalg.norm(seg))
-                if length < 0.3 or length > max_span:
-                    continue
-                u = float(np.dot(c - pa, seg) / length**2)
-                off = float(abs(seg[0] * (c - pa)[1] - seg[1] * (c - pa)[0]) / length)
-                if 0.15 < u < 0.85 and off <= max_offset * length:
-                    out.append((t, min(a, b), max(a, b)))
+        near = np.array([int(j) for j in np.argsort(layout.gap[t], kind="stable") if j != t and usable[j]][:candidates])
+        if len(near) < 2:
+            continue
+        ai, bi = np.triu_indices(len(near), k=1)
+        a, b = near[ai], near[bi]
+        pts = np.clip(c, lo[near], hi[near])  # each anchor's footprint point nearest to t
+        pa, pb = pts[ai], pts[bi]
+        seg = pb - pa
+        length = np.linalg.norm(seg, axis=1)
+        rel = c - pa
+        with np.errstate(divide="ignore", invalid="ignore"):
+            u = np.einsum("ij,ij->i", rel, seg) / length**2
+            off = np.abs(seg[:, 0] * rel[:, 1] - seg[:, 1] * rel[:, 0]) / length
+        ok = ((length >= 0.3) & (length <= max_span) & ~(long_[a] & long_[b])
+              & (u > 0.15) & (u < 0.85) & (off <= max_offset * length))
+        out.extend((t, int(min(x, y)), int(max(x, y))) for x, y in zip(a[ok], b[ok]))
     return out
