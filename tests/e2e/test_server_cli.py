@@ -52,6 +52,11 @@ def test_client_commands(server, tmp_path, capsys) -> None:  # noqa: ANN001
     _run(capsys, server, "graph", "--map", "lab", "--format", "json", "--out", str(out))
     graph = json.loads(out.read_text())
     assert graph["merged"] is False and len(graph["nodes"]) == 38 and len(graph["edges"]) == 17 + 19
+    dsg_file = tmp_path / "map_dsg.json"
+    assert "38 nodes" in _run(capsys, server, "graph", "--map", "lab", "--format", "spark-dsg", "--out", str(dsg_file))
+    import spark_dsg
+
+    assert spark_dsg.DynamicSceneGraph.load(str(dsg_file)).num_nodes() == 38
     assert json.loads(_run(capsys, server, "delete", "--fragment", "1", "--json")) == {"deleted": ["1"]}
     assert "deleted 1 fragment(s): 2" in _run(capsys, server, "delete", "--session", "robot1", "--map", "lab")
 

@@ -1,0 +1,38 @@
+"""One end-to-end run with the shipped learned model (skipped, with the reason, until its weights exist)."""
+
+from __future__ import annotations
+
+import importlib.util
+from pathlib import Path
+
+import pytest
+
+from map_fixtures import make_fragment, make_room, running_server, sqlite_settings
+
+
+def _shipped_weights() -> Path:
+    """Where the shipped checkpoint lies, found without importing torch (which takes seconds)."""
+    spec = importlib.util.find_spec("sgalign_server.model")
+    if spec is None or not spec.submodule_search_locations:
+        pytest.skip("the learned model package sgalign_server.model is not installed")
+    return Path(list(spec.submodule_search_locations)[0]) / "weights" / "sgaligner_pp.pt"
+
+
+def test_server_with_the_shipped_model(tmp_path) -> None:
+    if not _shipped_weights().is_file():
+        pytest.skip(f"no shipped weights at {_shipped_weights()}")
+    from sgalign_server.service.app import load_model
+
+    encoder = load_model("")  # what `serve` loads by default
+    assert encoder.name != "baseline"
+    settings = sqlite_settings(tmp_path / "data", model="")
+    room = make_room(0)
+    with running_server(settings, encoder) as r:
+        a = r.client.upload(make_fragment(room, range(0, 20), session="r1", seed=1, prefix="a"))
+        r.client.upload(make_fragment(make_room(8), range(0, 20), session="r3", seed=3, prefix="c"))
+        b = r.client.upload(make_fragment(room, range(10, 30), session="r2", seed=2, prefix="b"))
+        assert a.fragment.model_version == encoder.version
+        assert b.overlaps[0].fragment_id == a.fragment.fragment_id
+        rows = r.client.match(b.fragment.fragment_id, map_id="lab", top_k=1).nodes
+        hits = sum(row.matches[0].node_key == f"a{10 + k}" for k, row in enumerate(rows[:10]))
+        assert hits >= 5  # the shared objects mostly find their partner first
