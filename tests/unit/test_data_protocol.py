@@ -137,10 +137,17 @@ def test_noise_and_errors():
     scan = point_scan()
     n = p.source.nodes[0]
     assert not np.array_equal(n.points, scan.node(n.id).points[: len(n.points)])
-    with pytest.raises(ValueError, match="two distinct scans"):
+    with pytest.raises(ValueError, match="two distinct rooms"):
         make_pairs([box_scan()], 2, seed=0)
+    with pytest.raises(ValueError, match="two distinct rooms"):  # rescans of one room overlap for real
+        make_pairs([box_scan("scene0011_00"), box_scan("scene0011_01")], 2, seed=0)
     with pytest.raises(ValueError, match="scan_b"):
         make_negative_pair(box_scan(), box_scan(), np.random.default_rng(0))
+    with pytest.raises(ValueError, match="scan_b"):
+        make_negative_pair(box_scan("scene0011_00"), box_scan("scene0011_01"), np.random.default_rng(0))
+    mixed = make_pairs([box_scan("scene0011_00"), box_scan("scene0011_01"), box_scan("scene0012_00")], 4, seed=0)
+    for p in mixed[4:]:
+        assert "scene0012_00" in p.scan_id
     with pytest.raises(ValueError, match="positive pairs"):
         make_pairs([box_scan(n=1), box_scan("b", n=1)], 2, seed=0, max_attempts=10)
 

@@ -255,10 +255,14 @@ def make_predicted_pairs(gt_scans: Sequence[Fragment], pred_scans: Sequence[Frag
         if pair is not None:
             out.append(P._with_derived(pair, letters, rng, text))
     if negatives and n_pairs:
-        if len(pairs_in) < 2:
-            raise ValueError("gt_scans: negative pairs need at least two scans (pass negatives=False)")
+        rooms = [P.room_of(P.scan_id_of(g)) for g, _ in pairs_in]
+        if len(set(rooms)) < 2:
+            raise ValueError("gt_scans: negative pairs need scans of at least two distinct rooms (pass negatives=False)")
         for _ in range(n_pairs):
-            i, j = rng.choice(len(pairs_in), size=2, replace=False)
+            while True:
+                i, j = rng.choice(len(pairs_in), size=2, replace=False)
+                if rooms[i] != rooms[j]:
+                    break
             pair = P.make_negative_pair(pairs_in[i][0], pairs_in[j][1], rng, transform=transform, min_points=0,
                                         min_volume_share=min_volume_share)
             out.append(P._with_derived(pair, letters, rng, text))

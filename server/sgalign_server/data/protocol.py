@@ -21,7 +21,8 @@ From one whole scan (a :class:`Fragment`: synthetic, ScanNet layouts, point clou
    sub-scan's nodes come in a random order (``shuffle=True``): shared objects must not line up
    by position. Matchers must never compare node ids.
 
-Negatives are sub-scans of two different scans: no correspondences, ``T_ref_from_src`` None.
+Negatives are sub-scans of two different scans of two different rooms (ScanNet rescans of one
+room, ``sceneXXXX_00`` and ``_01``, overlap for real): no correspondences, ``T_ref_from_src`` None.
 Everything is deterministic for a seed: one ``np.random.Generator`` drives every choice and the
 scans are sorted by scan id first.
 """
@@ -30,6 +31,7 @@ from __future__ import annotations
 
 import math
 import random
+import re
 from typing import Iterable, Sequence
 
 import numpy as np
@@ -59,6 +61,16 @@ def set_seed(seed: int) -> None:
 def scan_id_of(scan: Fragment) -> str:
     """The scan's id: attribute ``scan_id``, else its frame, else its key."""
     return scan.attributes.get("scan_id") or scan.frame or scan.key
+
+
+_SCANNET_SCAN = re.compile(r"^(scene\d{4})_\d{2}$")
+
+
+def room_of(scan_id: str) -> str:
+    """The physical room a scan shows: ScanNet rescans ``sceneXXXX_00``, ``sceneXXXX_01`` share
+    ``sceneXXXX`` (they overlap for real, so they never make a negative pair); others are their own."""
+    m = _SCANNET_SCAN.match(scan_id)
+    return m.group(1) if m else scan_id
 
 
 def sample_transform(rng: np.random.Generator, kind: str = "random", *, max_translation: float = 2.0) -> np.ndarray:
@@ -233,8 +245,8 @@ def make_negative_pair(scan_a: Fragment, scan_b: Fragment, rng: np.random.Genera
                        shuffle: bool = True) -> ScenePair:
     """A non-overlapping pair: a sub-scan of ``scan_a`` against a (transformed) sub-scan of ``scan_b``."""
     ida, idb = scan_id_of(scan_a), scan_id_of(scan_b)
-    if ida == idb:
-        raise ValueError(f"scan_b: a negative pair needs two different scans, both are {ida!r}")
+    if room_of(ida) == room_of(idb):
+        raise ValueError(f"scan_b: a negative pair needs scans of two different rooms, got {ida!r} and {idb!r}")
     source = _add_noise(_half_scan(scan_a, rng, "source", min_points, min_volume_share, min_nodes), rng, noise)
     reference = _add_noise(_half_scan(scan_b, rng, "reference", min_points, min_volume_share, min_nodes), rng, noise)
     reference = geometry.transform_fragment(sample_transform(rng, transform), reference)
@@ -328,13 +340,13 @@ def make_pairs(scans: Sequence[Fragment], n_pairs: int, seed: int, *, negatives:
             positives.append(_with_derived(pair, letters, rng, text, overwrite_derived))
     out = positives
     if negatives and n_pairs:
-        ids = [scan_id_of(s) for s in ordered]
-        if len(set(ids)) < 2:
-            raise ValueError("scans: negative pairs need at least two distinct scans (pass negatives=False)")
+        rooms = [room_of(scan_id_of(s)) for s in ordered]
+        if len(set(rooms)) < 2:
+            raise ValueError("scans: negative pairs need scans of at least two distinct rooms (pass negatives=False)")
         for _ in range(n_pairs):
             while True:
                 i, j = rng.choice(len(ordered), size=2, replace=False)
-                if ids[i] != ids[j]:
+                if rooms[i] != rooms[j]:
                     break
             pair = make_negative_pair(ordered[i], ordered[j], rng, **opts)
             out.append(_with_derived(pair, letters, rng, text, overwrite_derived))
