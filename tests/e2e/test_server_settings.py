@@ -1,0 +1,43 @@
+"""Server settings: flags over environment variables over defaults; bad values named."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import pytest
+
+from sgalign_server.cli import build_parser
+from sgalign_server.service.settings import Settings
+
+
+def _settings(argv: list[str], env: dict[str, str]) -> Settings:
+    args = build_parser().parse_args(["serve", *argv])
+    return Settings.from_args(args, env)
+
+
+def test_flags_override_environment_over_defaults(tmp_path: Path) -> None:
+    default = _settings([], {})
+    assert (default.host, default.port, default.workers, default.model) == ("127.0.0.1", 50051, 8, "")
+    assert default.db_url.startswith("sqlite:///") and default.db_url.endswith("sgalign-data/sgalign.db")
+    env = {"SGALIGN_DATA_DIR": str(tmp_path), "SGALIGN_PORT": "6000", "SGALIGN_HOST": "0.0.0.0",
+           "SGALIGN_DB": "postgresql+psycopg://u@h/db", "SGALIGN_WORKERS": "3", "SGALIGN_MODEL": "baseline"}
+    from_env = _settings([], env)
+    assert (from_env.data_dir, from_env.port, from_env.host, from_env.db_url, from_env.workers, from_env.model) == (
+        tmp_path, 6000, "0.0.0.0", "postgresql+psycopg://u@h/db", 3, "baseline")
+    assert from_env.snapshot_path == tmp_path / "index.faiss"
+    flags = _settings(["--port", "0", "--workers", "2", "--db", "sqlite:////x.db", "--max-message-bytes", "1000"], env)
+    assert (flags.port, flags.workers, flags.db_url, flags.max_message_bytes) == (0, 2, "sqlite:////x.db", 1000)
+
+
+@pytest.mark.parametrize("env, message", [({"SGALIGN_PORT": "http"}, "--port"), ({"SGALIGN_PORT": "70000"}, "--port"),
+                                          ({"SGALIGN_WORKERS": "0"}, "--workers")])
+def test_bad_values_are_named(env: dict[str, str], message: str) -> None:
+    with pytest.raises(ValueError, match=message):
+        _settings([], env)
+
+
+def test_settings_are_frozen() -> None:
+    with pytest.raises(AttributeError):
+        Settings().port = 1  # type: ignore[misc]
+    assert isinstance(build_parser(), argparse.ArgumentParser)
