@@ -171,3 +171,22 @@ def test_node_order_gives_nothing_away():
     assert any(list(o) != sorted(o, key=int) for o in orders)
     kept = _pair(scan, 0, shuffle=False)
     assert kept.source.node_ids == sorted(kept.source.node_ids, key=int)
+
+
+def test_clip_box_agrees_with_sampling_for_random_yaws():
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        box = Box(center=rng.uniform(-1, 1, 3), size=rng.uniform(0.2, 2.0, 3), yaw=float(rng.uniform(0, 2 * math.pi)))
+        phi = rng.uniform(0, 2 * math.pi)
+        d = np.array([math.cos(phi), math.sin(phi)])
+        cut = float(box.center[:2] @ d + rng.uniform(-0.8, 0.8))
+        slab = Slab(d, hi=cut)
+        local = rng.uniform(-0.5, 0.5, size=(20000, 3)) * box.size
+        pts = geometry.apply(geometry.yaw_transform(box.yaw, box.center), local)
+        inside = slab.contains(pts)
+        clipped, share = clip_box(box, slab)
+        assert share == pytest.approx(inside.mean(), abs=0.015)
+        if clipped is not None:
+            back = geometry.apply(geometry.invert(geometry.yaw_transform(clipped.yaw, clipped.center)), pts[inside])
+            assert (np.abs(back) <= clipped.size / 2 + 1e-9).all()
+            assert np.prod(clipped.size) <= np.prod(box.size) + 1e-12
