@@ -27,6 +27,8 @@ from sgalign_client.fragment import Fragment, Limits
 
 T = TypeVar("T")
 DEFAULT_MAX_MESSAGE_BYTES = 4 * 1024 * 1024  # gRPC's default receive limit
+#: Replies can be as large as a streamed upload (GetFragment of a big fragment).
+DEFAULT_MAX_RECEIVE_BYTES = 513 * 1024 * 1024
 _UNARY_MARGIN = 64 * 1024  # room for the request envelope around the fragment
 #: Decoding what the server sends back: the server already enforced its own limits.
 _READ_LIMITS = Limits(max_nodes=1_000_000, max_edges=10_000_000, max_points=10_000_000, max_vertices=10_000_000,
@@ -72,11 +74,13 @@ class MapClient:
         chunk_bytes: size of the streamed chunks (default 1 MiB, at most half the limit).
         retry: the retry policy for idempotent calls.
         channel: an existing channel to use instead of opening one.
+        max_receive_bytes: the largest reply accepted (default: the server's largest fragment).
     """
 
     def __init__(self, target: str, *, token: str | None = None, timeout: float = 30.0,
                  max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES, chunk_bytes: int | None = None,
-                 retry: RetryPolicy = RetryPolicy(), channel: grpc.Channel | None = None):
+                 retry: RetryPolicy = RetryPolicy(), channel: grpc.Channel | None = None,
+                 max_receive_bytes: int = DEFAULT_MAX_RECEIVE_BYTES):
         if chunk_bytes is None:
             chunk_bytes = min(1024 * 1024, max_message_bytes // 2)
         if chunk_bytes < 1 or chunk_bytes >= max_message_bytes:
@@ -86,7 +90,7 @@ class MapClient:
         self._metadata = (("authorization", f"Bearer {token}"),) if token else ()
         self._channel = channel or grpc.insecure_channel(target, options=[
             ("grpc.max_send_message_length", self.max_message_bytes),
-            ("grpc.max_receive_message_length", self.max_message_bytes),
+            ("grpc.max_receive_message_length", max(int(max_receive_bytes), self.max_message_bytes)),
         ])
         self._owns_channel = channel is None
         self._stub = pb_grpc.MapServiceStub(self._channel)

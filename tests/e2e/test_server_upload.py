@@ -89,8 +89,8 @@ def test_streamed_upload_of_a_fragment_over_the_unary_limit(tmp_path, baseline_e
         reply = r.client.upload(fragment)  # the client streams it in chunks
         assert reply.created and len(reply.node_ids) == 6
         assert r.client.upload(fragment).fragment.fragment_id == reply.fragment.fragment_id  # idempotent too
-        stored = r.server.maps.store.get_fragment(int(reply.fragment.fragment_id))[1]
-        assert stored == fragment
+        _, back, _ = r.client.get_fragment(reply.fragment.fragment_id)  # a reply over the unary limit
+        assert back == fragment
 
 
 def test_concurrent_uploads_with_one_key_store_one_fragment(server) -> None:

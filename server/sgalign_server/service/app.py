@@ -10,6 +10,7 @@ from __future__ import annotations
 import logging
 import threading
 from concurrent import futures
+from typing import Sequence
 
 import grpc
 from grpc_health.v1 import health, health_pb2, health_pb2_grpc
@@ -102,10 +103,12 @@ class MapServer:
         return self.grpc_server.wait_for_termination(timeout)
 
 
-def create_server(settings: Settings, encoder: FragmentEncoder | None = None) -> tuple[MapServer, int]:
+def create_server(settings: Settings, encoder: FragmentEncoder | None = None,
+                  interceptors: Sequence[grpc.ServerInterceptor] = ()) -> tuple[MapServer, int]:
     """Build the server for ``settings`` and bind it; returns it (not started) and the bound port.
 
-    ``encoder`` overrides ``settings.model`` (tests pass one to share its load across servers).
+    ``encoder`` overrides ``settings.model`` (tests pass one to share its load across servers);
+    ``interceptors`` run on every call, in order (one per concern: auth, metrics, ...).
     """
     from sgalign_server.index.faiss_index import FaissIndex
     from sgalign_server.store.repository import Store
@@ -125,11 +128,12 @@ def create_server(settings: Settings, encoder: FragmentEncoder | None = None) ->
     maps = Maps(store, index, encoder, MapsConfig(overlap_threshold=overlap_threshold_of(encoder, settings.overlap_threshold)))
     options = [
         ("grpc.max_receive_message_length", settings.max_message_bytes),
-        ("grpc.max_send_message_length", settings.max_message_bytes),
+        # replies may be as large as a streamed upload (GetFragment of a big fragment)
+        ("grpc.max_send_message_length", max(settings.max_message_bytes, settings.max_stream_bytes + (1 << 20))),
         ("grpc.so_reuseport", 0),
     ]
     server = grpc.server(futures.ThreadPoolExecutor(max_workers=settings.workers, thread_name_prefix="rpc"),
-                         options=options)
+                         options=options, interceptors=list(interceptors))
     map_service_pb2_grpc.add_MapServiceServicer_to_server(
         MapServicer(maps, ServiceLimits(settings.limits, settings.max_stream_bytes)), server)
     health_servicer = health.HealthServicer(experimental_non_blocking=True)
