@@ -26,20 +26,10 @@ log = logging.getLogger("sgalign_server.requests")
 REQUEST_ID_KEY = "x-request-id"
 
 
-class Rejected(Exception):
-    """A refusal decided at the service edge (e.g. a malformed stream) with its status code."""
-
-    def __init__(self, code: grpc.StatusCode, message: str):
-        self.code = code
-        super().__init__(message)
-
-
 def status_of(exc: BaseException) -> tuple[grpc.StatusCode, str] | None:
     """The status code and message for a domain error, or None for an unexpected one."""
     from sgalign_server.maps import KeyConflict  # maps imports the store; keep this module light
 
-    if isinstance(exc, Rejected):
-        return exc.code, str(exc)
     if isinstance(exc, LimitExceeded):
         return grpc.StatusCode.RESOURCE_EXHAUSTED, str(exc)
     if isinstance(exc, ValidationError):
