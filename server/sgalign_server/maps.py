@@ -12,6 +12,7 @@ with other content).
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import logging
 import threading
@@ -81,6 +82,9 @@ class Maps:
         self.store, self.index, self.encoder, self.config = store, index, encoder, config
         self._cache: OrderedDict[int, _Loaded] = OrderedDict()
         self._cache_lock = threading.Lock()
+        # SQLite has one writer at a time and its busy handler polls with growing sleeps, so
+        # writers of this process queue here instead (woken at once, no sleeping past the release).
+        self._write_lock = threading.Lock() if getattr(store, "dialect", "") == "sqlite" else contextlib.nullcontext()
 
     @property
     def model_version(self) -> str:
@@ -102,7 +106,8 @@ class Maps:
                 return self._replay(existing, digest)
         vectors = self._encode(fragment)
         try:
-            stored = self.store.add_fragment(fragment, vectors, self.model_version, digest)
+            with self._write_lock:
+                stored = self.store.add_fragment(fragment, vectors, self.model_version, digest)
         except DuplicateKey as dup:  # a concurrent upload with the same key won the race
             return self._replay(dup.existing, digest)
         self.index.sync(self.store)
@@ -125,7 +130,8 @@ class Maps:
     def delete_fragment(self, fragment_id: str) -> int:
         """Delete one fragment; returns the store's sequence number of the deletion."""
         fid = parse_fragment_id(fragment_id, "fragment_id")
-        seq = self.store.delete_fragment(fid)
+        with self._write_lock:
+            seq = self.store.delete_fragment(fid)
         self._forget([fid])
         self.index.sync(self.store)
         return seq
@@ -134,7 +140,8 @@ class Maps:
         """Delete every fragment of a session; returns their ids (NotFound when there are none)."""
         _require(map_id, "map_id")
         _require(session, "session")
-        ids = self.store.delete_session(map_id, session)
+        with self._write_lock:
+            ids = self.store.delete_session(map_id, session)
         self._forget(ids)
         self.index.sync(self.store)
         return [str(i) for i in ids]
