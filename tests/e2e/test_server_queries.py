@@ -147,3 +147,29 @@ def test_health_and_reflection(server) -> None:  # noqa: ANN001
     server.server.stop(grace=0)
     status = server.server.health._server_status  # drained: NOT_SERVING from the first moment of stop
     assert all(v == health_pb2.HealthCheckResponse.NOT_SERVING for v in status.values())
+
+
+def test_concurrent_searches_and_uploads(lab) -> None:  # noqa: ANN001
+    from concurrent.futures import ThreadPoolExecutor
+
+    room = make_room(0)
+    b = lab.ids["b"].fragment.fragment_id
+
+    def read(i: int) -> int:
+        if i % 2:
+            return len(lab.client.match(b, map_id="lab", top_k=3).nodes)
+        return len(lab.client.overlap(b, map_id="lab").results)
+
+    def write(i: int) -> int:
+        return len(lab.client.upload(make_fragment(room, range(i, i + 10), session=f"w{i}", seed=20 + i,
+                                                   key=f"w{i}")).node_ids)
+
+    with ThreadPoolExecutor(8) as pool:
+        reads = [pool.submit(read, i) for i in range(24)]
+        writes = [pool.submit(write, i) for i in range(6)]
+        assert [f.result() for f in writes] == [10] * 6
+        assert all(f.result() > 0 for f in reads)
+    assert len(lab.client.list_fragments("lab")) == 3 + 6
+    index, store = lab.server.maps.index, lab.server.maps.store
+    assert index.applied_seq == store.last_seq()
+    assert len(index) == sum(m.num_nodes for m in store.list_maps())
