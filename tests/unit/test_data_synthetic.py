@@ -86,3 +86,7 @@ def test_protocol_runs_on_synthetic_scenes(scenes):
     for p in pairs[:6]:
         assert 0.1 <= p.meta["overlap"] <= 0.9
         assert all(len(n.points) >= 50 for n in p.source.nodes)
+
+
+def test_parallel_generation_gives_the_same_scenes():
+    assert generate_scenes(3, seed=1, workers=2) == generate_scenes(3, seed=1)

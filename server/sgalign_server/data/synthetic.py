@@ -383,5 +383,8 @@ def generate_scenes(n: int, seed: int, *, workers: int = 1, **kwargs) -> list[Fr
         return [generate_scene(s, **kwargs) for s in seeds]
     import multiprocessing
 
-    with multiprocessing.get_context("spawn").Pool(workers) as pool:
+    # fork where the platform has it: it does not re-run the caller's main module (spawn would,
+    # in a script without a __main__ guard) and starts in milliseconds
+    method = "fork" if "fork" in multiprocessing.get_all_start_methods() else "spawn"
+    with multiprocessing.get_context(method).Pool(workers) as pool:
         return pool.map(_generate_one, [(s, kwargs) for s in seeds], chunksize=max(1, n // (4 * workers)))
