@@ -152,6 +152,16 @@ def test_noise_and_errors():
         make_pairs([box_scan(n=1), box_scan("b", n=1)], 2, seed=0, max_attempts=10)
 
 
+def test_derive_letters_are_parsed_and_checked():
+    scans = [box_scan("a", n=4).replace(edges=()), box_scan("b", n=4).replace(edges=())]  # S is derived only where absent
+    a = make_pairs(scans, 2, seed=0, derive="S,T")
+    b = make_pairs(scans, 2, seed=0, derive=["T", "S"])
+    assert [p.derived for p in a] == [p.derived for p in b] == [frozenset({"S", "T"})] * 4
+    assert all(n.caption for p in a for n in p.source.nodes)
+    with pytest.raises(ValueError, match="derive"):
+        make_pairs(scans, 1, seed=0, derive="SX")
+
+
 def test_set_seed_seeds_numpy():
     set_seed(3)
     a = np.random.rand()

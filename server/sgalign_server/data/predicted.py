@@ -235,7 +235,7 @@ def make_predicted_pairs(gt_scans: Sequence[Fragment], pred_scans: Sequence[Frag
     pairs_in = [(g, preds[P.scan_id_of(g)]) for g in sorted(gt_scans, key=P.scan_id_of) if P.scan_id_of(g) in preds]
     if not pairs_in:
         raise ValueError("pred_scans: no predicted layout shares a scan id with the ground truth")
-    letters = [c for c in P.DERIVE_ORDER if c in {str(x).upper() for x in derive}]
+    letters = P.parse_derive(derive)
     rng = np.random.default_rng(seed)
     matches: dict[str, list[tuple[str, str]]] = {}
     out: list[ScenePair] = []

@@ -267,6 +267,17 @@ def _derived_letters(fragment: Fragment) -> frozenset[str]:
 DERIVE_ORDER = ("S", "T", "R")  # structure first: referrals read the same geometry, captions do not need it
 
 
+def parse_derive(derive: Iterable[str] | str) -> list[str]:
+    """``"S,R,T"``, ``"SRT"`` or an iterable of letters -> the letters in derivation order;
+    raises ValueError naming ``derive`` for anything not derivable."""
+    raw = derive.replace(",", "").replace("+", "").replace(" ", "") if isinstance(derive, str) else "".join(map(str, derive))
+    wanted = {c.upper() for c in raw}
+    bad = sorted(wanted - set(DERIVE_ORDER))
+    if bad:
+        raise ValueError(f"derive: cannot derive {bad}; derivable modalities are {', '.join(DERIVE_ORDER)}")
+    return [c for c in DERIVE_ORDER if c in wanted]
+
+
 def derive_fragment(fragment: Fragment, letters: Iterable[str], rng: np.random.Generator, text=None, *,
                     overwrite: bool = False) -> Fragment:
     """Apply the derivers named by ``letters`` (S structure edges, T captions, R referrals) and,
@@ -275,10 +286,7 @@ def derive_fragment(fragment: Fragment, letters: Iterable[str], rng: np.random.G
     synthetic scene, re-derived from what one sub-scan sees)."""
     from sgalign_server.data import derive as d  # the derivers are optional for the protocol
 
-    wanted = {str(x).upper() for x in letters}
-    bad = sorted(wanted - set(DERIVE_ORDER))
-    if bad:
-        raise ValueError(f"derive: cannot derive {bad}; derivable modalities are {', '.join(DERIVE_ORDER)}")
+    wanted = set(parse_derive(letters))
     if text is not None:
         fragment = d.attach_real_text(fragment, text)
     if "S" in wanted:
@@ -322,7 +330,7 @@ def make_pairs(scans: Sequence[Fragment], n_pairs: int, seed: int, *, negatives:
         raise ValueError(f"n_pairs: must be >= 0, got {n_pairs}")
     if not scans:
         raise ValueError("scans: no scan given")
-    letters = sorted({str(x).upper() for x in derive}, key=lambda c: DERIVE_ORDER.index(c) if c in DERIVE_ORDER else 99)
+    letters = parse_derive(derive)
     ordered = sorted(scans, key=scan_id_of)
     rng = np.random.default_rng(seed)
     opts = dict(transform=transform, noise=noise, min_points=min_points, min_volume_share=min_volume_share)
