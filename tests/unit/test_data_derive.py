@@ -114,3 +114,11 @@ def test_small_fragments_get_no_self_loops():
     one = Fragment(nodes=room().nodes[:1])
     assert derive_structure_edges(one).edges == ()
     assert derive_referrals(one, np.random.default_rng(0)).node("floor").referrals == ()
+
+
+def test_referrals_prefer_anchors_that_name_one_object():
+    for seed in range(6):
+        g = derive_referrals(room(), np.random.default_rng(seed), per_node=1)
+        for nid in ("chair1", "chair2", "lamp"):
+            (only,) = g.node(nid).referrals
+            assert "floor" not in only, (seed, nid, only)

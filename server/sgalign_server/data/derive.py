@@ -22,6 +22,7 @@ Every choice of template comes from the ``rng`` passed in, so output is determin
 
 from __future__ import annotations
 
+from collections import Counter
 from typing import Iterable, Mapping
 
 import numpy as np
@@ -178,21 +179,31 @@ def _referral_candidates(lay, near_gap: float, k_near: int) -> list[list[tuple]]
 def derive_referrals(fragment: Fragment, rng: np.random.Generator, *, per_node: int = 3, near_gap: float = 0.5,
                      k_near: int = 6, overwrite: bool = False) -> Fragment:
     """Up to ``per_node`` distinct referrals per node, from view-independent relations (see the
-    module docstring), each rendered with a template drawn from ``rng``. Nodes without any
+    module docstring), each rendered with a template drawn from ``rng``. Relations to anchors of
+    a class unique in the fragment come first (they single out one object). Nodes without any
     relation (or without geometry) get none."""
     lay = spatial_layout(fragment)
     cands = _referral_candidates(lay, near_gap, k_near)
     index = {nid: i for i, nid in enumerate(lay.ids)}
+    counts = Counter(lay.labels)
+    wide = lay.flat & (lay.area > 3.0)
     nodes, derived = [], False
     for n in fragment.nodes:
         i = index.get(n.id)
         if i is None or not cands[i] or (n.referrals and not overwrite):
             nodes.append(n)
             continue
-        picks = rng.permutation(len(cands[i]))
+        # Sr3D's preference: anchors whose class is unique in the scene name one object ("the
+        # lamp on the desk"); anchors of a repeated class ("next to the wall") and floors ("on
+        # the floor" fits every chair) come after them
+        cand = cands[i]
+        unique = np.array([counts[lay.labels[a]] == 1 and not wide[a] and (b is None or counts[lay.labels[b]] == 1)
+                           for _, a, b in cand])
+        perm = rng.permutation(len(cand))
+        picks = np.concatenate([perm[unique[perm]], perm[~unique[perm]]])
         sentences: list[str] = []
         for p in picks:
-            rel, a, b = cands[i][int(p)]
+            rel, a, b = cand[int(p)]
             templates = _TEMPLATES[rel]
             t = lay.labels[i]
             s = templates[int(rng.integers(len(templates)))].format(
