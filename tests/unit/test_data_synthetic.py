@@ -90,3 +90,18 @@ def test_protocol_runs_on_synthetic_scenes(scenes):
 
 def test_parallel_generation_gives_the_same_scenes():
     assert generate_scenes(3, seed=1, workers=2) == generate_scenes(3, seed=1)
+
+
+def test_symmetric_rooms_mirror_their_furniture():
+    f = generate_scene(1, p_symmetric=1.0)
+    assert f.attributes["symmetric"] == "1"
+    furniture = [n for n in f.nodes if n.label not in ("floor", "wall", "door", "window") and n.box.center[2] < 0.6]
+    mirrored = 0
+    for n in furniture:
+        if n.box.center[0] < -0.1:
+            twin = [m for m in furniture if m.label == n.label
+                    and np.allclose(m.box.center, n.box.center * [-1, 1, 1], atol=1e-6)]
+            if twin:
+                mirrored += 1
+                np.testing.assert_allclose(np.sort(twin[0].mesh.vertices[:, 0]), np.sort(-n.mesh.vertices[:, 0]), atol=1e-5)
+    assert mirrored >= 2

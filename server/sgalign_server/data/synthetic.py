@@ -269,6 +269,25 @@ def _furnish(room: _Room, kind: str) -> None:
         room.on_wall("picture", z=float(rng.uniform(1.3, 1.6)))
 
 
+def _mirror(room: _Room, target: int) -> None:
+    """Make the room (nearly) mirror-symmetric about x = 0: every object on the x > 0 side is
+    dropped and replaced by the mirror image of the x < 0 side, where it fits. Symmetric rooms
+    are what makes registration ambiguous in real buildings (twin desks, twin beds)."""
+    keep = [i for i, o in enumerate(room.objects) if o.pos[0] <= 0.05 or o.label in ("door", "window")]
+    objs = [room.objects[i] for i in keep]
+    room.objects, room.lo, room.hi = objs, [room.lo[i] for i in keep], [room.hi[i] for i in keep]
+    for o in list(objs):
+        if o.pos[0] > -0.05 or o.label in ("door", "window") or len(room.objects) >= target:
+            continue
+        against = None if o.against is None else np.array([-o.against[0], o.against[1]])
+        wall = {2: 3, 3: 2}.get(o.wall, o.wall)
+        # the exact mirror image: M R(yaw) = R(-yaw) M with M = diag(-1, 1, 1), so each part's local
+        # x flips and the yaw changes sign
+        parts = [Part((-p.centre[0], p.centre[1], p.centre[2]), p.size, p.cylinder, p.role) for p in o.parts]
+        room.add(o.label, o.size, np.array([-o.pos[0], o.pos[1], o.pos[2]]), -o.yaw, against=against,
+                 wall=wall, s=-o.s if wall in (0, 1) else o.s, parts=parts)
+
+
 def _clutter(room: _Room, target: int) -> None:
     rng = room.rng
     for _ in range(4 * target):
@@ -310,11 +329,12 @@ def _colour_of(room: _Room, label: str) -> tuple[np.ndarray, np.ndarray, str]:
 
 
 def generate_scene(seed: int, *, n_objects: tuple[int, int] = (12, 30), room_type: str | None = None,
-                   referrals_per_node: int = 3) -> Fragment:
+                   referrals_per_node: int = 3, p_symmetric: float = 0.25) -> Fragment:
     """One furnished room with every modality on every object (see the module docstring).
 
     ``n_objects`` bounds the number of objects including the floor and four walls (the room may
-    hold fewer when it is full). Deterministic for ``seed``; ``attributes["scan_id"]`` is
+    hold fewer when it is full). With probability ``p_symmetric`` the furniture is mirrored about
+    the room's centre line before the clutter goes in (attribute ``symmetric`` = "1"). Deterministic for ``seed``; ``attributes["scan_id"]`` is
     ``f"synthetic-{seed}"``.
     """
     rng = np.random.default_rng(seed)
@@ -327,6 +347,9 @@ def generate_scene(seed: int, *, n_objects: tuple[int, int] = (12, 30), room_typ
     for _ in range(int(rng.integers(1, 3))):
         room.on_wall("window", z=float(rng.uniform(0.8, 1.1)))
     _furnish(room, kind)
+    symmetric = bool(rng.random() < p_symmetric)
+    if symmetric:
+        _mirror(room, target)
     _clutter(room, target)
     room.objects = room.objects[:max(target, 1)]
     _structure(room)
@@ -356,7 +379,8 @@ def generate_scene(seed: int, *, n_objects: tuple[int, int] = (12, 30), room_typ
         nodes.append(Node(id=str(i + 1), points=pts, colors=cols, mesh=Mesh(vertices=world.astype(np.float32), faces=faces),
                           box=Box(center=centre, size=hi - lo, yaw=o.yaw), label=o.label, attributes=attrs))
     sid = f"synthetic-{seed}"
-    frag = Fragment(nodes=tuple(nodes), frame=sid, attributes={"scan_id": sid, "dataset": "synthetic", "scene_type": kind})
+    frag = Fragment(nodes=tuple(nodes), frame=sid, attributes={"scan_id": sid, "dataset": "synthetic", "scene_type": kind,
+                                                               "symmetric": "1" if symmetric else "0"})
     frag = derive_structure_edges(frag)
     frag = derive_captions(frag, rng)
     frag = derive_referrals(frag, rng, per_node=referrals_per_node)
