@@ -200,3 +200,19 @@ def test_clip_box_agrees_with_sampling_for_random_yaws():
             back = geometry.apply(geometry.invert(geometry.yaw_transform(clipped.yaw, clipped.center)), pts[inside])
             assert (np.abs(back) <= clipped.size / 2 + 1e-9).all()
             assert np.prod(clipped.size) <= np.prod(box.size) + 1e-12
+
+
+@pytest.mark.parametrize("kind", ["random", "so3"])
+def test_true_transform_maps_source_points_onto_reference_points(kind):
+    scan = point_scan()
+    p = _pair(scan, 5, transform=kind)
+    checked = 0
+    for s, r in p.correspondences:
+        a, b = p.source.node(s), p.reference.node(r)
+        if len(a.points) == len(b.points) == len(scan.node(s).points):  # uncropped on both sides
+            np.testing.assert_allclose(geometry.apply(p.T_ref_from_src, a.points.astype(np.float64)), b.points, atol=1e-5)
+            np.testing.assert_array_equal(a.colors, b.colors)
+            checked += 1
+    assert checked > 0
+    if kind == "so3":
+        assert not geometry.is_yaw_only(p.T_ref_from_src)
