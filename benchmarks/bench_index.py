@@ -62,24 +62,22 @@ def rss_bytes() -> int:
         return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
 
 
-def latency(index: FaissIndex, batches: list[np.ndarray], k: int = 10) -> dict:
+def timed_search(index: FaissIndex, batches: list[np.ndarray], k: int = 10) -> tuple[dict, list[np.ndarray]]:
+    """({p50_ms, p99_ms} of one 30-query search call, the ids (30, k) of each call)."""
     index.search(batches[0], k, map_ids=["bench"])  # warm up
-    times = []
+    times, found = [], []
     for q in batches:
         t = time.perf_counter()
-        index.search(q, k, map_ids=["bench"])
+        _, ids = index.search(q, k, map_ids=["bench"])
         times.append((time.perf_counter() - t) * 1000)
-    return {"p50_ms": round(float(np.percentile(times, 50)), 2), "p99_ms": round(float(np.percentile(times, 99)), 2)}
+        found.append(ids)
+    stats = {"p50_ms": round(float(np.percentile(times, 50)), 2), "p99_ms": round(float(np.percentile(times, 99)), 2)}
+    return stats, found
 
 
-def recall_at_10(approx: FaissIndex, exact: FaissIndex, batches: list[np.ndarray]) -> float:
-    hits = total = 0
-    for q in batches:
-        _, a = approx.search(q, 10, map_ids=["bench"])
-        _, e = exact.search(q, 10, map_ids=["bench"])
-        hits += sum(len(set(x) & set(y)) for x, y in zip(a, e))
-        total += e.size
-    return round(hits / total, 4)
+def recall_at_10(approx: list[np.ndarray], exact: list[np.ndarray]) -> float:
+    hits = sum(len(set(x) & set(y)) for a, e in zip(approx, exact) for x, y in zip(a, e))
+    return round(hits / sum(e.size for e in exact), 4)
 
 
 def ingest(store: Store, vectors: np.ndarray, prefix: str = "f") -> tuple[float, np.ndarray]:
@@ -115,7 +113,8 @@ def run_size(n: int, args: argparse.Namespace, workdir: Path) -> dict:
     before = rss_bytes()
     exact.add("bench", ids, vectors)
     result["exact_memory_bytes_per_node"] = round((rss_bytes() - before) / n)
-    result["exact_latency"] = latency(exact, batches)
+    result["exact_latency"], exact_ids = timed_search(exact, batches)
+    del exact
 
     snap = workdir / f"index-{n}.snapshot"
     t = time.perf_counter()
@@ -129,7 +128,8 @@ def run_size(n: int, args: argparse.Namespace, workdir: Path) -> dict:
         result["nlist"] = ivf._shards["bench"].nlist
         for nprobe in args.nprobes:
             ivf.nprobe = nprobe
-            result[f"ivf_nprobe{nprobe}"] = {**latency(ivf, batches), "recall@10": recall_at_10(ivf, exact, batches)}
+            stats, ids_found = timed_search(ivf, batches)
+            result[f"ivf_nprobe{nprobe}"] = {**stats, "recall@10": recall_at_10(ids_found, exact_ids)}
         ivf.nprobe = 16
     t = time.perf_counter()
     ivf.save(snap)
