@@ -224,16 +224,17 @@ def make_subscan_pair(scan: Fragment, rng: np.random.Generator, *, transform: st
     return None
 
 
-def _half_scan(scan: Fragment, rng: np.random.Generator, role: str, min_points: int, min_volume_share: float,
-               min_nodes: int, tries: int = 4) -> Fragment:
-    """A random half-space sub-scan (the whole scan when no split keeps ``min_nodes`` nodes)."""
+def _side(scan: Fragment, rng: np.random.Generator, role: str, min_points: int, min_volume_share: float,
+          min_nodes: int, tries: int = 4) -> Fragment:
+    """One side of a random region split drawn exactly as for a positive pair (the source or the
+    reference slab by ``role``), so negatives' sub-scans look like positives'; the whole scan when
+    no split keeps ``min_nodes`` nodes."""
     for _ in range(tries):
-        direction = _random_direction(rng)
-        s = _projections(scan, direction)
-        if len(s) < 2:
+        split = _split(scan, rng)
+        if split is None:
             break
-        cut = float(np.quantile(s, rng.uniform(0.4, 0.9)))
-        sub = crop_scan(scan, Slab(direction, hi=cut), role, min_points=min_points, min_volume_share=min_volume_share)
+        slab = split[0] if role == "source" else split[1]
+        sub = crop_scan(scan, slab, role, min_points=min_points, min_volume_share=min_volume_share)
         if len(sub.nodes) >= min_nodes:
             return sub
     return _sub_fragment(scan, list(scan.nodes), role)
@@ -243,12 +244,13 @@ def make_negative_pair(scan_a: Fragment, scan_b: Fragment, rng: np.random.Genera
                        noise: float = 0.0, min_points: int = DEFAULT_MIN_POINTS,
                        min_volume_share: float = DEFAULT_MIN_VOLUME_SHARE, min_nodes: int = 2,
                        shuffle: bool = True) -> ScenePair:
-    """A non-overlapping pair: a sub-scan of ``scan_a`` against a (transformed) sub-scan of ``scan_b``."""
+    """A non-overlapping pair: the source side of a region split of ``scan_a`` against the
+    (transformed) reference side of a split of ``scan_b``, both drawn as for positives."""
     ida, idb = scan_id_of(scan_a), scan_id_of(scan_b)
     if room_of(ida) == room_of(idb):
         raise ValueError(f"scan_b: a negative pair needs scans of two different rooms, got {ida!r} and {idb!r}")
-    source = _add_noise(_half_scan(scan_a, rng, "source", min_points, min_volume_share, min_nodes), rng, noise)
-    reference = _add_noise(_half_scan(scan_b, rng, "reference", min_points, min_volume_share, min_nodes), rng, noise)
+    source = _add_noise(_side(scan_a, rng, "source", min_points, min_volume_share, min_nodes), rng, noise)
+    reference = _add_noise(_side(scan_b, rng, "reference", min_points, min_volume_share, min_nodes), rng, noise)
     reference = geometry.transform_fragment(sample_transform(rng, transform), reference)
     if shuffle:
         source, reference = shuffle_nodes(source, rng), shuffle_nodes(reference, rng)
