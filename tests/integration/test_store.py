@@ -311,3 +311,23 @@ def test_empty_fragment_round_trips(store):
     ids, vecs = store.fragment_embeddings(stored.fragment_id, "v1")
     assert ids.shape == (0,) and vecs.shape == (0, D)
     assert [c.node_ids.size for c in store.changes_since(0, "v1")] == [0]
+
+
+def test_migrations_match_the_models(store):
+    """Alembic's head schema equals the ORM's tables (a models.py change without a migration fails)."""
+    from alembic.autogenerate import compare_metadata
+    from alembic.migration import MigrationContext
+
+    from sgalign_server.store.models import Base
+
+    with store.engine.connect() as conn:
+        diffs = compare_metadata(MigrationContext.configure(conn, opts={"compare_type": True}), Base.metadata)
+
+    def table_of(diff) -> str:  # noqa: ANN001 - an alembic diff tuple
+        obj = diff[1]
+        return getattr(obj, "name", "") if diff[0] == "remove_table" else getattr(getattr(obj, "table", None), "name", "")
+
+    # Tables whose ORM module this test run did not import are not the models' business.
+    diffs = [d for d in diffs if not (isinstance(d, tuple) and d[0] in ("remove_table", "remove_index")
+                                      and table_of(d) not in Base.metadata.tables)]
+    assert diffs == []
