@@ -216,3 +216,18 @@ def test_true_transform_maps_source_points_onto_reference_points(kind):
     assert checked > 0
     if kind == "so3":
         assert not geometry.is_yaw_only(p.T_ref_from_src)
+
+
+def test_box_noise_differs_between_the_two_sides():
+    scan = box_scan()
+    noisy = _pair(scan, 0, box_noise=0.02, transform="identity")
+    clean = _pair(scan, 0, transform="identity")
+
+    def whole_in_both(p, tol):
+        return [(p.source.node(s).box, p.reference.node(r).box) for s, r in p.correspondences
+                if all(np.abs(b.size - scan.node(s).box.size).max() <= tol for b in (p.source.node(s).box, p.reference.node(r).box))]
+
+    assert all(np.array_equal(a.center, b.center) for a, b in whole_in_both(clean, 0.0))
+    pairs = whole_in_both(noisy, 0.1)
+    assert pairs and all(0 < np.abs(a.center - b.center).max() < 0.2 for a, b in pairs)
+    assert clean.meta["box_noise"] == 0.0 and noisy.meta["box_noise"] == 0.02

@@ -15,7 +15,9 @@ From one whole scan (a :class:`Fragment`: synthetic, ScanNet layouts, point clou
 4. **Transform.** The reference is mapped by a random rigid transform ``T_ref_from_src``:
    ``"random"`` rotation about +z uniform in [0, 2pi) and translation uniform in [-2, 2] m per
    axis; ``"identity"``; ``"so3"`` a uniform rotation in SO(3) (boxes then become the
-   gravity-aligned boxes of their rotated corners). Optional Gaussian point noise (std metres).
+   gravity-aligned boxes of their rotated corners). Optional Gaussian point noise (``noise``, std
+   metres) and box noise (``box_noise``, std metres on every centre and size coordinate: two
+   robots never annotate one object identically), drawn independently for the two sub-scans.
 5. **Ground truth.** Node ids stay the scan's object ids, so the correspondences are ``(id, id)``
    for every id present in both sub-scans. Edges are restricted to surviving nodes. Each
    sub-scan's nodes come in a random order (``shuffle=True``): shared objects must not line up
@@ -37,7 +39,7 @@ from typing import Iterable, Sequence
 import numpy as np
 
 from sgalign_client import geometry
-from sgalign_client.fragment import Fragment, Node
+from sgalign_client.fragment import Box, Fragment, Node
 from sgalign_server.data.pairs import ScenePair
 from sgalign_server.data.regions import Slab, box_share_in, crop_node
 
@@ -116,15 +118,19 @@ def _sub_fragment(scan: Fragment, nodes: list[Node], role: str) -> Fragment:
                     attributes=attrs, limits=scan.limits)
 
 
-def _add_noise(fragment: Fragment, rng: np.random.Generator, noise: float) -> Fragment:
-    if noise <= 0.0:
+def _add_noise(fragment: Fragment, rng: np.random.Generator, noise: float, box_noise: float = 0.0) -> Fragment:
+    if noise <= 0.0 and box_noise <= 0.0:
         return fragment
     nodes = []
     for n in fragment.nodes:
-        if n.points is not None:
+        changes: dict[str, object] = {}
+        if noise > 0.0 and n.points is not None:
             jitter = rng.normal(0.0, noise, size=n.points.shape)
-            n = n.replace(points=(n.points.astype(np.float64) + jitter).astype(np.float32))
-        nodes.append(n)
+            changes["points"] = (n.points.astype(np.float64) + jitter).astype(np.float32)
+        if box_noise > 0.0 and n.box is not None:
+            changes["box"] = Box(center=n.box.center + rng.normal(0.0, box_noise, 3),
+                                 size=np.maximum(n.box.size + rng.normal(0.0, box_noise, 3), 0.01), yaw=n.box.yaw)
+        nodes.append(n.replace(**changes) if changes else n)
     return fragment.replace(nodes=tuple(nodes))
 
 
@@ -184,6 +190,7 @@ def _overlap(scan: Fragment, src_slab: Slab, ref_slab: Slab, src_ids: set[str], 
 
 
 def make_subscan_pair(scan: Fragment, rng: np.random.Generator, *, transform: str = "random", noise: float = 0.0,
+                      box_noise: float = 0.0,
                       min_points: int = DEFAULT_MIN_POINTS, min_volume_share: float = DEFAULT_MIN_VOLUME_SHARE,
                       overlap_range: tuple[float, float] = DEFAULT_OVERLAP_RANGE, min_nodes: int = 2,
                       tries: int = 4, shuffle: bool = True) -> ScenePair | None:
@@ -211,13 +218,13 @@ def make_subscan_pair(scan: Fragment, rng: np.random.Generator, *, transform: st
         if not shared or not (lo <= overlap <= hi):
             continue
         T = sample_transform(rng, transform)
-        source = _add_noise(source, rng, noise)
-        reference = geometry.transform_fragment(T, _add_noise(reference, rng, noise))
+        source = _add_noise(source, rng, noise, box_noise)
+        reference = geometry.transform_fragment(T, _add_noise(reference, rng, noise, box_noise))
         if shuffle:
             source, reference = shuffle_nodes(source, rng), shuffle_nodes(reference, rng)
         meta = {"overlap": overlap, "direction": [float(v) for v in src_slab.direction],
                 "cut_source": src_slab.hi, "cut_reference": ref_slab.lo, "transform": transform,
-                "noise": noise}
+                "noise": noise, "box_noise": box_noise}
         return ScenePair(source=source, reference=reference, correspondences=tuple((i, i) for i in shared),
                          overlap=True, T_ref_from_src=T, scan_id=scan_id_of(scan),
                          derived=_derived_letters(source) | _derived_letters(reference), meta=meta)
@@ -241,7 +248,7 @@ def _side(scan: Fragment, rng: np.random.Generator, role: str, min_points: int, 
 
 
 def make_negative_pair(scan_a: Fragment, scan_b: Fragment, rng: np.random.Generator, *, transform: str = "random",
-                       noise: float = 0.0, min_points: int = DEFAULT_MIN_POINTS,
+                       noise: float = 0.0, box_noise: float = 0.0, min_points: int = DEFAULT_MIN_POINTS,
                        min_volume_share: float = DEFAULT_MIN_VOLUME_SHARE, min_nodes: int = 2,
                        shuffle: bool = True) -> ScenePair:
     """A non-overlapping pair: the source side of a region split of ``scan_a`` against the
@@ -249,14 +256,14 @@ def make_negative_pair(scan_a: Fragment, scan_b: Fragment, rng: np.random.Genera
     ida, idb = scan_id_of(scan_a), scan_id_of(scan_b)
     if room_of(ida) == room_of(idb):
         raise ValueError(f"scan_b: a negative pair needs scans of two different rooms, got {ida!r} and {idb!r}")
-    source = _add_noise(_side(scan_a, rng, "source", min_points, min_volume_share, min_nodes), rng, noise)
-    reference = _add_noise(_side(scan_b, rng, "reference", min_points, min_volume_share, min_nodes), rng, noise)
+    source = _add_noise(_side(scan_a, rng, "source", min_points, min_volume_share, min_nodes), rng, noise, box_noise)
+    reference = _add_noise(_side(scan_b, rng, "reference", min_points, min_volume_share, min_nodes), rng, noise, box_noise)
     reference = geometry.transform_fragment(sample_transform(rng, transform), reference)
     if shuffle:
         source, reference = shuffle_nodes(source, rng), shuffle_nodes(reference, rng)
     return ScenePair(source=source, reference=reference, correspondences=(), overlap=False, T_ref_from_src=None,
                      scan_id=f"{ida}|{idb}", derived=_derived_letters(source) | _derived_letters(reference),
-                     meta={"overlap": 0.0, "transform": transform, "noise": noise})
+                     meta={"overlap": 0.0, "transform": transform, "noise": noise, "box_noise": box_noise})
 
 
 # -- many pairs ------------------------------------------------------------------------------------
@@ -313,6 +320,7 @@ def _with_derived(pair: ScenePair, letters: Sequence[str], rng: np.random.Genera
 
 def make_pairs(scans: Sequence[Fragment], n_pairs: int, seed: int, *, negatives: bool = True,
                transform: str = "random", derive: Iterable[str] = (), text=None, noise: float = 0.0,
+               box_noise: float = 0.0,
                min_points: int = DEFAULT_MIN_POINTS, min_volume_share: float = DEFAULT_MIN_VOLUME_SHARE,
                overlap_range: tuple[float, float] = DEFAULT_OVERLAP_RANGE, max_attempts: int | None = None,
                overwrite_derived: bool = False) -> list[ScenePair]:
@@ -335,7 +343,8 @@ def make_pairs(scans: Sequence[Fragment], n_pairs: int, seed: int, *, negatives:
     letters = parse_derive(derive)
     ordered = sorted(scans, key=scan_id_of)
     rng = np.random.default_rng(seed)
-    opts = dict(transform=transform, noise=noise, min_points=min_points, min_volume_share=min_volume_share)
+    opts = dict(transform=transform, noise=noise, box_noise=box_noise, min_points=min_points,
+                min_volume_share=min_volume_share)
     positives: list[ScenePair] = []
     attempts, limit = 0, (50 * n_pairs + 100) if max_attempts is None else max_attempts
     order = rng.permutation(len(ordered))
