@@ -44,6 +44,32 @@ class RetryPolicy:
 
 
 @dataclass(frozen=True)
+class ClientTls:
+    """TLS to the server: ``ca`` (PEM file of the CA that signed the server's certificate; empty =
+    the system roots); ``cert`` + ``key`` (PEM files) for mutual TLS; ``server_name`` overrides the
+    name checked against the server's certificate (default: the target's host)."""
+
+    ca: str = ""
+    cert: str = ""
+    key: str = ""
+    server_name: str = ""
+
+    def credentials(self) -> grpc.ChannelCredentials:
+        def read(path: str, what: str) -> bytes | None:
+            if not path:
+                return None
+            try:
+                with open(path, "rb") as f:
+                    return f.read()
+            except OSError as e:
+                raise ValueError(f"tls.{what}: cannot read {path!r}: {e.strerror}") from None
+
+        if bool(self.cert) != bool(self.key):
+            raise ValueError("tls: mutual TLS needs both cert and key")
+        return grpc.ssl_channel_credentials(read(self.ca, "ca"), read(self.key, "key"), read(self.cert, "cert"))
+
+
+@dataclass(frozen=True)
 class UnifiedGraph:
     """The pages of ``GetUnifiedGraph`` joined: every fused node and edge of a map."""
 
@@ -75,12 +101,13 @@ class MapClient:
         retry: the retry policy for idempotent calls.
         channel: an existing channel to use instead of opening one.
         max_receive_bytes: the largest reply accepted (default: the server's largest fragment).
+        tls: connect over TLS (or mutual TLS) instead of plaintext.
     """
 
     def __init__(self, target: str, *, token: str | None = None, timeout: float = 30.0,
                  max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES, chunk_bytes: int | None = None,
                  retry: RetryPolicy = RetryPolicy(), channel: grpc.Channel | None = None,
-                 max_receive_bytes: int = DEFAULT_MAX_RECEIVE_BYTES):
+                 max_receive_bytes: int = DEFAULT_MAX_RECEIVE_BYTES, tls: ClientTls | None = None):
         if chunk_bytes is None:
             chunk_bytes = min(1024 * 1024, max_message_bytes // 2)
         if chunk_bytes < 1 or chunk_bytes >= max_message_bytes:
@@ -88,11 +115,18 @@ class MapClient:
         self.target, self.timeout, self.retry = target, float(timeout), retry
         self.max_message_bytes, self.chunk_bytes = int(max_message_bytes), int(chunk_bytes)
         self._metadata = (("authorization", f"Bearer {token}"),) if token else ()
-        self._channel = channel or grpc.insecure_channel(target, options=[
+        options = [
             ("grpc.max_send_message_length", self.max_message_bytes),
             ("grpc.max_receive_message_length", max(int(max_receive_bytes), self.max_message_bytes)),
-        ])
-        self._owns_channel = channel is None
+        ]
+        if channel is None and tls is not None:
+            if tls.server_name:
+                options.append(("grpc.ssl_target_name_override", tls.server_name))
+            channel = grpc.secure_channel(target, tls.credentials(), options=options)
+            self._owns_channel = True
+        else:
+            self._owns_channel = channel is None
+        self._channel = channel or grpc.insecure_channel(target, options=options)
         self._stub = pb_grpc.MapServiceStub(self._channel)
 
     def close(self) -> None:

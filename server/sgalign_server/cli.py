@@ -16,6 +16,7 @@ COMMAND_MODULES: list[str] = [
     "sgalign_server.commands.reindex",
     "sgalign_server.commands.evaluate",
     "sgalign_server.commands.train",
+    "sgalign_server.commands.token",
 ]
 
 

@@ -4,11 +4,13 @@ from __future__ import annotations
 
 import argparse
 
-from sgalign_client.client import MapClient
+from sgalign_client.client import ClientTls, MapClient
 
 
 def connect(args: argparse.Namespace) -> MapClient:
-    return MapClient(args.server, token=args.token, timeout=args.timeout)
+    ca, cert, key = (getattr(args, n, None) or "" for n in ("tls_ca", "tls_cert", "tls_key"))
+    tls = ClientTls(ca=ca, cert=cert, key=key) if (ca or cert or key) else None
+    return MapClient(args.server, token=args.token, timeout=args.timeout, tls=tls)
 
 
 def add_json_flag(p: argparse.ArgumentParser) -> None:

@@ -24,6 +24,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="unary message limit (default 4 MiB); bigger fragments come by UploadFragmentStream")
     p.add_argument("--overlap-threshold", type=float, default=None,
                    help="alignment score at which fragments overlap (default: the model's calibrated value, else 0.4)")
+    from sgalign_server.service.security import add_serve_arguments
+
+    add_serve_arguments(p)  # --auth, --insecure, --tls-*, --metrics-port, --max-* limits
     p.add_argument("--json-logs", action="store_true", help="every log line as JSON (request lines are JSON anyway)")
     p.set_defaults(func=run)
 

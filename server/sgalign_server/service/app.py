@@ -96,6 +96,8 @@ class MapServer:
         try:
             self.maps.index.save(self.settings.snapshot_path)
         finally:
+            if getattr(self, "security", None) is not None:
+                self.security.close()
             self.maps.store.close()
         log.info("stopped")
 
@@ -125,7 +127,15 @@ def create_server(settings: Settings, encoder: FragmentEncoder | None = None,
     except BaseException:
         store.close()
         raise
-    maps = Maps(store, index, encoder, MapsConfig(overlap_threshold=overlap_threshold_of(encoder, settings.overlap_threshold)))
+    maps = Maps(store, index, encoder, MapsConfig(overlap_threshold=overlap_threshold_of(encoder, settings.overlap_threshold),
+                                                  max_top_k=settings.request_limits.max_top_k))
+    from sgalign_server.service import security, tls
+
+    try:  # auth, metrics, request limits; the loopback rule (service/security.py)
+        guard = security.install(settings, store, maps)
+    except BaseException:
+        store.close()
+        raise
     options = [
         ("grpc.max_receive_message_length", settings.max_message_bytes),
         # replies may be as large as a streamed upload (GetFragment of a big fragment)
@@ -133,7 +143,7 @@ def create_server(settings: Settings, encoder: FragmentEncoder | None = None,
         ("grpc.so_reuseport", 0),
     ]
     server = grpc.server(futures.ThreadPoolExecutor(max_workers=settings.workers, thread_name_prefix="rpc"),
-                         options=options, interceptors=list(interceptors))
+                         options=options, interceptors=[*guard.interceptors, *interceptors])
     map_service_pb2_grpc.add_MapServiceServicer_to_server(
         MapServicer(maps, ServiceLimits(settings.limits, settings.max_stream_bytes)), server)
     health_servicer = health.HealthServicer(experimental_non_blocking=True)
@@ -142,12 +152,15 @@ def create_server(settings: Settings, encoder: FragmentEncoder | None = None,
         health_servicer.set(name, health_pb2.HealthCheckResponse.NOT_SERVING)
     reflection.enable_server_reflection((SERVICE_NAME, health.SERVICE_NAME, reflection.SERVICE_NAME), server)
     address = f"{settings.host}:{settings.port}"
-    port = server.add_insecure_port(address)
+    port = tls.bind(server, address, settings.security.tls)
     if port == 0:
+        guard.close()
         store.close()
         raise RuntimeError(f"could not bind {address}")
     log.info("bound %s:%d (store %s, %d workers)", settings.host, port, _redact(settings.db_url), settings.workers)
-    return MapServer(server, health_servicer, maps, settings), port
+    map_server = MapServer(server, health_servicer, maps, settings)
+    map_server.security = guard  # metrics_port, metrics, authenticator; closed by stop()
+    return map_server, port
 
 
 def _redact(url: str) -> str:

@@ -38,6 +38,8 @@ class Settings:
         max_message_bytes: the unary message limit both ways; bigger fragments use the stream.
         max_stream_bytes: the largest serialized fragment a stream may carry.
         limits: per-fragment size limits (nodes, points, strings, ...).
+        request_limits: bounds of a request's own numbers (top_k, max_results, page_size, ...).
+        security: auth mode, --insecure, TLS files, metrics endpoint (service/security.py).
         overlap_threshold: the alignment score at which fragments overlap; None = the model's
             calibrated value (or 0.4, SGAligner's, when it has none).
         grace_s: seconds in-flight calls get to finish on shutdown.
@@ -60,6 +62,8 @@ class Settings:
     grace_s: float = 10.0
     index_snapshot: str = ""
     faiss_threads: int = 1
+    request_limits: "RequestLimits" = field(default_factory=lambda: _default_request_limits())
+    security: "Security" = field(default_factory=lambda: _default_security())
 
     @property
     def db_url(self) -> str:
@@ -96,9 +100,27 @@ class Settings:
             raise ValueError(f"--port: {port} is not a TCP port")
         if workers < 1:
             raise ValueError(f"--workers: must be >= 1, got {workers}")
-        max_message = getattr(args, "max_message_bytes", None) or cls.max_message_bytes
+        from sgalign_server.service.limits import limits_from_args
+        from sgalign_server.service.security import security_from_args
+
+        limits, request_limits, sizes = limits_from_args(args, environ)
+        max_message = sizes.get("max_message_bytes", cls.max_message_bytes)
         return cls(
+            limits=limits, request_limits=request_limits, security=security_from_args(args, environ),
+            max_stream_bytes=sizes.get("max_stream_bytes", cls.max_stream_bytes),
             data_dir=Path(pick("data_dir", str(cls.data_dir))), db=pick("db", ""), host=pick("host", cls.host),
             port=port, workers=workers, model=pick("model", ""), max_message_bytes=int(max_message),
             overlap_threshold=getattr(args, "overlap_threshold", None),
         )
+
+
+def _default_request_limits():  # noqa: ANN202 - see sgalign_server.service.limits
+    from sgalign_server.service.limits import RequestLimits
+
+    return RequestLimits()
+
+
+def _default_security():  # noqa: ANN202 - see sgalign_server.service.security
+    from sgalign_server.service.security import Security
+
+    return Security()
