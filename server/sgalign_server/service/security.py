@@ -2,8 +2,8 @@
 
 :class:`Security` is one frozen value inside :class:`~sgalign_server.service.settings.Settings`;
 :func:`add_serve_arguments` adds its flags to ``sgalign-server serve``; :func:`install` builds the
-interceptors of one server (metrics first, so it also counts what auth and limits reject; then
-auth; then request limits), checks the loopback rule before the port is bound, and starts the
+interceptors of one server (metrics first, so it also counts what the others reject; then the
+decoding of request bytes; then auth; then request limits), checks the loopback rule before the port is bound, and starts the
 metrics endpoint.
 """
 
@@ -19,6 +19,7 @@ from typing import Mapping
 import grpc
 
 from sgalign_server.service.auth import AuthInterceptor, AuthMode, Authenticator, check_bind
+from sgalign_server.service.decoding import DecodingInterceptor
 from sgalign_server.service.limits import RequestLimitsInterceptor, add_limit_arguments
 from sgalign_server.service.metrics import MetricsInterceptor, ServerMetrics, TimedEncoder
 from sgalign_server.service.tls import ServerTls
@@ -129,6 +130,7 @@ def install(settings, store, maps) -> Installed:  # noqa: ANN001 - Settings, Sto
     limits = getattr(settings, "request_limits", None)
     interceptors: list[grpc.ServerInterceptor] = [
         MetricsInterceptor(metrics),
+        DecodingInterceptor(),
         AuthInterceptor(authenticator, AccessPolicy(functools.partial(fragment_maps, store.engine)), sec.insecure),
     ]
     if limits is not None:

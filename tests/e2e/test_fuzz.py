@@ -1,0 +1,43 @@
+"""Property-based fuzzing of every RPC against a real server (SQLite in tmp_path): random and
+malformed requests (also raw bytes) get only documented status codes, the store is unchanged by
+every rejected call, and the server keeps serving. 300 calls here; benchmarks/fuzz_rpc.py runs
+10,000."""
+
+from __future__ import annotations
+
+import grpc
+from grpc_health.v1 import health_pb2, health_pb2_grpc
+from hypothesis import HealthCheck, given, settings
+
+from sgalign.v1 import map_service_pb2 as pb
+
+from fuzz_cases import KIND, FuzzTally, cases, run_case
+from map_fixtures import running_server, sqlite_settings
+
+CALLS = 300
+
+
+def test_fuzz_every_rpc(tmp_path, baseline_encoder) -> None:  # noqa: ANN001
+    tally = FuzzTally()
+    with running_server(sqlite_settings(tmp_path / "data"), baseline_encoder) as r:
+        channel = grpc.insecure_channel(r.target)
+        store = r.server.maps.store
+
+        @settings(max_examples=CALLS, deadline=None, database=None, derandomize=True,
+                  suppress_health_check=list(HealthCheck))
+        @given(cases())
+        def fuzz(case) -> None:  # noqa: ANN001
+            run_case(channel, store, case, tally)
+
+        fuzz()
+        health = health_pb2_grpc.HealthStub(channel).Check(health_pb2.HealthCheckRequest(), timeout=10)
+        assert health.status == health_pb2.HealthCheckResponse.SERVING
+        assert pb.ListMapsResponse.FromString(channel.unary_unary("/sgalign.v1.MapService/ListMaps")(
+            b"", timeout=10)) is not None
+        channel.close()
+    assert tally.calls >= CALLS * 0.9
+    methods = {m for m, _ in tally.codes}
+    assert methods == set(KIND), f"not fuzzed: {set(KIND) - methods}"
+    assert any(code == "OK" for _, code in tally.codes), "some random calls should succeed"
+    assert not tally.unexpected, tally.unexpected[:10]
+    assert not tally.store_changed, tally.store_changed[:10]
