@@ -32,10 +32,10 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--token", default=os.environ.get("SGALIGN_TOKEN"), help="API token (env SGALIGN_TOKEN)")
     ap.add_argument("--tls-ca", default=os.environ.get("SGALIGN_TLS_CA"),
                     help="connect over TLS, trusting this PEM CA (env SGALIGN_TLS_CA)")
-    ap.add_argument("--tls-cert", default=os.environ.get("SGALIGN_TLS_CERT"),
-                    help="client certificate (PEM) for mutual TLS (env SGALIGN_TLS_CERT)")
-    ap.add_argument("--tls-key", default=os.environ.get("SGALIGN_TLS_KEY"),
-                    help="client private key (PEM) for mutual TLS (env SGALIGN_TLS_KEY)")
+    ap.add_argument("--tls-cert", default=os.environ.get("SGALIGN_TLS_CLIENT_CERT"),
+                    help="client certificate (PEM) for mutual TLS (env SGALIGN_TLS_CLIENT_CERT)")
+    ap.add_argument("--tls-key", default=os.environ.get("SGALIGN_TLS_CLIENT_KEY"),
+                    help="client private key (PEM) for mutual TLS (env SGALIGN_TLS_CLIENT_KEY)")
     ap.add_argument("--timeout", type=float, default=30.0, help="deadline per call in seconds (default %(default)s)")
     sub = ap.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for name in COMMAND_MODULES:

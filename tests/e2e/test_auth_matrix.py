@@ -235,6 +235,13 @@ def test_auth_matrix(world: World) -> None:
     assert successes == sum(_expected(c, least, na) == grpc.StatusCode.OK for _, least, na, _ in CALLS for c in CALLERS)
 
 
+def test_every_rpc_has_an_access_rule() -> None:
+    """A new RPC must get a role in auth.REQUIRED_ROLE, a rule in access.py and a row in CALLS."""
+    from sgalign_server.service.auth import REQUIRED_ROLE
+
+    assert set(pb.DESCRIPTOR.services_by_name["MapService"].methods_by_name) == set(REQUIRED_ROLE)
+
+
 def test_planted_data_would_show_without_tenancy(world: World) -> None:
     """The control: an every-map reader's unscoped queries do find bravo, so the matrix can fail."""
     md = _md(world.tokens["everything_reader"])
@@ -242,7 +249,6 @@ def test_planted_data_would_show_without_tenancy(world: World) -> None:
     assert _leaks([match], world, BRAVO)
     listing = world.stub.ListFragments(pb.ListFragmentsRequest(), metadata=md, timeout=30)
     assert {f.map_id for f in listing.fragments} == {ALPHA, BRAVO}
-    assert world.stub.UploadFragment.with_call  # (reader: uploads are refused)
     with pytest.raises(grpc.RpcError) as err:
         _upload_unary(world, md)
     assert err.value.code() == grpc.StatusCode.PERMISSION_DENIED

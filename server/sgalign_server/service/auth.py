@@ -37,7 +37,8 @@ log = logging.getLogger("sgalign_server.auth")
 SERVICE_PREFIX = "/sgalign.v1.MapService/"
 REQUEST_ID_KEY = "x-request-id"
 
-#: The least role each RPC needs: readers read, writers add, admins delete.
+#: The least role each RPC needs: readers read, writers add, admins delete. An RPC missing here
+#: (and from access.py's rules) is refused to every token but an admin of every map ("*").
 REQUIRED_ROLE: dict[str, Role] = {
     "UploadFragment": Role.writer,
     "UploadFragmentStream": Role.writer,
@@ -184,7 +185,7 @@ class AuthInterceptor(grpc.ServerInterceptor):
         info = self.authenticator.verify(text) if text else None
         if info is None:
             raise _Abort(grpc.StatusCode.UNAUTHENTICATED, "invalid or revoked API token")
-        needed = REQUIRED_ROLE[method]
+        needed = REQUIRED_ROLE.get(method, Role.admin)  # an RPC without a rule: admins of "*" only (access.py)
         if info.role < needed:
             raise _Abort(grpc.StatusCode.PERMISSION_DENIED, f"{method} needs the {needed.name} role; token "
                          f"{info.token_id} is {info.role.name} of map {info.map_id!r}")
@@ -204,8 +205,8 @@ class AuthInterceptor(grpc.ServerInterceptor):
     def intercept_service(self, continuation, handler_call_details):  # noqa: ANN001, ANN201
         handler = continuation(handler_call_details)
         full = handler_call_details.method
-        if handler is None or not full.startswith(SERVICE_PREFIX) or full[len(SERVICE_PREFIX):] not in REQUIRED_ROLE:
-            return handler
+        if handler is None or not full.startswith(SERVICE_PREFIX):
+            return handler  # health, reflection: open
         method = full[len(SERVICE_PREFIX):]
         policy, guard = self.policy, self._guard
 
