@@ -1,0 +1,169 @@
+"""One map's merge state, updated fragment by fragment (issue 5: poses, clusters, the unified graph).
+
+:class:`MapState` holds a map's fragments (with their node embeddings), the verified links between
+them, and derives from those the poses (:func:`~sgalign_server.matching.poses.solve_poses`) and the
+clusters (:func:`~sgalign_server.matching.merge.cluster_nodes`). It is pure domain: no store, no
+lock; the service keeps one per map behind a per-map lock and rebuilds it from the store on start.
+
+Order independence: a new fragment is verified against every stored fragment whose symmetric
+alignment score (the larger of the two directions) reaches ``candidate_score`` (capped at
+``max_candidates``, best first), and each pair is always verified in one direction, from the
+fragment with the smaller ``order_key`` (a content-derived key) to the other. So the set of links,
+and with it the clusters, does not depend on the upload order; only the map frame does (the first
+fragment anchors it).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from sgalign_client.fragment import Fragment
+from sgalign_client.geometry import invert
+from sgalign_server.matching.box_registration import NodeGeometry, node_geometry
+from sgalign_server.matching.merge import NodeLink, NodeRef, UnifiedGraph, build_unified_graph, cluster_nodes
+from sgalign_server.matching.metrics import alignment_score
+from sgalign_server.matching.poses import MapPoses, PoseConfig, PoseLink, solve_poses
+from sgalign_server.matching.similarity import cosine_similarity
+from sgalign_server.matching.verify import Verification, VerifyConfig, verify_pair
+
+
+@dataclass(frozen=True)
+class MergeConfig:
+    """Knobs of :class:`MapState`."""
+
+    candidate_score: float = 0.3  # symmetric alignment score a stored fragment needs to be verified
+    max_candidates: int = 16  # stored fragments verified per upload (best scores first)
+    voxel: float = 0.02  # metres, fused point clouds
+    verify: VerifyConfig = field(default_factory=VerifyConfig)
+    poses: PoseConfig = field(default_factory=PoseConfig)
+
+
+@dataclass(frozen=True)
+class PairLink:
+    """A verified overlap between two fragments (``source`` has the smaller order key)."""
+
+    source: str
+    reference: str
+    verification: Verification
+
+
+@dataclass(frozen=True)
+class Placement:
+    """What an upload learns: its pose ``T_frame_from_fragment`` float64 (4, 4) in the frame of
+    component ``component`` (0 = the map frame), and the fragments it was verified against."""
+
+    fragment: str
+    pose: np.ndarray
+    component: int
+    in_map_frame: bool
+    links: tuple[PairLink, ...]
+
+
+@dataclass
+class _Entry:
+    fragment: Fragment
+    vectors: np.ndarray
+    geometry: NodeGeometry
+    order_key: str
+
+
+class MapState:
+    """The merge state of one map (not thread-safe: the caller serialises writes)."""
+
+    def __init__(self, config: MergeConfig = MergeConfig()):
+        self.config = config
+        self._entries: dict[str, _Entry] = {}  # insertion order = upload order
+        self._links: dict[tuple[str, str], PairLink] = {}
+        self._poses: MapPoses | None = None
+
+    # -- writes -------------------------------------------------------------------------------
+    def add(self, name: str, fragment: Fragment, vectors: np.ndarray, order_key: str | None = None) -> Placement:
+        """Add a fragment with its node embeddings float32 (N, D); verify it against the map."""
+        if name in self._entries:
+            raise ValueError(f"fragment {name!r} is already in the map")
+        entry = _Entry(fragment, np.asarray(vectors, dtype=np.float32), node_geometry(fragment), order_key or name)
+        new_links = []
+        for other in self._candidates(entry):
+            link = self._verify(name, entry, other)
+            if link is not None:
+                self._links[(link.source, link.reference)] = link
+                new_links.append(link)
+        self._entries[name] = entry
+        self._poses = None
+        placed = self.poses()
+        return Placement(name, np.asarray(placed.poses[name]), placed.components[name],
+                         placed.in_map_frame(name), tuple(new_links))
+
+    def remove(self, names: list[str] | tuple[str, ...]) -> None:
+        """Drop fragments and their links (clusters and poses are rebuilt from what is left)."""
+        gone = set(names)
+        for n in gone:
+            self._entries.pop(n, None)
+        self._links = {k: v for k, v in self._links.items() if not (set(k) & gone)}
+        self._poses = None
+
+    # -- reads --------------------------------------------------------------------------------
+    @property
+    def fragments(self) -> list[str]:
+        return list(self._entries)
+
+    @property
+    def links(self) -> list[PairLink]:
+        return [self._links[k] for k in sorted(self._links)]
+
+    def fragment(self, name: str) -> Fragment:
+        return self._entries[name].fragment
+
+    def poses(self) -> MapPoses:
+        """Every fragment's pose, recomputed (with the pose-graph optimisation) after a change."""
+        if self._poses is None:
+            pose_links = []
+            for lk in self.links:
+                reg = lk.verification.registration
+                pose_links.append(PoseLink(lk.source, lk.reference, np.asarray(reg.T), max(lk.verification.evidence, 1e-3)))
+            self._poses = solve_poses(self.fragments, pose_links, self.config.poses)
+        return self._poses
+
+    def node_links(self) -> list[NodeLink]:
+        out = []
+        for lk in self.links:
+            for m in lk.verification.verified:
+                out.append(NodeLink(NodeRef(lk.source, m.source), NodeRef(lk.reference, m.reference), m.similarity))
+        return out
+
+    def clusters(self) -> list[tuple[NodeRef, ...]]:
+        return cluster_nodes({k: len(e.fragment.nodes) for k, e in self._entries.items()}, self.node_links())
+
+    def unified_graph(self, fuse_geometry: bool = True) -> UnifiedGraph:
+        placed = self.poses()
+        return build_unified_graph({k: e.fragment for k, e in self._entries.items()}, placed.poses,
+                                   placed.components, self.node_links(), voxel=self.config.voxel,
+                                   fuse_geometry=fuse_geometry)
+
+    # -- internals ----------------------------------------------------------------------------
+    def _candidates(self, entry: _Entry) -> list[str]:
+        scored = []
+        for name, other in self._entries.items():
+            if not len(entry.vectors) or not len(other.vectors):
+                continue
+            s = max(alignment_score(entry.vectors, other.vectors), alignment_score(other.vectors, entry.vectors))
+            if s >= self.config.candidate_score:
+                scored.append((-s, other.order_key, name))
+        return [name for _, _, name in sorted(scored)[: self.config.max_candidates]]
+
+    def _verify(self, name: str, entry: _Entry, other_name: str) -> PairLink | None:
+        other = self._entries[other_name]
+        (a, ea), (b, eb) = sorted([(name, entry), (other_name, other)], key=lambda x: (x[1].order_key, x[0]))
+        sim = cosine_similarity(ea.vectors, eb.vectors)
+        v = verify_pair(ea.fragment, eb.fragment, sim, self.config.verify, src_embeddings=ea.vectors,
+                        ref_embeddings=eb.vectors, src_geometry=ea.geometry, ref_geometry=eb.geometry)
+        return PairLink(a, b, v) if v.overlaps else None
+
+
+def relative_pose(poses: MapPoses, a: str, b: str) -> np.ndarray | None:
+    """float64 (4, 4) ``T_b_from_a`` when both fragments share a component, else None."""
+    if poses.components[a] != poses.components[b]:
+        return None
+    return invert(np.asarray(poses.poses[b])) @ np.asarray(poses.poses[a])
