@@ -29,11 +29,12 @@ sys.path.insert(0, str(REPO / "tests" / "e2e"))
 from fuzz_cases import KIND, FuzzTally, cases, run_case  # noqa: E402
 
 
-def start_server(data_dir: Path) -> tuple[subprocess.Popen, int]:
+def start_server(data_dir: Path, log_path: str | None) -> tuple[subprocess.Popen, int]:
+    log = open(log_path, "w") if log_path else subprocess.DEVNULL  # noqa: SIM115 - lives as long as the server
     proc = subprocess.Popen(
         [sys.executable, "-m", "sgalign_server.cli", "--log-level", "WARNING", "serve", "--data-dir", str(data_dir),
          "--port", "0", "--model", "baseline", "--workers", "4"],
-        stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True, env={**os.environ, "OMP_NUM_THREADS": "1"})
+        stdout=subprocess.PIPE, stderr=log, text=True, env={**os.environ, "OMP_NUM_THREADS": "1"})
     line = proc.stdout.readline()
     if "listening on" not in line:
         proc.kill()
@@ -46,6 +47,7 @@ def main() -> int:
     ap.add_argument("--calls", type=int, default=10_000)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--json", default=None, help="write the figures to this file")
+    ap.add_argument("--server-log", default=None, help="write the server's log (WARNING and up) to this file")
     args = ap.parse_args()
 
     from grpc_health.v1 import health_pb2, health_pb2_grpc
@@ -55,7 +57,7 @@ def main() -> int:
 
     with tempfile.TemporaryDirectory() as tmp:
         data = Path(tmp) / "data"
-        proc, port = start_server(data)
+        proc, port = start_server(data, args.server_log)
         channel = grpc.insecure_channel(f"127.0.0.1:{port}")
         store = Store.open(Store.sqlite_url(data))
         tally = FuzzTally()

@@ -376,7 +376,7 @@ def parse_fragment_id(value: str | int, field_path: str) -> int:
     text = str(value).strip()
     if not text:
         raise ValidationError(field_path, "must not be empty")
-    if not text.isdigit() or len(text) > 18:
+    if not (text.isascii() and text.isdigit()) or len(text) > 18:
         raise NotFound(f"{field_path}: no fragment {str(value)[:40]!r}")
     return int(text)
 

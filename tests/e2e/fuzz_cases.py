@@ -47,7 +47,7 @@ doubles = st.one_of(st.floats(), st.sampled_from([math.nan, math.inf, -math.inf,
 names = st.one_of(st.sampled_from(["lab", "map1", "robot1", "r2", "", " ", "\t", "a/b", "ünï", LONG]),
                   st.text(max_size=20), st.text(alphabet=st.characters(codec="utf-8"), max_size=8))
 maps = st.sampled_from(["lab", "map1", "", "other"])
-ids = st.one_of(st.integers(0, 60).map(str), st.sampled_from(["", "-1", "1e3", " 7", "9" * 30, "abc", "0x10"]),
+ids = st.one_of(st.integers(0, 60).map(str), st.sampled_from(["", "-1", "1e3", " 7", "9" * 30, "abc", "0x10", "²", "٣", "1²"]),
                 st.text(max_size=12))
 counts = st.one_of(st.integers(0, 40), st.sampled_from(HUGE))
 

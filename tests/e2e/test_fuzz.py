@@ -41,3 +41,16 @@ def test_fuzz_every_rpc(tmp_path, baseline_encoder) -> None:  # noqa: ANN001
     assert any(code == "OK" for _, code in tally.codes), "some random calls should succeed"
     assert not tally.unexpected, tally.unexpected[:10]
     assert not tally.store_changed, tally.store_changed[:10]
+
+
+def test_non_ascii_digit_ids_are_not_found(server) -> None:  # noqa: ANN001
+    """Found by the fuzzer: "²".isdigit() is True but int("²") fails (was INTERNAL)."""
+    for text in ("²", "٣", "1²"):
+        for call in (lambda: server.client.get_fragment(text), lambda: server.client.delete_fragment(text),
+                     lambda: server.client.align(text, "1")):
+            try:
+                call()
+            except grpc.RpcError as e:
+                assert e.code() == grpc.StatusCode.NOT_FOUND, (text, e.code(), e.details())
+            else:
+                raise AssertionError(f"{text!r} was accepted as a fragment id")

@@ -36,7 +36,7 @@ class LeakDetected(Exception):
 
 def _fragment_int(value: str) -> int | None:
     text = str(value).strip()
-    return int(text) if text.isdigit() and len(text) <= 18 else None
+    return int(text) if text.isascii() and text.isdigit() and len(text) <= 18 else None
 
 
 class AccessPolicy:
