@@ -64,3 +64,23 @@ def test_authenticator_modes_and_cache(tmp_path: Path) -> None:
     assert cached.verify(new.text) is not None  # within its cache time the old answer stands
     assert not auto.enabled()
     engine.dispose()
+
+
+def test_serve_security_flags_and_environment(tmp_path: Path) -> None:
+    from sgalign_server.cli import build_parser
+    from sgalign_server.service.settings import Settings
+
+    def settings(argv: list[str], env: dict[str, str]):  # noqa: ANN202
+        return Settings.from_args(build_parser().parse_args(["serve", "--data-dir", str(tmp_path), *argv]), env)
+
+    s = settings(["--auth", "required", "--tls-cert", "c.pem", "--metrics-port", "9100"],
+                 {"SGALIGN_TLS_KEY": "k.pem", "SGALIGN_INSECURE": "1", "SGALIGN_TLS_CERT": "env.pem"})
+    sec = s.security
+    assert sec.auth is AuthMode.required and sec.insecure and sec.metrics_port == 9100
+    assert (sec.tls.cert, sec.tls.key, sec.tls.client_ca) == ("c.pem", "k.pem", "") and not sec.tls.mutual
+    d = settings([], {}).security
+    assert d.auth is AuthMode.auto and not d.insecure and d.metrics_port is None and not d.tls.enabled
+    assert settings(["--insecure"], {}).security.insecure
+    for argv, env in ((["--metrics-port", "70000"], {}), ([], {"SGALIGN_AUTH": "maybe"})):
+        with pytest.raises(ValueError, match="--metrics-port|--auth"):
+            settings(argv, env)
