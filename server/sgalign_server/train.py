@@ -150,6 +150,7 @@ class PreparedPair:
     ref: FragmentTensors
     anchors: torch.Tensor
     name: str
+    scan: str = ""
 
 
 def anchor_rows(pair: ScenePair) -> np.ndarray:
@@ -169,12 +170,14 @@ def embed_all_strings(pairs: Sequence[ScenePair], text: TextEncoder, cache_file:
     log.info("text: %d distinct strings, %d cached, %d to encode", len(strings), len(strings) - len(missing), len(missing))
     if missing:
         t0 = time.perf_counter()
-        vecs = text._forward(missing)
-        known.update(zip(missing, vecs))
+        chunk = 8192  # the cache is written after each chunk, so an interrupted run keeps its work
+        for i in range(0, len(missing), chunk):
+            part = missing[i:i + chunk]
+            known.update(zip(part, text._forward(part)))
+            if cache_file is not None:
+                keys = sorted(known)
+                save_disk_cache(cache_file, keys, np.stack([known[k] for k in keys]))
         log.info("text: encoded %d strings in %.1f s", len(missing), time.perf_counter() - t0)
-        if cache_file is not None:
-            keys = sorted(known)
-            save_disk_cache(cache_file, keys, np.stack([known[k] for k in keys]))
     return {s: known[s] for s in strings}
 
 
@@ -189,7 +192,7 @@ def prepare_pairs(pairs: Sequence[ScenePair], cfg: TrainConfig, table: dict[str,
         if train and len(a) == 0:
             continue
         out.append(PreparedPair(featurize(p.source, m, table, kp, km), featurize(p.reference, m, table, kp, km),
-                                torch.as_tensor(a), name))
+                                torch.as_tensor(a), name, p.scan_id))
     return out
 
 
@@ -373,19 +376,26 @@ def train(cfg: TrainConfig, out: Path, *, data_root: Path | None = None, resume:
             for g in opt.param_groups:
                 g["lr"] = _lr_at(step, total_steps, cfg)
             opt.zero_grad(set_to_none=True)
-            total = 0.0
+            outs = []
             for idx in batch:
                 pp = prepared[idx]
                 src, ms = augment(pp.src, cfg, gen)
                 ref, mr = augment(pp.ref, cfg, gen)
-                o_s = model(src.to(dev), ms.to(dev))
-                o_r = model(ref.to(dev), mr.to(dev))
+                outs.append((model(src.to(dev), ms.to(dev)), model(ref.to(dev), mr.to(dev)), pp))
+            loss = torch.zeros((), device=dev)
+            for k, (o_s, o_r, pp) in enumerate(outs):
+                extra = None
+                if cfg.batch_negatives and len(outs) > 1:
+                    # nodes of the batch's other scans: a wall here must not match a wall there
+                    others = [o["joint"][o["mask"].any(1)] for j, (a, b, q) in enumerate(outs)
+                              if j != k and q.scan != pp.scan for o in (a, b)]
+                    extra = torch.cat(others) if others else None
                 terms = alignment_terms(o_s, o_r, pp.anchors.to(dev), mods, cfg.model.icl_temperature,
-                                        cfg.model.ial_temperature)
-                loss = weighting(terms) / len(batch)
-                if loss.requires_grad:
-                    loss.backward()
-                total += float(loss.detach())
+                                        cfg.model.ial_temperature, extra)
+                loss = loss + weighting(terms) / len(outs)
+            if loss.requires_grad:
+                loss.backward()
+            total = float(loss.detach())
             torch.nn.utils.clip_grad_norm_(params, 5.0)
             opt.step()
             step += 1

@@ -20,6 +20,17 @@ from sgalign_server.model.text_encoder import TextEncoder
 SMALL = ModelConfig(dim=32, head_hidden=32, fusion_hidden=32, point_widths=(16, 32), p_points=64, m_points=128,
                     gat_hidden=16)
 
+@pytest.fixture(autouse=True, scope="module")
+def _one_thread():
+    """One torch thread: on the shared 2-core machine two threads spin against other jobs."""
+    import torch as _torch
+
+    before = _torch.get_num_threads()
+    _torch.set_num_threads(1)
+    yield
+    _torch.set_num_threads(before)
+
+
 
 def make_fragment(n: int = 8, seed: int = 0) -> Fragment:
     """Hand-made objects with all five modalities and a few edges."""

@@ -154,3 +154,12 @@ def test_uncertainty_weighting_skips_missing_terms():
     w = UncertaintyWeighting(["a", "b"])
     total = w({"a": torch.tensor(2.0), "b": None})
     assert math.isclose(float(total), 2.0)
+
+
+def test_icl_extra_negatives_from_other_scenes_raise_the_loss():
+    e = torch.nn.functional.normalize(torch.randn(6, 16), dim=1)
+    anchors = torch.tensor([[0, 0], [1, 1]])
+    base = icl_loss(e, e.clone(), anchors)
+    far = icl_loss(e, e.clone(), anchors, extra=-e[:2])
+    near = icl_loss(e, e.clone(), anchors, extra=e[:2].clone())  # a look-alike in another scene
+    assert float(far) < float(near) and float(base) <= float(near)

@@ -19,6 +19,17 @@ TINY = TrainConfig(epochs=1, synthetic_scenes=2, synthetic_pairs=3, scannet_scan
                    val_synthetic_scenes=1, val_synthetic_pairs=1, batch_pairs=2, warmup_steps=1,
                    train_p_points=32, train_m_points=32, model=SMALL)
 
+@pytest.fixture(autouse=True, scope="module")
+def _one_thread():
+    """One torch thread: on the shared 2-core machine two threads spin against other jobs."""
+    import torch as _torch
+
+    before = _torch.get_num_threads()
+    _torch.set_num_threads(1)
+    yield
+    _torch.set_num_threads(before)
+
+
 
 @pytest.fixture
 def cache(tmp_path, monkeypatch):

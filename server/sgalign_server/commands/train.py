@@ -4,9 +4,15 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import os
 import shlex
 import sys
 from pathlib import Path
+
+#: The data derivers iterate over sets of strings, whose order follows Python's per-process hash
+#: seed: the same --seed would give other referrals (and other weights) in every run. Training
+#: therefore always runs with a fixed hash seed (re-executing itself once when it is not set).
+HASH_SEED = "0"
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -28,6 +34,9 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    if os.environ.get("PYTHONHASHSEED") != HASH_SEED:
+        env = dict(os.environ, PYTHONHASHSEED=HASH_SEED)
+        os.execve(sys.executable, [sys.executable, "-m", "sgalign_server.cli", *sys.argv[1:]], env)
     from sgalign_server.train import load_train_config, train
 
     cfg = load_train_config(args.config)
@@ -40,7 +49,7 @@ def run(args: argparse.Namespace) -> int:
         changes["model"] = dataclasses.replace(cfg.model, architecture="sgaligner", yaw_canonical=False)
     if changes:
         cfg = dataclasses.replace(cfg, **changes)
-    command = "sgalign-server " + " ".join(shlex.quote(a) for a in sys.argv[1:])
+    command = f"PYTHONHASHSEED={HASH_SEED} sgalign-server " + " ".join(shlex.quote(a) for a in sys.argv[1:])
     summary = train(cfg, args.out, data_root=args.data, resume=args.resume, device=args.device,
                     run_dir=args.run_dir, progress=not args.no_progress, command=command)
     for name, fig in summary["validation"].items():

@@ -53,15 +53,16 @@ class ModelConfig:
 @dataclass(frozen=True)
 class TrainConfig:
     seed: int = 0  # seeds random, numpy and torch
-    epochs: int = 20  # passes over the training pairs
+    epochs: int = 10  # passes over the training pairs
     lr: float = 1e-3  # AdamW peak learning rate (cosine schedule)
     weight_decay: float = 1e-4  # AdamW weight decay
-    batch_pairs: int = 4  # pairs per optimiser step (gradients accumulated)
+    batch_pairs: int = 4  # pairs per optimiser step
+    batch_negatives: bool = True  # other scans' nodes in the batch are extra negatives of the joint ICL
     warmup_steps: int = 20  # linear warm-up steps
-    synthetic_scenes: int = 60  # synthetic scenes generated for training
-    synthetic_pairs: int = 240  # training pairs drawn from them
-    scannet_scans: int = 200  # ScanNet layout train-split scans used (0 = none)
-    scannet_pairs: int = 400  # training pairs drawn from them
+    synthetic_scenes: int = 80  # synthetic scenes generated for training
+    synthetic_pairs: int = 320  # training pairs drawn from them
+    scannet_scans: int = 600  # ScanNet layout train-split scans used (0 = none)
+    scannet_pairs: int = 1200  # training pairs drawn from them (S, T, R derived per sub-scan)
     scene0000_pairs: int = 40  # pairs from the real scene0000 point cloud (0 = none)
     val_synthetic_scenes: int = 12  # held-out synthetic scenes (other seed) for validation
     val_synthetic_pairs: int = 24  # validation pairs from them
@@ -73,7 +74,7 @@ class TrainConfig:
     yaw_augment: float = 0.25  # probability that an object's canonical points get a random extra yaw
     train_p_points: int = 256  # points per P cloud fed in training (random subset of the FPS set)
     train_m_points: int = 512  # points per mesh fed in training (random subset of the sampled set)
-    threads: int = 2  # torch.set_num_threads
+    threads: int = 1  # torch.set_num_threads: on the shared 2-core machine 2 threads ran 30x slower (spin contention)
     val_every: int = 1  # epochs between validation runs
     synthetic_seed: int = 10_000  # synthetic training scenes come from this seed (+ seed); far from eval seeds
     val_synthetic_seed: int = 20_000  # synthetic validation scenes

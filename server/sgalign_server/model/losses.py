@@ -17,12 +17,14 @@ from torch.nn import functional as F
 
 
 def icl_loss(src: torch.Tensor, ref: torch.Tensor, anchors: torch.Tensor, temperature: float = 0.1,
-             src_valid: torch.Tensor | None = None, ref_valid: torch.Tensor | None = None) -> torch.Tensor | None:
+             src_valid: torch.Tensor | None = None, ref_valid: torch.Tensor | None = None,
+             extra: torch.Tensor | None = None) -> torch.Tensor | None:
     """InfoNCE over all other nodes of both graphs, both directions.
 
     Args:
         src (Ns, D), ref (Nr, D): unit embeddings; anchors (A, 2) int64 (src row, ref row).
         src_valid (Ns,), ref_valid (Nr,): bool, nodes that take part (default all).
+        extra (E, D): further negatives, e.g. nodes of other scenes in the batch (never partners).
     Returns: a scalar, or None when no anchor is valid.
     """
     ns, nr = src.shape[0], ref.shape[0]
@@ -42,6 +44,8 @@ def icl_loss(src: torch.Tensor, ref: torch.Tensor, anchors: torch.Tensor, temper
     invalid = ~valid[None, :].expand_as(logits).clone()
     invalid[torch.arange(q_rows.shape[0]), q_rows] = True  # never the query itself
     logits = logits.masked_fill(invalid, float("-inf"))
+    if extra is not None and extra.shape[0]:
+        logits = torch.cat([logits, allv[q_rows] @ extra.T / temperature], dim=1)  # (2A, Ns+Nr+E)
     return F.cross_entropy(logits, targets)
 
 
@@ -77,11 +81,12 @@ class UncertaintyWeighting(nn.Module):
 
 
 def alignment_terms(out_src: dict, out_ref: dict, anchors: torch.Tensor, modalities: tuple[str, ...],
-                    icl_t: float, ial_t: float) -> dict[str, torch.Tensor | None]:
-    """The loss terms of one pair from two model outputs ({'joint', 'phis', 'mask'})."""
+                    icl_t: float, ial_t: float, extra_joint: torch.Tensor | None = None) -> dict[str, torch.Tensor | None]:
+    """The loss terms of one pair from two model outputs ({'joint', 'phis', 'mask'}); ``extra_joint``
+    (E, D) are joint embeddings of other scenes, extra negatives of the joint ICL."""
     terms: dict[str, torch.Tensor | None] = {
         "icl_joint": icl_loss(out_src["joint"], out_ref["joint"], anchors, icl_t,
-                              out_src["mask"].any(1), out_ref["mask"].any(1)),
+                              out_src["mask"].any(1), out_ref["mask"].any(1), extra_joint),
     }
     for k, m in enumerate(modalities):
         sv, rv = out_src["mask"][:, k], out_ref["mask"][:, k]
