@@ -37,7 +37,8 @@ def _value(v: Any) -> Any:
     return v
 
 
-def print_json(value: Any, out: TextIO = sys.stdout) -> None:
+def print_json(value: Any, out: TextIO | None = None) -> None:
+    out = out or sys.stdout  # looked up per call: a default bound at import outlives a replaced stdout
     if isinstance(value, Message):
         value = message_to_dict(value)
     elif isinstance(value, list):
@@ -46,8 +47,9 @@ def print_json(value: Any, out: TextIO = sys.stdout) -> None:
     out.write("\n")
 
 
-def print_table(headers: Sequence[str], rows: Iterable[Sequence[Any]], out: TextIO = sys.stdout) -> None:
+def print_table(headers: Sequence[str], rows: Iterable[Sequence[Any]], out: TextIO | None = None) -> None:
     """Columns padded to their widest cell; floats with 3 decimals, booleans yes/no."""
+    out = out or sys.stdout
     cells = [[_cell(v) for v in row] for row in rows]
     widths = [max([len(h)] + [len(r[i]) for r in cells]) for i, h in enumerate(headers)]
     out.write("  ".join(h.ljust(w) for h, w in zip(headers, widths)).rstrip() + "\n")
