@@ -123,3 +123,17 @@ def test_token_cli(tmp_path: Path) -> None:
     engine.dispose()
     table = _cli("list", "--data-dir", str(tmp_path))
     assert created["id"] in table and "writer" in table
+
+
+def test_migration_0002_matches_the_token_model(engine) -> None:  # noqa: ANN001
+    from alembic.autogenerate import compare_metadata
+    from alembic.migration import MigrationContext
+
+    with engine.connect() as conn:
+        diffs = compare_metadata(MigrationContext.configure(conn, opts={"compare_type": True}), TokenRow.metadata)
+
+    def touches_tokens(diff) -> bool:  # noqa: ANN001
+        items = diff if isinstance(diff, list) else [diff]
+        return any("api_tokens" in repr(item) for item in items)
+
+    assert [d for d in diffs if touches_tokens(d)] == []
