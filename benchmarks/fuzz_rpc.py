@@ -7,7 +7,7 @@ bit-flipped, random, invalid UTF-8 in string fields). Counted: calls, status cod
 outside the documented set, rejected calls that changed the store (its change sequence), and
 whether the server process is still alive and SERVING at the end.
 
-    .venv/bin/python benchmarks/fuzz_rpc.py [--calls 10000] [--seed 0] [--json out.json]
+    .venv/bin/python benchmarks/fuzz_rpc.py [--calls 10000] [--seed 0] [--with-token] [--json out.json]
 """
 
 from __future__ import annotations
@@ -26,7 +26,7 @@ import grpc
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "tests" / "e2e"))
 
-from fuzz_cases import KIND, FuzzTally, cases, run_case  # noqa: E402
+from fuzz_cases import ALLOWED, ALLOWED_WITH_TOKEN, KIND, FuzzTally, cases, run_case  # noqa: E402
 
 
 def start_server(data_dir: Path, log_path: str | None) -> tuple[subprocess.Popen, int]:
@@ -47,6 +47,9 @@ def main() -> int:
     ap.add_argument("--calls", type=int, default=10_000)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--json", default=None, help="write the figures to this file")
+    ap.add_argument("--with-token", action="store_true",
+                    help="auth on: every call carries a writer token of map 'lab' (PERMISSION_DENIED is documented "
+                         "then; a reply naming another map would be INTERNAL)")
     ap.add_argument("--server-log", default=None, help="write the server's log (WARNING and up) to this file")
     args = ap.parse_args()
 
@@ -57,6 +60,16 @@ def main() -> int:
 
     with tempfile.TemporaryDirectory() as tmp:
         data = Path(tmp) / "data"
+        metadata, allowed = (), ALLOWED
+        if args.with_token:
+            from sgalign_server.store.db import make_engine, migrate
+            from sgalign_server.store.tokens import TokenRepository
+
+            engine = make_engine(Store.sqlite_url(data))
+            migrate(engine)
+            metadata = (("authorization", f"Bearer {TokenRepository(engine).create('lab', 'writer').text}"),)
+            allowed = ALLOWED_WITH_TOKEN
+            engine.dispose()
         proc, port = start_server(data, args.server_log)
         channel = grpc.insecure_channel(f"127.0.0.1:{port}")
         store = Store.open(Store.sqlite_url(data))
@@ -67,7 +80,7 @@ def main() -> int:
                   suppress_health_check=list(HealthCheck))
         @given(cases())
         def fuzz(case) -> None:  # noqa: ANN001
-            run_case(channel, store, case, tally)
+            run_case(channel, store, case, tally, metadata=metadata, allowed=allowed)
 
         start = time.perf_counter()
         fuzz()
@@ -89,7 +102,7 @@ def main() -> int:
         "calls": tally.calls, "seconds": round(seconds, 1), "unexpected_codes": len(tally.unexpected),
         "rejected_calls_that_changed_the_store": len(tally.store_changed), "server_alive": alive,
         "serving_at_end": serving, "fragments_stored_by_accepted_uploads": fragments, "codes": by_method,
-        "unexpected_examples": tally.unexpected[:20], "seed": args.seed,
+        "unexpected_examples": tally.unexpected[:20], "seed": args.seed, "with_token": args.with_token,
     }
     print(f"{tally.calls} calls in {seconds:.0f} s; unexpected codes {len(tally.unexpected)}; rejected calls that "
           f"changed the store {len(tally.store_changed)}; server alive {alive}, serving {serving}")

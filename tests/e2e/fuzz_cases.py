@@ -237,7 +237,8 @@ class FuzzTally:
     store_changed: list = field(default_factory=list)  # (method, code) of rejected calls that wrote
 
 
-def call(channel: grpc.Channel, method: str, payload, timeout: float = 20.0) -> tuple[grpc.StatusCode, str]:  # noqa: ANN001
+def call(channel: grpc.Channel, method: str, payload, timeout: float = 20.0,  # noqa: ANN001
+         metadata: tuple = ()) -> tuple[grpc.StatusCode, str]:
     """One call; payload = message, list of messages (client stream) or bytes / list of bytes."""
     raw = isinstance(payload, bytes) or (isinstance(payload, list) and payload and isinstance(payload[0], bytes))
     ident = lambda b: b  # noqa: E731 - identity (de)serializer for raw bytes
@@ -246,26 +247,32 @@ def call(channel: grpc.Channel, method: str, payload, timeout: float = 20.0) -> 
     try:
         if kind == "unary":
             channel.unary_unary(SERVICE + method, request_serializer=ser, response_deserializer=ident)(
-                payload, timeout=timeout)
+                payload, timeout=timeout, metadata=metadata)
         elif kind == "server_stream":
             for _ in channel.unary_stream(SERVICE + method, request_serializer=ser, response_deserializer=ident)(
-                    payload, timeout=timeout):
+                    payload, timeout=timeout, metadata=metadata):
                 pass
         else:
             channel.stream_unary(SERVICE + method, request_serializer=ser, response_deserializer=ident)(
-                iter(payload), timeout=timeout)
+                iter(payload), timeout=timeout, metadata=metadata)
     except grpc.RpcError as e:
         return e.code(), e.details() or ""
     return grpc.StatusCode.OK, ""
 
 
-def run_case(channel: grpc.Channel, store, case, tally: FuzzTally) -> grpc.StatusCode:  # noqa: ANN001
+#: With a one-map token: also PERMISSION_DENIED (another map named). INTERNAL would also be what
+#: the reply leak guard answers, so a leak counts as unexpected.
+ALLOWED_WITH_TOKEN = ALLOWED | {grpc.StatusCode.PERMISSION_DENIED}
+
+
+def run_case(channel: grpc.Channel, store, case, tally: FuzzTally, metadata: tuple = (),  # noqa: ANN001
+             allowed: frozenset = ALLOWED) -> grpc.StatusCode:
     method, payload = case
     before = store.last_seq()
-    code, details = call(channel, method, payload)
+    code, details = call(channel, method, payload, metadata=metadata)
     tally.calls += 1
     tally.codes[(method, code.name)] += 1
-    if code not in ALLOWED:
+    if code not in allowed:
         tally.unexpected.append((method, code.name, details[:300]))
     if code != grpc.StatusCode.OK and store.last_seq() != before:
         tally.store_changed.append((method, code.name))

@@ -11,7 +11,7 @@ from hypothesis import HealthCheck, given, settings
 
 from sgalign.v1 import map_service_pb2 as pb
 
-from fuzz_cases import KIND, FuzzTally, cases, run_case
+from fuzz_cases import ALLOWED_WITH_TOKEN, KIND, FuzzTally, cases, run_case
 from map_fixtures import running_server, sqlite_settings
 
 CALLS = 300
@@ -54,3 +54,32 @@ def test_non_ascii_digit_ids_are_not_found(server) -> None:  # noqa: ANN001
                 assert e.code() == grpc.StatusCode.NOT_FOUND, (text, e.code(), e.details())
             else:
                 raise AssertionError(f"{text!r} was accepted as a fragment id")
+
+
+def test_fuzz_with_a_one_map_token(tmp_path, baseline_encoder) -> None:  # noqa: ANN001
+    """The same cases through the auth and tenancy path (a writer of map "lab"): only documented
+    codes (PERMISSION_DENIED too); a reply naming another map would be INTERNAL, so none leaked."""
+    from sgalign_server.store.db import make_engine, migrate
+    from sgalign_server.store.tokens import TokenRepository
+
+    config = sqlite_settings(tmp_path / "data")
+    engine = make_engine(config.db_url)
+    migrate(engine)
+    md = (("authorization", f"Bearer {TokenRepository(engine).create('lab', 'writer').text}"),)
+    engine.dispose()
+    tally = FuzzTally()
+    with running_server(config, baseline_encoder) as r:
+        channel = grpc.insecure_channel(r.target)
+
+        @settings(max_examples=150, deadline=None, database=None, derandomize=True,
+                   suppress_health_check=list(HealthCheck))
+        @given(cases())
+        def fuzz(case) -> None:  # noqa: ANN001
+            run_case(channel, r.server.maps.store, case, tally, metadata=md, allowed=ALLOWED_WITH_TOKEN)
+
+        fuzz()
+        channel.close()
+    assert any(code == "PERMISSION_DENIED" for _, code in tally.codes)
+    assert any(code == "OK" for _, code in tally.codes)
+    assert not tally.unexpected, tally.unexpected[:10]
+    assert not tally.store_changed, tally.store_changed[:10]
