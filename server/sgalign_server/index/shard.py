@@ -144,11 +144,12 @@ class Shard:
         return sims, ids
 
     @staticmethod
-    def from_bytes(dim: int, blob: bytes, trained_on: int, max_id: int) -> "Shard":
+    def from_bytes(dim: int, blob, trained_on: int, max_id: int) -> "Shard":  # noqa: ANN001 - bytes-like
         index = faiss.deserialize_index(np.frombuffer(blob, dtype=np.uint8))
         if index.d != dim:
             raise ValueError(f"shard has dimension {index.d}, expected {dim}")
         return Shard(dim=dim, index=index, trained_on=trained_on, max_id=max_id)
 
-    def to_bytes(self) -> bytes:
-        return faiss.serialize_index(self.index).tobytes()
+    def to_bytes(self) -> np.ndarray:
+        """The serialised index, uint8 (nbytes,) (bytes-like, not copied again)."""
+        return faiss.serialize_index(self.index)

@@ -22,10 +22,12 @@ class SnapshotError(RuntimeError):
     """A snapshot that is missing, truncated, corrupted or of another format."""
 
 
-def write_snapshot(path: str | os.PathLike, header: dict, blobs: list[bytes]) -> None:
+def write_snapshot(path: str | os.PathLike, header: dict, blobs: list) -> None:
+    """``blobs``: bytes-like objects (bytes, memoryview, uint8 numpy arrays), written without copies."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    head = json.dumps({**header, "blob_sizes": [len(b) for b in blobs]}, sort_keys=True).encode()
+    blobs = [memoryview(b).cast("B") for b in blobs]
+    head = json.dumps({**header, "blob_sizes": [b.nbytes for b in blobs]}, sort_keys=True).encode()
     digest = hashlib.sha256()
     fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
     try:
@@ -47,8 +49,8 @@ def write_snapshot(path: str | os.PathLike, header: dict, blobs: list[bytes]) ->
         os.close(dir_fd)
 
 
-def read_snapshot(path: str | os.PathLike) -> tuple[dict, list[bytes]]:
-    """(header, blobs); raises SnapshotError naming what is wrong."""
+def read_snapshot(path: str | os.PathLike) -> tuple[dict, list[memoryview]]:
+    """(header, blobs as views into the file's bytes); raises SnapshotError naming what is wrong."""
     path = Path(path)
     try:
         data = path.read_bytes()
@@ -58,13 +60,14 @@ def read_snapshot(path: str | os.PathLike) -> tuple[dict, list[bytes]]:
         raise SnapshotError(f"snapshot {path}: not an sgalign index snapshot (bad magic)")
     if len(data) < len(MAGIC) + 8 + 32:
         raise SnapshotError(f"snapshot {path}: truncated ({len(data)} bytes)")
-    body, stored = data[:-32], data[-32:]
+    view = memoryview(data)  # slices of a view copy nothing (a snapshot can be gigabytes)
+    body, stored = view[:-32], bytes(view[-32:])
     if hashlib.sha256(body).digest() != stored:
         raise SnapshotError(f"snapshot {path}: checksum mismatch (corrupted or truncated)")
     (head_len,) = struct.unpack_from("<Q", body, len(MAGIC))
     start = len(MAGIC) + 8
     try:
-        header = json.loads(body[start:start + head_len])
+        header = json.loads(bytes(body[start:start + head_len]))
         sizes = [int(n) for n in header["blob_sizes"]]
     except (ValueError, KeyError, TypeError) as exc:
         raise SnapshotError(f"snapshot {path}: unreadable header ({exc})") from exc
