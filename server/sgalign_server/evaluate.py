@@ -3,8 +3,8 @@
 One run: load scans (or prepared pairs), cut them into source/reference pairs with the sub-scan
 protocol, keep the requested modalities, encode every fragment with one
 :class:`~sgalign_server.encoding.FragmentEncoder`, and score node matching (SGAligner and SG-PGM
-conventions), the overlap check (alignment score) and registration (RANSAC + ICP over the mutual
-nearest neighbours; see :func:`sgalign_server.matching.baseline.geometric_check`).
+conventions), the overlap check (alignment score) and registration (box-aware RANSAC + ICP over top-k
+candidates; see :func:`sgalign_server.matching.verify.verify_pair`).
 
 Default modalities per dataset (the best documented configuration; what the data lacks is
 derived, and the result records given vs derived):
@@ -36,9 +36,10 @@ from sgalign_client.modalities import parse_modalities
 from sgalign_server.data.pairs import ScenePair
 from sgalign_server.encoding import FragmentEncoder
 from sgalign_server.matching import metrics as M
-from sgalign_server.matching.baseline import BaselineEncoder, geometric_check, node_positions
+from sgalign_server.matching.baseline import BaselineEncoder, node_positions
 from sgalign_server.matching.registration import RegistrationConfig
 from sgalign_server.matching.similarity import cosine_similarity
+from sgalign_server.matching.verify import VerifyConfig, verify_pair
 
 DATASETS = ("synthetic", "scannet-layouts", "scannet-points", "3rscan-pair", "pairs")
 DERIVABLE = frozenset({"S", "T", "R"})
@@ -326,7 +327,7 @@ def score_pairs(pairs: Sequence[ScenePair], encoder: FragmentEncoder, *, thresho
                "mrr": round(float(np.mean(1.0 / r1)), 4) if len(r1) else None}
         if p.overlap and p.T_ref_from_src is not None and len(anchors):
             t0 = time.perf_counter()
-            check = geometric_check(p.source, p.reference, cosine_similarity(es, er), registration)
+            check = verify_pair(p.source, p.reference, cosine_similarity(es, er), VerifyConfig(registration=registration))
             t_reg += time.perf_counter() - t0
             src_pos, _ = node_positions(p.source)
             gt_pts = src_pos[anchors[:, 0]]
@@ -368,10 +369,14 @@ def _num(x: float) -> float | None:
 
 def run_evaluation(opts: EvalOptions, command: str = "") -> dict:
     """Load, encode, score; the dict is what ``--json`` writes."""
-    if opts.task != "match":
-        raise ValueError(f"--task: {opts.task!r} is not available yet (only 'match')")
+    if opts.task not in ("match", "merge"):
+        raise ValueError(f"--task: unknown {opts.task!r}; choose from match, merge")
     if opts.n_pairs < 1:
         raise ValueError(f"--pairs: must be >= 1, got {opts.n_pairs}")
+    if opts.task == "merge":
+        from sgalign_server.evaluate_merge import run_merge_evaluation
+
+        return run_merge_evaluation(opts, command)
     from sgalign_server.data.protocol import set_seed
 
     set_seed(opts.seed)

@@ -32,7 +32,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--split", default="validation", choices=("train", "validation", "test", "all"),
                    help="scannet-layouts: which scans of the folder (default %(default)s, held out)")
     p.add_argument("--threshold", type=float, default=0.5, help="alignment-score threshold for overlap")
-    p.add_argument("--task", default="match", choices=("match",), help="match (merge comes later)")
+    p.add_argument("--task", default="match", choices=("match", "merge"),
+                   help="match: source/reference pairs; merge: multi-robot scenarios of 3-5 fragments per scan "
+                        "(--pairs = scenarios)")
     p.add_argument("--json", type=Path, help="write the results here")
     p.set_defaults(func=run)
 
@@ -90,6 +92,29 @@ def print_table(result: dict) -> None:
     Console().print(table)
 
 
+def print_merge_table(result: dict) -> None:
+    from rich.console import Console
+    from rich.table import Table
+
+    table = Table(title=f"evaluate --task merge {result['dataset']}: {result['model']['name']} "
+                        f"{result['model']['version']}, {result['scenarios']} scenarios, seed {result['seed']}")
+    table.add_column("metric")
+    table.add_column("value", justify="right")
+    mixed = result["mixed_map"]
+    rows = [("modalities", result["modalities"]), ("fragments", result["fragments"]),
+            ("merge precision / recall", f"{_fmt(result['merge_precision'], 3)} / {_fmt(result['merge_recall'], 3)}"),
+            ("fragments posed in the map frame", result["posed_share"]),
+            ("median pose error (deg / m)", f"{_fmt(result['median_pose_rotation_deg'], 2)} / "
+                                            f"{_fmt(result['median_pose_translation_m'], 3)}"),
+            ("poses within 0.1 m and 2 deg", result["pose_success_0.1m_2deg"]),
+            (f"mixed map ({mixed['scans']} places): false merges", mixed["false_merges_across_scans"]),
+            ("mixed map precision / recall", f"{_fmt(mixed['merge_precision'], 3)} / {_fmt(mixed['merge_recall'], 3)}"),
+            ("add ms / fragment", _fmt(result["add_ms_per_fragment"], 1)), ("total seconds", _fmt(result["seconds"], 1))]
+    for k, v in rows:
+        table.add_row(k, _fmt(v))
+    Console().print(table)
+
+
 def run(args: argparse.Namespace) -> int:
     from sgalign_server.evaluate import EvalOptions, run_evaluation
 
@@ -98,7 +123,7 @@ def run(args: argparse.Namespace) -> int:
                        modalities=args.modalities, ref_modalities=args.ref_modalities, model=args.model,
                        threshold=args.threshold, split=args.split, task=args.task)
     result = run_evaluation(opts, command=_command_line(args))
-    print_table(result)
+    (print_merge_table if args.task == "merge" else print_table)(result)
     if args.json is not None:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(result, indent=2) + "\n")

@@ -127,8 +127,12 @@ class MapState:
         return self._poses
 
     def node_links(self) -> list[NodeLink]:
+        """The verified node matches of the links the poses accept (a loop-rejected link's are dropped)."""
+        rejected = self.poses().rejected
         out = []
         for lk in self.links:
+            if (lk.source, lk.reference) in rejected:
+                continue
             for m in lk.verification.verified:
                 out.append(NodeLink(NodeRef(lk.source, m.source), NodeRef(lk.reference, m.reference), m.similarity))
         return out

@@ -8,11 +8,16 @@ fragment linked to nothing yet forms its own component, joined to another when a
 connects them.
 
 Initial poses come from a maximum-weight spanning tree (Kruskal by link weight, so the strongest
-registrations place each fragment); when a component has more links than a tree, a small pose-graph
+registrations place each fragment). When a component has more links than a tree, a small pose-graph
 optimisation over yaw + translation per fragment (``scipy.optimize.least_squares``, soft-L1 loss
 so one bad link cannot drag the others) makes the poses consistent. No pose-graph package: gtsam
 has no wheel for this Python here, and a yaw + translation graph of a few hundred fragments is a
 few lines over scipy.
+
+After it, the link that disagrees most with the optimised poses (beyond ``loop_translation`` /
+``loop_rotation``) is rejected and the poses solved again, until all kept links agree: look-alike
+furniture groups can be registered consistently with each other yet not with the rest of the map,
+and the merge drops the node matches of rejected links too.
 
 Poses are float64 (4, 4) ``T_map_from_fragment``: ``x_map = T[:3, :3] @ x_fragment + T[:3, 3]``.
 """
@@ -50,6 +55,8 @@ class PoseConfig:
     rotation_sigma: float = math.radians(1.0)  # expected rotation noise of one link (radians)
     translation_sigma: float = 0.05  # expected translation noise of one link (metres)
     max_nfev: int = 15  # least-squares function evaluations per component (warm-started from the tree)
+    loop_translation: float = 0.3  # metres: a loop-closing link farther than this from the tree is rejected
+    loop_rotation: float = math.radians(5.0)  # radians: likewise for its rotation
 
 
 @dataclass(frozen=True)
@@ -66,6 +73,7 @@ class MapPoses:
     anchors: tuple[str, ...]
     links_used: int = 0
     optimised: tuple[int, ...] = field(default=())  # components whose poses were optimised
+    rejected: frozenset[tuple[str, str]] = frozenset()  # (source, reference) of links the loops refused
 
     def in_map_frame(self, fragment: str) -> bool:
         """The fragment is placed in the map frame (it shares the first fragment's component)."""
@@ -103,23 +111,52 @@ def _wrap(a: np.ndarray | float) -> np.ndarray | float:
 def solve_poses(fragments: Sequence[str], links: Sequence[PoseLink], config: PoseConfig = PoseConfig()) -> MapPoses:
     """Poses of ``fragments`` (in upload order) from the verified ``links`` between them.
 
-    Links naming a fragment not in ``fragments`` are ignored. Deterministic: the result depends
-    only on the order of ``fragments`` and the set of links (ties broken by fragment names)."""
+    After the optimisation the link that disagrees most with the poses, when beyond
+    ``loop_translation`` / ``loop_rotation``, is rejected and the poses are solved again without
+    it, until every kept link agrees. Links naming a fragment not in ``fragments`` are ignored.
+    Deterministic: the result depends only on the order of ``fragments`` and the set of links
+    (ties broken by fragment order)."""
     order = {f: i for i, f in enumerate(fragments)}
     if len(order) != len(fragments):
         raise ValueError("fragments: duplicate names")
-    usable = sorted((lk for lk in links if lk.source in order and lk.reference in order and lk.source != lk.reference),
-                    key=lambda lk: (-lk.weight, min(order[lk.source], order[lk.reference]),
-                                    max(order[lk.source], order[lk.reference])))
-    uf = _UnionFind(list(fragments))
+    kept = sorted((lk for lk in links if lk.source in order and lk.reference in order and lk.source != lk.reference),
+                  key=lambda lk: (-lk.weight, min(order[lk.source], order[lk.reference]),
+                                  max(order[lk.source], order[lk.reference])))
+    rejected: set[tuple[str, str]] = set()
+    while True:
+        poses, components, anchors, optimised = _solve(list(fragments), order, kept, config)
+        if not config.optimise or not optimised:
+            break
+        worst, worst_excess = None, 1.0
+        for lk in kept:
+            predicted = invert(poses[lk.reference]) @ poses[lk.source]  # T_ref_from_src the poses imply
+            diff = invert(predicted) @ np.asarray(lk.T_ref_from_src, dtype=np.float64)
+            excess = max(float(np.linalg.norm(diff[:3, 3])) / config.loop_translation,
+                         abs(float(_wrap(_yaw_of(diff)))) / config.loop_rotation)
+            if excess > worst_excess:
+                worst, worst_excess = lk, excess
+        if worst is None:
+            break
+        rejected.add((worst.source, worst.reference))
+        kept = [lk for lk in kept if lk is not worst]
+    frozen = {}
+    for f in fragments:
+        T = poses[f].copy()
+        T.setflags(write=False)
+        frozen[f] = T
+    return MapPoses(frozen, components, anchors, len(kept), tuple(optimised), frozenset(rejected))
+
+
+def _solve(fragments: list[str], order: Mapping[str, int], usable: list[PoseLink], config: PoseConfig):
+    """(poses, components, anchors, optimised components) from links sorted strongest first."""
+    uf = _UnionFind(fragments)
     tree: dict[str, list[tuple[str, np.ndarray]]] = {f: [] for f in fragments}  # neighbour, T_neighbour_from_f
     for lk in usable:
         if uf.union(lk.source, lk.reference):
             T = np.asarray(lk.T_ref_from_src, dtype=np.float64)
             tree[lk.source].append((lk.reference, T))
             tree[lk.reference].append((lk.source, invert(T)))
-    # components by their earliest fragment
-    roots: dict[str, str] = {}
+    roots: dict[str, str] = {}  # components by their earliest fragment
     for f in fragments:
         roots.setdefault(uf.find(f), f)
     anchors = tuple(roots[r] for r in sorted(roots, key=lambda r: order[roots[r]]))
@@ -143,12 +180,7 @@ def solve_poses(fragments: Sequence[str], links: Sequence[PoseLink], config: Pos
             if len(inside) > len(members) - 1 and len(members) > 1:
                 poses.update(_optimise(members, anchor, inside, poses, config))
                 optimised.append(c)
-    frozen = {}
-    for f in fragments:
-        T = poses[f].copy()
-        T.setflags(write=False)
-        frozen[f] = T
-    return MapPoses(frozen, components, anchors, len(usable), tuple(optimised))
+    return poses, components, anchors, tuple(optimised)
 
 
 def _optimise(members: list[str], anchor: str, links: list[PoseLink], init: Mapping[str, np.ndarray],
@@ -204,7 +236,9 @@ def _optimise(members: list[str], anchor: str, links: list[PoseLink], init: Mapp
         vals = vals * (w[:, 0][rr // 4] / scale[rr % 4])
         return sparse.csr_matrix((vals, (rr, cc)), shape=(4 * L, 4 * F))
 
-    sol = least_squares(residuals, x0, jac=jacobian, loss="soft_l1", f_scale=3.0, max_nfev=config.max_nfev,
-                        method="trf", tr_solver="lsmr", tr_options={"atol": 1e-6, "btol": 1e-6, "maxiter": 50})
+    small = 4 * F <= 400  # dense steps are exact and cheap here; lsmr keeps large maps fast
+    sol = least_squares(residuals, x0, jac=(lambda x: jacobian(x).toarray()) if small else jacobian, loss="soft_l1",
+                        f_scale=3.0, max_nfev=config.max_nfev, method="trf", tr_solver="exact" if small else "lsmr",
+                        tr_options={} if small else {"atol": 1e-6, "btol": 1e-6, "maxiter": 50})
     x = sol.x.reshape(-1, 4)
     return {f: yaw_transform(float(x[col[f], 0]), x[col[f], 1:]) for f in free}

@@ -35,7 +35,7 @@ class VerifyConfig:
 
     top_k: int = 3  # candidates per source node handed to RANSAC
     min_candidate_similarity: float = 0.0  # candidates below this are not tried
-    min_similarity: float = 0.3  # a verified match needs at least this similarity
+    min_similarity: float = 0.6  # a verified match needs at least this similarity (the geometry-found ones too)
     temperature: float = 0.05  # of the dual softmax that weighs candidates by how distinctive they are
     min_verified: int = 3  # verified matches needed to call the pair overlapping
     min_evidence: float = 2.0  # summed dual-softmax weight of the verified matches needed as well

@@ -1,0 +1,234 @@
+"""``sgalign-server evaluate --task merge``: multi-robot scenarios through the merge pipeline (issue 5).
+
+Each scan (ScanNet layouts of the held-out split, the scene0000 points, or synthetic rooms) is cut
+into 3 to 5 overlapping fragments, each in its own random frame
+(:func:`sgalign_server.data.scenarios.cut_scenario`); the requested modalities are kept, the
+derivable ones derived per fragment after cropping. The fragments of a scan are added one by one
+to a fresh :class:`~sgalign_server.matching.global_map.MapState` and scored:
+
+* pairwise merge precision / recall: over pairs of nodes of different fragments, "same cluster"
+  against "same ground-truth object id" (pooled over scenarios);
+* the share of fragments given a pose in the map frame, and the median rotation (degrees) and
+  translation (metres) errors of those poses against the truth (first fragment = map frame);
+* a mixed map: the fragments of the first ``mixed_scans`` scenarios of distinct places (ScanNet
+  rescans of one room count as one place) added to ONE map (interleaved); any cluster spanning two
+  places is a false merge across scans (the figure must be 0).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, replace
+from itertools import combinations
+from typing import Sequence
+
+import numpy as np
+
+from sgalign_client.fragment import Fragment
+from sgalign_client.geometry import invert, rotation_error_deg
+from sgalign_client.modalities import parse_modalities
+from sgalign_server.data.scenarios import Scenario, cut_scenario
+from sgalign_server.encoding import FragmentEncoder
+from sgalign_server.matching.global_map import MapState, MergeConfig
+
+MERGE_DATASETS = ("synthetic", "scannet-layouts", "scannet-points")
+
+
+@dataclass(frozen=True)
+class MergeCounts:
+    """Pairwise merge counts: predicted pairs, true pairs and their intersection."""
+
+    predicted: int = 0
+    true: int = 0
+    correct: int = 0
+
+    def __add__(self, other: "MergeCounts") -> "MergeCounts":
+        return MergeCounts(self.predicted + other.predicted, self.true + other.true, self.correct + other.correct)
+
+    @property
+    def precision(self) -> float | None:
+        return self.correct / self.predicted if self.predicted else None
+
+    @property
+    def recall(self) -> float | None:
+        return self.correct / self.true if self.true else None
+
+
+def pair_counts(state: MapState, truth: dict[tuple[str, int], object]) -> MergeCounts:
+    """Pairwise counts over node pairs of different fragments; ``truth[(fragment, index)]`` is the
+    node's ground-truth object (nodes absent from ``truth`` never form a true pair)."""
+    clusters = state.clusters()
+    predicted = correct = 0
+    for cl in clusters:
+        for a, b in combinations(cl, 2):
+            predicted += 1
+            ta, tb = truth.get((a.fragment, a.index)), truth.get((b.fragment, b.index))
+            correct += int(ta is not None and ta == tb)
+    by_object: dict[object, set[str]] = {}
+    count: dict[object, int] = {}
+    for (frag, _), obj in truth.items():
+        by_object.setdefault(obj, set()).add(frag)
+        count[obj] = count.get(obj, 0) + 1
+    true = sum(math.comb(count[o], 2) for o in count)
+    return MergeCounts(predicted, true, correct)
+
+
+def _scans(dataset: str, opts) -> list[Fragment]:
+    from sgalign_server import evaluate as E
+
+    root = E.data_root()
+    if dataset == "synthetic":
+        from sgalign_server.data.synthetic import generate_scenes
+
+        return generate_scenes(max(opts.n_pairs, 4), opts.seed)
+    if dataset == "scannet-layouts":
+        scans, _ = E._load_layout_scans(opts.data or root / "scannet-layouts" / "train", opts.split)
+        return scans
+    from sgalign_client.io.scannet import load_scannet_points
+
+    folder = opts.data or root / "scannet-scene0000"
+    layouts = opts.layouts or root / "scannet-layouts" / "train"
+    out = []
+    for npz in E._sorted_files(folder, ".npz"):
+        layout = layouts / f"{npz.stem}.json"
+        out.append(load_scannet_points(npz, layout if layout.exists() else None))
+    return out
+
+
+def make_scenarios(scans: Sequence[Fragment], n: int, seed: int, letters: frozenset[str], dataset: str,
+                   transform: str = "random") -> list[Scenario]:
+    """``n`` scenarios (scans reused in turn when there are fewer), 3 to 5 fragments each, with
+    ``letters`` kept and the derivable ones derived per fragment."""
+    from sgalign_server import evaluate as E
+
+    rng = np.random.default_rng(seed)
+    derive = E._to_derive(letters, list(scans), dataset)
+    out = []
+    for i in range(n):
+        scan = scans[i % len(scans)]
+        sc = cut_scenario(scan, int(rng.integers(3, 6)), rng, transform=transform)
+        frags = tuple(E._safe_derive(f, derive, rng).with_modalities(letters) if derive else f.with_modalities(letters)
+                      for f in sc.fragments)
+        out.append(Scenario(f"{sc.scan_id}#{i}", frags, sc.T_scan_from_fragment))
+    return out
+
+
+def _pose_errors(state: MapState, sc: Scenario, names: list[str]) -> tuple[int, list[float], list[float]]:
+    poses = state.poses()
+    posed, rot, trans = 0, [], []
+    T0 = sc.T_scan_from_fragment[0]
+    for i, name in enumerate(names):
+        if not poses.in_map_frame(name):
+            continue
+        posed += 1
+        if i == 0:
+            continue  # the anchor: identity by definition
+        truth = invert(T0) @ sc.T_scan_from_fragment[i]
+        est = np.asarray(poses.poses[name])
+        rot.append(rotation_error_deg(est[:3, :3], truth[:3, :3]))
+        trans.append(float(np.linalg.norm(est[:3, 3] - truth[:3, 3])))
+    return posed, rot, trans
+
+
+def evaluate_scenarios(scenarios: Sequence[Scenario], encoder: FragmentEncoder, config: MergeConfig,
+                       mixed_scans: int = 20) -> dict:
+    """Every merge figure for ``scenarios`` (a JSON-ready dict)."""
+    counts, posed, total, rot, trans, per = MergeCounts(), 0, 0, [], [], []
+    t_add, n_add = 0.0, 0
+    vectors: dict[tuple[int, int], np.ndarray] = {}
+    for s_i, sc in enumerate(scenarios):
+        state = MapState(config)
+        names = [f"{s_i}/{k}" for k in range(len(sc.fragments))]
+        truth = {}
+        for k, (name, frag) in enumerate(zip(names, sc.fragments)):
+            vec = np.asarray(encoder.encode(frag), dtype=np.float32)
+            vectors[(s_i, k)] = vec
+            t0 = time.perf_counter()
+            state.add(name, frag, vec, order_key=f"{s_i:06d}/{k:02d}")
+            t_add += time.perf_counter() - t0
+            n_add += 1
+            truth.update({(name, j): n.id for j, n in enumerate(frag.nodes)})
+        c = pair_counts(state, truth)
+        counts = counts + c
+        p, r_err, t_err = _pose_errors(state, sc, names)
+        posed, total, rot, trans = posed + p, total + len(names), rot + r_err, trans + t_err
+        per.append({"scenario": sc.scan_id, "fragments": len(names), "posed": p, "precision": c.precision,
+                    "recall": c.recall, "links": len(state.links)})
+    mixed = _mixed_map(_distinct_places(scenarios, mixed_scans), vectors, config)
+    return {
+        "scenarios": len(scenarios), "fragments": total,
+        "merge_precision": counts.precision, "merge_recall": counts.recall,
+        "merge_pairs": {"predicted": counts.predicted, "true": counts.true, "correct": counts.correct},
+        "posed_share": posed / total if total else None,
+        "median_pose_rotation_deg": float(np.median(rot)) if rot else None,
+        "median_pose_translation_m": float(np.median(trans)) if trans else None,
+        "pose_success_0.1m_2deg": (float(np.mean([(r <= 2.0) and (t <= 0.1) for r, t in zip(rot, trans)]))
+                                   if rot else None),
+        "mixed_map": mixed,
+        "add_ms_per_fragment": 1000.0 * t_add / max(n_add, 1),
+        "per_scenario": per,
+    }
+
+
+def place_of(scan_id: str) -> str:
+    """The physical place a scan shows: ScanNet's ``sceneXXXX_NN`` rescans of one room share
+    ``sceneXXXX`` (merging them is right, so a mixed map must not hold two of them)."""
+    base = scan_id.split("#")[0]
+    head, _, tail = base.rpartition("_")
+    return head if head.startswith("scene") and tail.isdigit() else base
+
+
+def _distinct_places(scenarios: Sequence[Scenario], n: int) -> list[tuple[int, Scenario]]:
+    seen, out = set(), []
+    for i, sc in enumerate(scenarios):
+        if place_of(sc.scan_id) not in seen and len(out) < n:
+            seen.add(place_of(sc.scan_id))
+            out.append((i, sc))
+    return out
+
+
+def _mixed_map(chosen: Sequence[tuple[int, Scenario]], vectors: dict, config: MergeConfig) -> dict:
+    """All fragments of the ``chosen`` (index, scenario) in one map, interleaved; clusters spanning
+    two places are false merges."""
+    state = MapState(config)
+    truth, scan_of = {}, {}
+    scenarios = dict(chosen)
+    order = sorted(((k, s_i) for s_i, sc in chosen for k in range(len(sc.fragments))))
+    for k, s_i in order:
+        sc = scenarios[s_i]
+        name = f"{s_i}/{k}"
+        state.add(name, sc.fragments[k], vectors[(s_i, k)], order_key=f"{s_i:06d}/{k:02d}")
+        scan_of[name] = place_of(sc.scan_id)
+        truth.update({(name, j): (sc.scan_id, n.id) for j, n in enumerate(sc.fragments[k].nodes)})
+    cross = sum(1 for cl in state.clusters() if len({scan_of[r.fragment] for r in cl}) > 1)
+    cross_links = sum(1 for lk in state.links if scan_of[lk.source] != scan_of[lk.reference])
+    c = pair_counts(state, truth)
+    return {"scans": len(chosen), "fragments": len(order),
+            "false_merges_across_scans": cross, "links_across_scans": cross_links,
+            "merge_precision": c.precision, "merge_recall": c.recall}
+
+
+def run_merge_evaluation(opts, command: str = "") -> dict:
+    """The merge task of ``sgalign-server evaluate`` (``opts``: :class:`sgalign_server.evaluate.EvalOptions`;
+    ``n_pairs`` is the number of scenarios)."""
+    from sgalign_server import evaluate as E
+    from sgalign_server.data.protocol import set_seed
+
+    if opts.dataset not in MERGE_DATASETS:
+        raise ValueError(f"--dataset: {opts.dataset!r} has no merge scenarios; choose from {', '.join(MERGE_DATASETS)}")
+    set_seed(opts.seed)
+    t0 = time.perf_counter()
+    encoder = E.load_matcher(opts.model)
+    letters = parse_modalities(opts.modalities or E.DEFAULT_MODALITIES[opts.dataset])
+    scans = _scans(opts.dataset, opts)
+    scenarios = make_scenarios(scans, opts.n_pairs, opts.seed, letters, opts.dataset, opts.transform)
+    mode = "se3" if opts.transform == "so3" else "yaw"
+    base = MergeConfig()
+    config = replace(base, verify=replace(base.verify, registration=replace(base.verify.registration, mode=mode,
+                                                                            seed=opts.seed)))
+    result = evaluate_scenarios(scenarios, encoder, config)
+    head = {"dataset": opts.dataset, "task": "merge", "modalities": "".join(sorted(letters, key="PMSTR".index)),
+            "model": {"name": encoder.name, "version": encoder.version}, "seed": opts.seed,
+            "transform": opts.transform, "scans": len(scans), "command": command}
+    return {**head, **result, "seconds": round(time.perf_counter() - t0, 3)}

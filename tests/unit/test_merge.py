@@ -1,0 +1,143 @@
+"""Clustering and fusion of a map's nodes; the incremental merge state on generated scenarios."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from sgalign_client.fragment import Box, Edge, Fragment, Node
+from sgalign_client.geometry import invert, transform_fragment, yaw_transform
+from sgalign_server.data.scenarios import cut_scenario
+from sgalign_server.data.synthetic import generate_scenes
+from sgalign_server.matching.baseline import BaselineEncoder
+from sgalign_server.matching.global_map import MapState
+from sgalign_server.matching.merge import NodeLink, NodeRef, build_unified_graph, cluster_nodes, voxel_downsample
+
+
+def L(a: str, i: int, b: str, j: int, s: float) -> NodeLink:
+    return NodeLink(NodeRef(a, i), NodeRef(b, j), s)
+
+
+def test_a_cluster_never_holds_two_nodes_of_one_fragment_the_stronger_link_wins():
+    # a0-b0 (0.9) and b0-a1 (0.8): a1 would join a0's fragment in one cluster -> refused
+    clusters = cluster_nodes({"a": 2, "b": 1}, [L("b", 0, "a", 1, 0.8), L("a", 0, "b", 0, 0.9)])
+    assert clusters == [(NodeRef("a", 0), NodeRef("b", 0)), (NodeRef("a", 1),)]
+    # transitively too: a0-b0, b0-c0, c0-a1 would chain a0 and a1
+    clusters = cluster_nodes({"a": 2, "b": 1, "c": 1},
+                             [L("a", 0, "b", 0, 0.9), L("b", 0, "c", 0, 0.85), L("c", 0, "a", 1, 0.7)])
+    assert (NodeRef("a", 1),) in clusters
+    assert all(len({r.fragment for r in cl}) == len(cl) for cl in clusters)
+
+
+def test_clusters_do_not_depend_on_link_order():
+    links = [L("a", 0, "b", 0, 0.9), L("b", 0, "c", 1, 0.9), L("a", 1, "c", 1, 0.9), L("c", 0, "a", 0, 0.5)]
+    first = cluster_nodes({"a": 2, "b": 1, "c": 2}, links)
+    assert first == cluster_nodes({"c": 2, "a": 2, "b": 1}, links[::-1])
+
+
+def test_voxel_downsample_averages_per_voxel():
+    pts = np.array([[0.001, 0, 0], [0.003, 0, 0], [0.5, 0.5, 0.5]], dtype=np.float32)
+    cols = np.array([[0, 0, 0], [100, 100, 100], [255, 0, 0]], dtype=np.uint8)
+    out, c = voxel_downsample(pts, cols, 0.02)
+    np.testing.assert_allclose(out, [[0.002, 0, 0], [0.5, 0.5, 0.5]], atol=1e-6)
+    assert c.tolist() == [[50, 50, 50], [255, 0, 0]]
+
+
+def _crop_pair():
+    """One table seen whole by robot a and cut in half by robot b (b's frame rotated and moved)."""
+    T_b_from_a = yaw_transform(1.0, (2.0, -1.0, 0.0))
+    table = Box(center=np.array([1.0, 1.0, 0.4]), size=np.array([2.0, 1.0, 0.8]))
+    half = Box(center=np.array([1.5, 1.0, 0.4]), size=np.array([1.0, 1.0, 0.8]))
+    pts = np.random.default_rng(0).uniform([0, 0.5, 0], [2, 1.5, 0.8], (400, 3)).astype(np.float32)
+    a = Fragment(nodes=(Node("t", points=pts, box=table, caption="a wooden table", label="table"),
+                        Node("c", box=Box(center=np.array([0.0, 3.0, 0.5]), size=np.array([0.5, 0.5, 1.0])),
+                             label="chair", caption="a chair")),
+                 edges=(Edge("c", "t", "next to"),), session="r1")
+    keep = pts[:, 0] >= 1.0
+    b_local = Fragment(nodes=(Node("x", points=pts[keep], box=half, caption="A wooden  table", label="desk",
+                                   referrals=("the table by the wall",)),
+                              Node("y", box=Box(center=np.array([3.0, 1.0, 0.2]), size=np.array([0.3, 0.3, 0.4])),
+                                   label="box", caption="a box")),
+                       edges=(Edge("y", "x", "next to"), Edge("y", "x", "left of")), session="r2")
+    return a, transform_fragment(T_b_from_a, b_local), T_b_from_a
+
+
+def test_fused_node_unions_the_crops_votes_the_label_and_dedups_captions():
+    a, b, T_b_from_a = _crop_pair()
+    poses = {"a": np.eye(4), "b": invert(T_b_from_a)}
+    g = build_unified_graph({"a": a, "b": b}, poses, {"a": 0, "b": 0}, [L("a", 0, "b", 0, 0.93)])
+    table = g.node_of("a", 0)
+    assert table is g.node_of("b", 0) and len(table.members) == 2
+    np.testing.assert_allclose(table.box.center, [1.0, 1.0, 0.4], atol=1e-6)  # whole again
+    np.testing.assert_allclose(np.sort(table.box.size), [0.8, 1.0, 2.0], atol=1e-6)
+    assert table.captions == ("a wooden table",)  # the same caption twice (case, spaces) is one
+    assert table.referrals == ("the table by the wall",)
+    assert table.label in {"desk", "table"}  # a tie of one vote each: alphabetical
+    assert table.label == "desk"
+    assert {m.similarity for m in table.members} == {0.93}
+    # fused points in the map frame: b's half lands on a's, so voxels hardly grow
+    assert len(table.points) <= len(voxel_downsample(a.nodes[0].points, None, 0.02)[0]) + 5
+    # edges on clusters; relation names kept; the unmatched chair and box keep theirs
+    rel = {(e.source, e.target): e.relations for e in g.edges}
+    chair, box = g.node_of("a", 1).id, g.node_of("b", 1).id
+    assert rel == {(chair, table.id): ("next to",), (box, table.id): ("left of", "next to")}
+    assert len(g.nodes) == 3
+
+
+def _scenario(seed: int = 0):
+    scans = generate_scenes(2, seed)
+    return cut_scenario(scans[0], 3, np.random.default_rng(seed))
+
+
+def _signature(state: MapState) -> tuple:
+    """The unified graph up to ids: clusters as sets of (fragment key, node id), edges on those."""
+    g = state.unified_graph(fuse_geometry=False)
+    key = {n.id: frozenset((state.fragment(m.fragment).key, m.node_id) for m in n.members) for n in g.nodes}
+    return (frozenset(key.values()),
+            frozenset((key[e.source], key[e.target], e.relations) for e in g.edges),
+            frozenset((key[n.id], n.label, n.captions) for n in g.nodes))
+
+
+def test_same_fragments_in_any_order_give_the_same_unified_graph():
+    sc = _scenario()
+    enc = BaselineEncoder()
+    sigs = []
+    for order in ([0, 1, 2], [2, 0, 1], [1, 2, 0]):
+        state = MapState()
+        for k in order:
+            f = sc.fragments[k]
+            state.add(f"up{len(state.fragments)}", f, enc.encode(f), order_key=f.key)
+        sigs.append(_signature(state))
+    assert sigs[0] == sigs[1] == sigs[2]
+    assert any(len(c) > 1 for c in sigs[0][0])  # something was merged
+
+
+def test_map_state_places_fragments_merges_true_partners_and_forgets_deleted_ones():
+    sc = _scenario(seed=2)
+    enc = BaselineEncoder()
+    state = MapState()
+    placements = [state.add(f"f{k}", f, enc.encode(f), order_key=f.key) for k, f in enumerate(sc.fragments)]
+    assert placements[0].component == 0 and np.allclose(placements[0].pose, np.eye(4))
+    assert placements[1].in_map_frame  # verified against the anchor as soon as it arrived
+    poses = state.poses()
+    assert poses.rejected == {("f0", "f2")}  # slabs 0 and 2 barely overlap: that link disagrees with the loop
+    for k in range(3):
+        truth = invert(sc.T_scan_from_fragment[0]) @ sc.T_scan_from_fragment[k]
+        assert poses.in_map_frame(f"f{k}")
+        assert np.linalg.norm(poses.poses[f"f{k}"][:3, 3] - truth[:3, 3]) < 0.05
+    merged = [cl for cl in state.clusters() if len(cl) > 1]
+    ids = [{state.fragment(r.fragment).nodes[r.index].id for r in cl} for cl in merged]
+    assert sum(len(i) == 1 for i in ids) >= 0.8 * len(ids)  # mostly the same object
+    state.remove(["f1"])
+    assert "f1" not in state.fragments
+    assert all(r.fragment != "f1" for cl in state.clusters() for r in cl)
+    assert all("f1" not in (lk.source, lk.reference) for lk in state.links)
+
+
+def test_adding_a_fragment_twice_is_refused():
+    sc = _scenario()
+    state = MapState()
+    f = sc.fragments[0]
+    state.add("a", f, BaselineEncoder().encode(f))
+    with pytest.raises(ValueError, match="already"):
+        state.add("a", f, BaselineEncoder().encode(f))
