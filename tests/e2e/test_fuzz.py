@@ -78,6 +78,14 @@ def test_fuzz_with_a_one_map_token(tmp_path, baseline_encoder) -> None:  # noqa:
             run_case(channel, r.server.maps.store, case, tally, metadata=md, allowed=ALLOWED_WITH_TOKEN)
 
         fuzz()
+        # found by the 10,000-call run with a token: a first chunk that does not parse was UNKNOWN
+        raw = channel.stream_unary("/sgalign.v1.MapService/UploadFragmentStream")
+        try:
+            raw(iter([b"\xff\xff\xff"]), metadata=md, timeout=10)
+        except grpc.RpcError as e:
+            assert e.code() == grpc.StatusCode.INVALID_ARGUMENT, e.details()
+        else:
+            raise AssertionError("a malformed chunk was accepted")
         channel.close()
     assert any(code == "PERMISSION_DENIED" for _, code in tally.codes)
     assert any(code == "OK" for _, code in tally.codes)

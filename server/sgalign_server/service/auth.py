@@ -30,6 +30,7 @@ from typing import Callable, Iterator
 
 import grpc
 
+from sgalign_client.fragment import LimitExceeded, ValidationError
 from sgalign_server.service.access import AccessDenied, AccessPolicy, LeakDetected
 from sgalign_server.store.tokens import Role, TokenInfo, TokenRepository
 
@@ -198,6 +199,9 @@ class AuthInterceptor(grpc.ServerInterceptor):
             abort(context, method, e.code, e.message)
         except AccessDenied as e:
             abort(context, method, grpc.StatusCode.PERMISSION_DENIED, str(e))
+        except ValidationError as e:  # a stream's first chunk did not parse (read to check its header)
+            code = grpc.StatusCode.RESOURCE_EXHAUSTED if isinstance(e, LimitExceeded) else grpc.StatusCode.INVALID_ARGUMENT
+            abort(context, method, code, str(e))
         except LeakDetected as e:
             log.error("blocked a reply of %s: %s", method, e)
             abort(context, method, grpc.StatusCode.INTERNAL, "internal error (a reply failed the tenancy check)")
