@@ -1,0 +1,99 @@
+"""Box-aware registration and pair verification: cropped boxes, look-alikes, non-overlapping rooms."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from sgalign_client.fragment import Box, Fragment, Node
+from sgalign_client.geometry import invert, rotation_error_deg, transform_fragment, yaw_transform
+from sgalign_server.data.protocol import make_negative_pair, make_subscan_pair
+from sgalign_server.data.synthetic import generate_scenes
+from sgalign_server.matching.baseline import BaselineEncoder
+from sgalign_server.matching.box_registration import face_residuals, node_geometry, register_boxes
+from sgalign_server.matching.registration import RegistrationConfig
+from sgalign_server.matching.similarity import cosine_similarity
+from sgalign_server.matching.verify import dual_softmax, verify_pair
+
+
+def room(n: int = 12, seed: int = 0) -> list[Box]:
+    rng = np.random.default_rng(seed)
+    out = []
+    for _ in range(n):
+        size = rng.uniform(0.3, 1.5, 3)
+        out.append(Box(center=np.array([*rng.uniform(-4, 4, 2), size[2] / 2]), size=size, yaw=float(rng.uniform(0, 3))))
+    return out
+
+
+def cut(box: Box, share: float) -> Box:
+    """The box cut along its own x: only the high ``share`` of it is seen."""
+    c, s = np.cos(box.yaw), np.sin(box.yaw)
+    shift = (1 - share) * box.size[0] / 2
+    return Box(center=box.center + np.array([c * shift, s * shift, 0.0]),
+               size=np.array([share * box.size[0], box.size[1], box.size[2]]), yaw=box.yaw)
+
+
+def frag(boxes: list[Box]) -> Fragment:
+    return Fragment(nodes=tuple(Node(f"o{i}", box=b) for i, b in enumerate(boxes)))
+
+
+def test_face_residual_is_zero_for_a_cropped_box_under_the_true_transform_only():
+    boxes = room(4)
+    src = frag(boxes)
+    T = yaw_transform(0.7, (1.0, -2.0, 0.0))
+    ref = transform_fragment(T, frag([cut(b, 0.5) for b in boxes]))
+    g_src, g_ref = node_geometry(src), node_geometry(ref)
+    matches = np.array([[i, i] for i in range(4)])
+    res, _, _ = face_residuals(T[None, :3, :3], T[None, :3, 3], g_src, g_ref, matches)
+    np.testing.assert_allclose(res[0], 0.0, atol=1e-9)  # the kept faces agree although the centres do not
+    centre_gap = np.linalg.norm(g_src.centres @ T[:3, :3].T + T[:3, 3] - g_ref.centres, axis=1)
+    assert (centre_gap > 0.1).all()
+    T_off = yaw_transform(0.7, (1.3, -2.0, 0.0))
+    res_off, _, _ = face_residuals(T_off[None, :3, :3], T_off[None, :3, 3], g_src, g_ref, matches)
+    assert (res_off[0] > 0.1).all()
+
+
+def test_register_boxes_recovers_the_transform_with_crops_and_wrong_candidates():
+    boxes = room(12, seed=3)
+    T = yaw_transform(2.2, (0.5, 1.5, 0.0))
+    ref_boxes = [cut(b, 0.6) if i % 2 else b for i, b in enumerate(boxes)]  # half the objects cut
+    src, ref = node_geometry(frag(boxes)), node_geometry(transform_fragment(T, frag(ref_boxes)))
+    rng = np.random.default_rng(0)
+    matches = [[i, i] for i in range(12)] + [[i, int(rng.integers(12))] for i in range(12)]  # + 12 wrong ones
+    reg = register_boxes(src, ref, matches, np.ones(len(matches)), RegistrationConfig(icp=False))
+    assert reg is not None
+    assert rotation_error_deg(reg.T[:3, :3], T[:3, :3]) < 0.5
+    assert np.linalg.norm(reg.T[:3, 3] - T[:3, 3]) < 0.02
+    assert set(reg.inliers.tolist()) >= set(range(12)) - {i for i in range(12) if matches[12 + i][1] == i}
+
+
+def test_dual_softmax_shares_the_weight_of_look_alikes():
+    sim = np.array([[0.9, 0.89, 0.1], [0.9, 0.89, 0.1], [0.1, 0.1, 0.95]])
+    w = dual_softmax(sim, 0.05)
+    assert w[2, 2] > 0.9
+    assert w[0, 0] < 0.5 and w[1, 1] < 0.5
+
+
+def test_verify_pair_registers_sub_scans_and_refuses_different_rooms():
+    scans = generate_scenes(6, 0)
+    enc = BaselineEncoder()
+    rng = np.random.default_rng(0)
+    hits = 0
+    tried = 0
+    for scan in scans[:4]:
+        pair = make_subscan_pair(scan, rng)
+        if pair is None:
+            continue
+        tried += 1
+        es, er = enc.encode(pair.source), enc.encode(pair.reference)
+        v = verify_pair(pair.source, pair.reference, cosine_similarity(es, er), src_embeddings=es, ref_embeddings=er)
+        if v.overlaps:
+            err = np.linalg.norm(np.asarray(v.registration.T)[:3, 3] - pair.T_ref_from_src[:3, 3])
+            hits += int(err < 0.2)
+    assert tried >= 3 and hits >= tried - 1
+    refused = 0
+    for a, b in [(0, 3), (1, 4), (2, 5)]:
+        neg = make_negative_pair(scans[a], scans[b], rng)
+        es, er = enc.encode(neg.source), enc.encode(neg.reference)
+        v = verify_pair(neg.source, neg.reference, cosine_similarity(es, er), src_embeddings=es, ref_embeddings=er)
+        refused += int(not v.overlaps)
+    assert refused == 3
