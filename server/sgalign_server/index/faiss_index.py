@@ -23,14 +23,14 @@ import numpy as np
 
 from sgalign_server.index.rwlock import ReadWriteLock
 from sgalign_server.index.shard import Shard
-from sgalign_server.index.snapshot import SnapshotError, read_snapshot, write_snapshot
+from sgalign_server.index.snapshot import SnapshotError, open_snapshot, write_snapshot
 
 if TYPE_CHECKING:
     from sgalign_server.store.repository import Store
 
 log = logging.getLogger(__name__)
 
-SNAPSHOT_FORMAT = "sgalign.faiss/1"
+SNAPSHOT_FORMAT = "sgalign.faiss/2"
 _REPLAY_BATCH = 20_000  # consecutive adds to one map applied together during a replay
 
 
@@ -235,13 +235,17 @@ class FaissIndex:
                 "shards": [{"map_id": m, "trained_on": s.trained_on, "max_id": s.max_id, "ntotal": s.ntotal}
                            for m, s in zip(names, shards)],
             }
-            blobs = [s.to_bytes() for s in shards]
-        write_snapshot(path, header, blobs)
+            write_snapshot(path, header, [s.write_to for s in shards])  # under the read lock: consistent
 
     @classmethod
     def load(cls, path: str | Path) -> "FaissIndex":
         """Read a snapshot; raises SnapshotError when it is missing, corrupted or inconsistent."""
-        header, blobs = read_snapshot(path)
+        with open_snapshot(path) as snap:
+            return cls._from_snapshot(snap)
+
+    @classmethod
+    def _from_snapshot(cls, snap) -> "FaissIndex":  # noqa: ANN001 - a snapshot.SnapshotFile
+        header, path = snap.header, snap.path
         if header.get("format") != SNAPSHOT_FORMAT:
             raise SnapshotError(f"snapshot {path}: format {header.get('format')!r}, expected {SNAPSHOT_FORMAT!r}")
         try:
@@ -250,10 +254,11 @@ class FaissIndex:
             index.applied_seq = int(header["applied_seq"])
             index.store_id = str(header["store_id"])
             metas = header["shards"]
-            if len(metas) != len(blobs):
-                raise ValueError(f"{len(metas)} shards listed, {len(blobs)} stored")
-            for meta, blob in zip(metas, blobs):
-                shard = Shard.from_bytes(index.dim, blob, int(meta["trained_on"]), int(meta["max_id"]))
+            if len(metas) != len(snap.blob_sizes):
+                raise ValueError(f"{len(metas)} shards listed, {len(snap.blob_sizes)} stored")
+            for i, meta in enumerate(metas):
+                shard = snap.read_blob(i, lambda read: Shard.read_from(  # noqa: B023 - called at once
+                    index.dim, read, int(meta["trained_on"]), int(meta["max_id"])))
                 if shard.ntotal != int(meta["ntotal"]):
                     raise ValueError(f"shard {meta['map_id']!r} holds {shard.ntotal} vectors, header says {meta['ntotal']}")
                 index._shards[str(meta["map_id"])] = shard

@@ -21,6 +21,8 @@ import numpy as np
 TRAIN_POINTS_PER_LIST = 48
 #: k-means iterations when training (FAISS's default 25 buys little on real embeddings).
 TRAIN_ITERATIONS = 12
+#: Bytes per read/write call when streaming an index to or from a snapshot.
+STREAM_CHUNK = 4 << 20
 #: Retrain an IVF shard once it holds this many times the vectors it was trained on.
 RETRAIN_GROWTH = 4.0
 
@@ -144,12 +146,13 @@ class Shard:
         return sims, ids
 
     @staticmethod
-    def from_bytes(dim: int, blob, trained_on: int, max_id: int) -> "Shard":  # noqa: ANN001 - bytes-like
-        index = faiss.deserialize_index(np.frombuffer(blob, dtype=np.uint8))
+    def read_from(dim: int, read, trained_on: int, max_id: int) -> "Shard":  # noqa: ANN001 - read(n) -> bytes
+        """A shard from a stream written by :meth:`write_to` (FAISS's own index format)."""
+        index = faiss.read_index(faiss.PyCallbackIOReader(read, STREAM_CHUNK))
         if index.d != dim:
             raise ValueError(f"shard has dimension {index.d}, expected {dim}")
         return Shard(dim=dim, index=index, trained_on=trained_on, max_id=max_id)
 
-    def to_bytes(self) -> np.ndarray:
-        """The serialised index, uint8 (nbytes,) (bytes-like, not copied again)."""
-        return faiss.serialize_index(self.index)
+    def write_to(self, write) -> None:  # noqa: ANN001 - write(bytes)
+        """Stream the index out in FAISS's format (no in-memory copy of it)."""
+        faiss.write_index(self.index, faiss.PyCallbackIOWriter(write, STREAM_CHUNK))
