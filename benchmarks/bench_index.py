@@ -150,6 +150,26 @@ def run_size(n: int, args: argparse.Namespace, workdir: Path) -> dict:
     return result
 
 
+def snapshot_only(n: int, workdir: Path) -> dict:
+    """Save and load of a snapshot of n vectors (exact index; IVF files are the same size)."""
+    rng = np.random.default_rng(n)
+    index = FaissIndex(DIM, exact_max=10**9, model_version="bench-v1")
+    for start in range(0, n, 100_000):
+        m = min(100_000, n - start)
+        index.add("bench", np.arange(start, start + m), rng.normal(size=(m, DIM)).astype(np.float32))
+    path = workdir / "snapshot-only.snapshot"
+    t = time.perf_counter()
+    index.save(path)
+    save_s = time.perf_counter() - t
+    del index
+    t = time.perf_counter()
+    loaded = FaissIndex.load(path)
+    load_s = time.perf_counter() - t
+    assert len(loaded) == n
+    return {"n": n, "snapshot_save_s": round(save_s, 2), "snapshot_load_s": round(load_s, 2),
+            "snapshot_bytes_per_node": round(path.stat().st_size / n), "load_average_1m": round(os.getloadavg()[0], 2)}
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--sizes", type=int, nargs="+", default=[10_000, 100_000])
@@ -159,6 +179,7 @@ def main() -> None:
     parser.add_argument("--nprobes", type=int, nargs="+", default=[8, 16, 32])
     parser.add_argument("--queries", type=int, default=200, help="30-node query batches per measurement")
     parser.add_argument("--threads", type=int, default=0, help="FAISS OpenMP threads (0: FAISS's default)")
+    parser.add_argument("--snapshot-only", action="store_true", help="only time snapshot save/load of each size")
     parser.add_argument("--out", type=Path, default=None, help="also write the results as JSON here")
     args = parser.parse_args()
     if args.threads:
@@ -166,7 +187,7 @@ def main() -> None:
     results = []
     with tempfile.TemporaryDirectory(prefix="sgalign-bench-") as tmp:
         for n in args.sizes:
-            res = run_size(n, args, Path(tmp))
+            res = snapshot_only(n, Path(tmp)) if args.snapshot_only else run_size(n, args, Path(tmp))
             print(json.dumps(res), flush=True)
             results.append(res)
     meta = {"machine": f"{platform.machine()}, {os.cpu_count()} cpus", "python": platform.python_version(),
