@@ -5,7 +5,10 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
+import numpy as np
+
 from sgalign_client.fragment import Box, Fragment
+from sgalign_server.matching.global_map import MergeConfig
 from sgalign_server.matching.registration import Registration, RegistrationConfig
 
 if TYPE_CHECKING:
@@ -71,10 +74,23 @@ class Alignment:
 
 
 @dataclass(frozen=True)
+class FragmentPose:
+    """A fragment's place in its map: ``transform`` float64 (4, 4) fragment -> frame of component
+    ``component`` (0 = the map frame, anchored by the map's first fragment)."""
+
+    fragment_id: str
+    session: str
+    transform: np.ndarray
+    component: int
+    in_map_frame: bool
+
+
+@dataclass(frozen=True)
 class UploadResult:
     fragment: StoredFragment
     created: bool  # False: an earlier upload with the same key and content was returned
     overlaps: tuple[OverlapScore, ...]
+    pose: FragmentPose | None = None
 
 
 @dataclass(frozen=True)
@@ -93,6 +109,9 @@ class FusedNode:
     caption: str | None
     box: Box | None
     members: tuple[ClusterMember, ...]
+    component: int = 0  # the box (and points) are in this component's frame; 0 = the map frame
+    points: np.ndarray | None = None  # float32 (K, 3) fused, voxel-downsampled, when asked for
+    colors: np.ndarray | None = None  # uint8 (K, 3)
 
 
 @dataclass(frozen=True)
@@ -111,6 +130,7 @@ class GraphPage:
     edges: tuple[FusedEdge, ...]
     total_nodes: int
     merged: bool = False
+    poses: tuple[FragmentPose, ...] = ()  # every fragment's pose, on the first page
 
 
 @dataclass(frozen=True)
@@ -125,3 +145,4 @@ class MapsConfig:
     max_top_k: int = 1_000
     cache_fragments: int = 256  # stored fragments (embeddings + geometry) kept in memory
     registration: RegistrationConfig = field(default_factory=RegistrationConfig)
+    merge: MergeConfig = field(default_factory=MergeConfig)  # verification, poses, fusion of the unified graph

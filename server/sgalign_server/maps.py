@@ -23,14 +23,15 @@ from typing import TYPE_CHECKING, Iterator, Sequence
 import numpy as np
 
 from sgalign_client.convert import fragment_to_proto
-from sgalign_client.fragment import Edge, Fragment, LimitExceeded, ValidationError
+from sgalign_client.fragment import Fragment, LimitExceeded, ValidationError
 from sgalign_client.geometry import node_centroid
 from sgalign_server.encoding import FragmentEncoder
 from sgalign_server.matching.metrics import alignment_score
 from sgalign_server.matching.registration import register_matches
 from sgalign_server.matching.similarity import cosine_similarity, mutual_nearest_neighbours
+from sgalign_server.map_merge import MapMerger
 from sgalign_server.map_values import (
-    Alignment, ClusterMember, Correspondence, FusedEdge, FusedNode, GraphPage, MapsConfig, NodeMatch, OverlapScore,
+    Alignment, Correspondence, GraphPage, MapsConfig, NodeMatch, OverlapScore,
     Query, QueryNodeMatches, Scope, UploadResult,
 )
 from sgalign_server.store.errors import DuplicateKey, NotFound
@@ -85,6 +86,7 @@ class Maps:
         # SQLite has one writer at a time and its busy handler polls with growing sleeps, so
         # writers of this process queue here instead (woken at once, no sleeping past the release).
         self._write_lock = threading.Lock() if getattr(store, "dialect", "") == "sqlite" else contextlib.nullcontext()
+        self.merger = MapMerger(self._merge_input, lambda map_id: self.store.list_fragments(map_id=map_id), config.merge)
 
     @property
     def model_version(self) -> str:
@@ -113,14 +115,16 @@ class Maps:
         self.index.sync(self.store)
         self._remember(_Loaded(stored, fragment, vectors, _centroids(fragment), tuple(n.points for n in fragment.nodes)))
         overlaps = self._summary(stored, fragment, vectors)
+        pose = self.merger.add(stored, fragment, vectors)
         log.info("stored fragment %s (%d nodes) in map %r", stored.fragment_id, len(stored.node_ids), stored.map_id)
-        return UploadResult(stored, True, overlaps)
+        return UploadResult(stored, True, overlaps, pose)
 
     def _replay(self, existing: StoredFragment, digest: str) -> UploadResult:
         if existing.content_hash != digest:
             raise KeyConflict(existing)
         loaded = self._load(existing.fragment_id)
-        return UploadResult(existing, False, self._summary(existing, loaded.fragment, loaded.vectors))
+        return UploadResult(existing, False, self._summary(existing, loaded.fragment, loaded.vectors),
+                            self.merger.pose(existing))
 
     def _summary(self, stored: StoredFragment, fragment: Fragment, vectors: np.ndarray) -> tuple[OverlapScore, ...]:
         scores = self._score(fragment, vectors, Scope(map_id=stored.map_id), stored.fragment_id,
@@ -133,6 +137,7 @@ class Maps:
         with self._write_lock:
             seq = self.store.delete_fragment(fid)
         self._forget([fid])
+        self.merger.remove([fid])
         self.index.sync(self.store)
         return seq
 
@@ -143,6 +148,7 @@ class Maps:
         with self._write_lock:
             ids = self.store.delete_session(map_id, session)
         self._forget(ids)
+        self.merger.remove(ids)
         self.index.sync(self.store)
         return [str(i) for i in ids]
 
@@ -210,34 +216,21 @@ class Maps:
         matches = tuple(Correspondence(m.source, m.reference, m.similarity) for m in mutual)
         return Alignment(src.stored, ref.stored, matches, score, score >= self.config.overlap_threshold, reg)
 
-    def unified_graph(self, map_id: str, page_size: int = 1000) -> Iterator[GraphPage]:
-        """The map's graph in pages of ``page_size`` nodes.
-
-        Not merged yet (cross-fragment merging is the next issue): every stored node is its own
-        cluster (``cluster_id`` = its node id, one member with similarity 1) and the edges are the
-        fragments' own edges. An edge comes in the page where both of its ends have appeared.
-        """
+    def unified_graph(self, map_id: str, page_size: int = 1000, include_points: bool = False) -> Iterator[GraphPage]:
+        """The map's fused graph in pages of ``page_size`` nodes (see :class:`MapMerger`): nodes
+        merged across fragments, boxes (and, with ``include_points``, fused points) in the map frame,
+        every fragment's pose on the first page. An edge comes in the page where both of its ends
+        have appeared."""
         _require(map_id, "map_id")
         if page_size < 1:
             raise ValidationError("page_size", f"must be >= 1, got {page_size}")
-        stored = sorted(self.store.list_fragments(map_id=map_id), key=lambda s: s.seq)
-        if not stored:
+        if not self.store.list_fragments(map_id=map_id):
             raise NotFound(f"map {map_id!r} has no fragments")
-        total = sum(len(s.node_ids) for s in stored)
-        nodes: list[FusedNode] = []
-        edges: list[FusedEdge] = []
-        page = 0
-        for s in stored:
-            _, fragment = self.store.get_fragment(s.fragment_id)
-            by_key = dict(zip(s.node_keys, s.node_ids))
-            for node, nid in zip(fragment.nodes, s.node_ids):
-                member = ClusterMember(int(nid), node.id, str(s.fragment_id), s.session, 1.0)
-                nodes.append(FusedNode(int(nid), node.label, node.caption, node.box, (member,)))
-                if len(nodes) == page_size:
-                    yield GraphPage(map_id, page, False, tuple(nodes), tuple(edges), total)
-                    nodes, edges, page = [], [], page + 1
-            edges.extend(_fragment_edges(fragment.edges, by_key))
-        yield GraphPage(map_id, page, True, tuple(nodes), tuple(edges), total)
+        return self.merger.graph_pages(map_id, page_size, include_points)
+
+    def _merge_input(self, fragment_id: int) -> tuple[StoredFragment, Fragment, np.ndarray]:
+        loaded = self._load(fragment_id)
+        return loaded.stored, loaded.fragment, loaded.vectors
 
     # -- internals ----------------------------------------------------------------------------
     def _encode(self, fragment: Fragment) -> np.ndarray:
@@ -384,11 +377,3 @@ def parse_fragment_id(value: str | int, field_path: str) -> int:
 def _require(value: str, name: str) -> None:
     if not value or not value.strip():
         raise ValidationError(name, "must not be empty")
-
-
-def _fragment_edges(edges: Sequence[Edge], by_key: dict[str, int]) -> list[FusedEdge]:
-    """A fragment's edges on node ids, de-duplicated with every relation name kept (sorted)."""
-    grouped: dict[tuple[int, int], set[str]] = {}
-    for e in edges:
-        grouped.setdefault((int(by_key[e.source]), int(by_key[e.target])), set()).add(e.relation)
-    return [FusedEdge(s, t, tuple(sorted(r))) for (s, t), r in sorted(grouped.items())]

@@ -51,12 +51,13 @@ def test_client_commands(server, tmp_path, capsys) -> None:  # noqa: ANN001
     out = tmp_path / "map.json"
     _run(capsys, server, "graph", "--map", "lab", "--format", "json", "--out", str(out))
     graph = json.loads(out.read_text())
-    assert graph["merged"] is False and len(graph["nodes"]) == 38 and len(graph["edges"]) == 17 + 19
+    # 38 stored nodes; the fragments share objects 10..17 (merged) and the 7 edges between them
+    assert graph["merged"] is True and len(graph["nodes"]) == 30 and len(graph["edges"]) == 17 + 19 - 7
     dsg_file = tmp_path / "map_dsg.json"
-    assert "38 nodes" in _run(capsys, server, "graph", "--map", "lab", "--format", "spark-dsg", "--out", str(dsg_file))
+    assert "30 nodes" in _run(capsys, server, "graph", "--map", "lab", "--format", "spark-dsg", "--out", str(dsg_file))
     import spark_dsg
 
-    assert spark_dsg.DynamicSceneGraph.load(str(dsg_file)).num_nodes() == 38
+    assert spark_dsg.DynamicSceneGraph.load(str(dsg_file)).num_nodes() == 30
     assert json.loads(_run(capsys, server, "delete", "--fragment", "1", "--json")) == {"deleted": ["1"]}
     assert "deleted 1 fragment(s): 2" in _run(capsys, server, "delete", "--session", "robot1", "--map", "lab")
 

@@ -114,13 +114,15 @@ def test_unified_graph_pages(lab) -> None:  # noqa: ANN001
     pages = list(lab.client.unified_graph_pages("lab", page_size=7))
     assert [p.page for p in pages] == list(range(len(pages))) and pages[-1].last
     assert not any(p.last for p in pages[:-1])
-    assert all(len(p.nodes) == 7 for p in pages[:-1]) and len(pages) == 9  # 58 nodes
+    assert all(len(p.nodes) == 7 for p in pages[:-1]) and len(pages) == 8  # 50 fused nodes
     graph = lab.client.unified_graph("lab")
-    assert not graph.merged and len(graph.nodes) == 58 == pages[0].total_nodes
-    assert len(graph.edges) == 17 + 19 + 19
+    # 58 stored nodes; a and b share objects 10..17 (merged), and their 7 edges between them coincide
+    assert graph.merged and len(graph.nodes) == 50 == pages[0].total_nodes
+    assert len(graph.edges) == 17 + 19 + 19 - 7
     cluster_ids = [n.cluster_id for n in graph.nodes]
-    assert len(set(cluster_ids)) == 58
-    assert all(len(n.members) == 1 and n.members[0].node_id == n.cluster_id for n in graph.nodes)
+    assert len(set(cluster_ids)) == 50
+    assert all(n.cluster_id == min(m.node_id for m in n.members) for n in graph.nodes)
+    assert sorted(len(n.members) for n in graph.nodes).count(2) == 8
     assert {e.source for e in graph.edges} | {e.target for e in graph.edges} <= set(cluster_ids)
     seen: set[int] = set()
     for p in pages:  # an edge comes once both of its ends have been sent

@@ -114,20 +114,36 @@ class OverlapResult(_message.Message):
     def __init__(self, fragment_id: _Optional[str] = ..., map_id: _Optional[str] = ..., session: _Optional[str] = ..., alignment_score: _Optional[float] = ..., mutual_matches: _Optional[int] = ..., overlaps: _Optional[bool] = ..., registration: _Optional[_Union[Registration, _Mapping]] = ...) -> None: ...
 
 class UploadFragmentResponse(_message.Message):
-    __slots__ = ("fragment", "node_ids", "node_keys", "created", "overlaps", "overlap_threshold")
+    __slots__ = ("fragment", "node_ids", "node_keys", "created", "overlaps", "overlap_threshold", "pose")
     FRAGMENT_FIELD_NUMBER: _ClassVar[int]
     NODE_IDS_FIELD_NUMBER: _ClassVar[int]
     NODE_KEYS_FIELD_NUMBER: _ClassVar[int]
     CREATED_FIELD_NUMBER: _ClassVar[int]
     OVERLAPS_FIELD_NUMBER: _ClassVar[int]
     OVERLAP_THRESHOLD_FIELD_NUMBER: _ClassVar[int]
+    POSE_FIELD_NUMBER: _ClassVar[int]
     fragment: FragmentInfo
     node_ids: _containers.RepeatedScalarFieldContainer[int]
     node_keys: _containers.RepeatedScalarFieldContainer[str]
     created: bool
     overlaps: _containers.RepeatedCompositeFieldContainer[OverlapResult]
     overlap_threshold: float
-    def __init__(self, fragment: _Optional[_Union[FragmentInfo, _Mapping]] = ..., node_ids: _Optional[_Iterable[int]] = ..., node_keys: _Optional[_Iterable[str]] = ..., created: _Optional[bool] = ..., overlaps: _Optional[_Iterable[_Union[OverlapResult, _Mapping]]] = ..., overlap_threshold: _Optional[float] = ...) -> None: ...
+    pose: FragmentPose
+    def __init__(self, fragment: _Optional[_Union[FragmentInfo, _Mapping]] = ..., node_ids: _Optional[_Iterable[int]] = ..., node_keys: _Optional[_Iterable[str]] = ..., created: _Optional[bool] = ..., overlaps: _Optional[_Iterable[_Union[OverlapResult, _Mapping]]] = ..., overlap_threshold: _Optional[float] = ..., pose: _Optional[_Union[FragmentPose, _Mapping]] = ...) -> None: ...
+
+class FragmentPose(_message.Message):
+    __slots__ = ("fragment_id", "session", "transform", "component", "in_map_frame")
+    FRAGMENT_ID_FIELD_NUMBER: _ClassVar[int]
+    SESSION_FIELD_NUMBER: _ClassVar[int]
+    TRANSFORM_FIELD_NUMBER: _ClassVar[int]
+    COMPONENT_FIELD_NUMBER: _ClassVar[int]
+    IN_MAP_FRAME_FIELD_NUMBER: _ClassVar[int]
+    fragment_id: str
+    session: str
+    transform: Transform
+    component: int
+    in_map_frame: bool
+    def __init__(self, fragment_id: _Optional[str] = ..., session: _Optional[str] = ..., transform: _Optional[_Union[Transform, _Mapping]] = ..., component: _Optional[int] = ..., in_map_frame: _Optional[bool] = ...) -> None: ...
 
 class MatchNodesRequest(_message.Message):
     __slots__ = ("query", "scope", "top_k", "min_similarity")
@@ -232,12 +248,14 @@ class AlignFragmentsResponse(_message.Message):
     def __init__(self, matches: _Optional[_Iterable[_Union[NodeCorrespondence, _Mapping]]] = ..., alignment_score: _Optional[float] = ..., overlaps: _Optional[bool] = ..., overlap_threshold: _Optional[float] = ..., registration: _Optional[_Union[Registration, _Mapping]] = ...) -> None: ...
 
 class GetUnifiedGraphRequest(_message.Message):
-    __slots__ = ("map_id", "page_size")
+    __slots__ = ("map_id", "page_size", "include_points")
     MAP_ID_FIELD_NUMBER: _ClassVar[int]
     PAGE_SIZE_FIELD_NUMBER: _ClassVar[int]
+    INCLUDE_POINTS_FIELD_NUMBER: _ClassVar[int]
     map_id: str
     page_size: int
-    def __init__(self, map_id: _Optional[str] = ..., page_size: _Optional[int] = ...) -> None: ...
+    include_points: bool
+    def __init__(self, map_id: _Optional[str] = ..., page_size: _Optional[int] = ..., include_points: _Optional[bool] = ...) -> None: ...
 
 class NodeProvenance(_message.Message):
     __slots__ = ("node_id", "node_key", "fragment_id", "session", "similarity")
@@ -254,18 +272,22 @@ class NodeProvenance(_message.Message):
     def __init__(self, node_id: _Optional[int] = ..., node_key: _Optional[str] = ..., fragment_id: _Optional[str] = ..., session: _Optional[str] = ..., similarity: _Optional[float] = ...) -> None: ...
 
 class FusedNode(_message.Message):
-    __slots__ = ("cluster_id", "label", "caption", "box", "members")
+    __slots__ = ("cluster_id", "label", "caption", "box", "members", "component", "points")
     CLUSTER_ID_FIELD_NUMBER: _ClassVar[int]
     LABEL_FIELD_NUMBER: _ClassVar[int]
     CAPTION_FIELD_NUMBER: _ClassVar[int]
     BOX_FIELD_NUMBER: _ClassVar[int]
     MEMBERS_FIELD_NUMBER: _ClassVar[int]
+    COMPONENT_FIELD_NUMBER: _ClassVar[int]
+    POINTS_FIELD_NUMBER: _ClassVar[int]
     cluster_id: int
     label: str
     caption: str
     box: _fragment_pb2.Box
     members: _containers.RepeatedCompositeFieldContainer[NodeProvenance]
-    def __init__(self, cluster_id: _Optional[int] = ..., label: _Optional[str] = ..., caption: _Optional[str] = ..., box: _Optional[_Union[_fragment_pb2.Box, _Mapping]] = ..., members: _Optional[_Iterable[_Union[NodeProvenance, _Mapping]]] = ...) -> None: ...
+    component: int
+    points: _fragment_pb2.PointCloud
+    def __init__(self, cluster_id: _Optional[int] = ..., label: _Optional[str] = ..., caption: _Optional[str] = ..., box: _Optional[_Union[_fragment_pb2.Box, _Mapping]] = ..., members: _Optional[_Iterable[_Union[NodeProvenance, _Mapping]]] = ..., component: _Optional[int] = ..., points: _Optional[_Union[_fragment_pb2.PointCloud, _Mapping]] = ...) -> None: ...
 
 class FusedEdge(_message.Message):
     __slots__ = ("source", "target", "relations")
@@ -278,7 +300,7 @@ class FusedEdge(_message.Message):
     def __init__(self, source: _Optional[int] = ..., target: _Optional[int] = ..., relations: _Optional[_Iterable[str]] = ...) -> None: ...
 
 class UnifiedGraphPage(_message.Message):
-    __slots__ = ("map_id", "page", "last", "nodes", "edges", "total_nodes", "merged")
+    __slots__ = ("map_id", "page", "last", "nodes", "edges", "total_nodes", "merged", "poses")
     MAP_ID_FIELD_NUMBER: _ClassVar[int]
     PAGE_FIELD_NUMBER: _ClassVar[int]
     LAST_FIELD_NUMBER: _ClassVar[int]
@@ -286,6 +308,7 @@ class UnifiedGraphPage(_message.Message):
     EDGES_FIELD_NUMBER: _ClassVar[int]
     TOTAL_NODES_FIELD_NUMBER: _ClassVar[int]
     MERGED_FIELD_NUMBER: _ClassVar[int]
+    POSES_FIELD_NUMBER: _ClassVar[int]
     map_id: str
     page: int
     last: bool
@@ -293,7 +316,8 @@ class UnifiedGraphPage(_message.Message):
     edges: _containers.RepeatedCompositeFieldContainer[FusedEdge]
     total_nodes: int
     merged: bool
-    def __init__(self, map_id: _Optional[str] = ..., page: _Optional[int] = ..., last: _Optional[bool] = ..., nodes: _Optional[_Iterable[_Union[FusedNode, _Mapping]]] = ..., edges: _Optional[_Iterable[_Union[FusedEdge, _Mapping]]] = ..., total_nodes: _Optional[int] = ..., merged: _Optional[bool] = ...) -> None: ...
+    poses: _containers.RepeatedCompositeFieldContainer[FragmentPose]
+    def __init__(self, map_id: _Optional[str] = ..., page: _Optional[int] = ..., last: _Optional[bool] = ..., nodes: _Optional[_Iterable[_Union[FusedNode, _Mapping]]] = ..., edges: _Optional[_Iterable[_Union[FusedEdge, _Mapping]]] = ..., total_nodes: _Optional[int] = ..., merged: _Optional[bool] = ..., poses: _Optional[_Iterable[_Union[FragmentPose, _Mapping]]] = ...) -> None: ...
 
 class ListMapsRequest(_message.Message):
     __slots__ = ()

@@ -141,8 +141,8 @@ class MapServiceServicer:
         raise NotImplementedError('Method not implemented!')
 
     def GetUnifiedGraph(self, request, context):
-        """A map's unified graph in pages. Until cross-fragment merging exists every stored node is its
-        own cluster (one member, its provenance) and edges are the fragments' own edges.
+        """A map's unified graph in pages: nodes merged across fragments (verified matches), boxes and
+        fused points in the map frame, edges mapped onto the fused nodes, every fragment's pose.
         """
         context.set_code(grpc.StatusCode.UNIMPLEMENTED)
         context.set_details('Method not implemented!')

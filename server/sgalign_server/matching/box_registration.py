@@ -33,7 +33,10 @@ from sgalign_server.matching.registration import (
 )
 
 #: Pair hypotheses tried exhaustively up to this many; above it a seeded draw of this many.
-PAIR_BUDGET = 4000
+PAIR_BUDGET = 1500
+#: Hypotheses are drawn from the candidates with the highest weights, at most this many (all
+#: candidates still vote in the scoring).
+HYPOTHESIS_CANDIDATES = 40
 #: Metres of summed half-size difference at which a box match's vote falls to 1/e.
 CROP_SCALE = 0.4
 #: Spread (radians, weighted std) within which the inlier boxes' yaw differences are trusted.
@@ -196,9 +199,10 @@ def register_boxes(src: NodeGeometry, ref: NodeGeometry, matches: np.ndarray | S
     if not len(mt) or len(np.unique(mt[:, 0])) < config.min_inliers:
         return None
     rng = np.random.default_rng(config.seed)
-    p, q = src.centres[mt[:, 0]], ref.centres[mt[:, 1]]
-    R1, t1 = _yaw_hypotheses(p, q, _pair_sets(mt, rng), thr)
-    R2, t2 = _box_yaw_hypotheses(src, ref, mt)
+    seeds = np.sort(np.argsort(-w, kind="stable")[:HYPOTHESIS_CANDIDATES])  # the strongest candidates
+    p, q = src.centres[mt[seeds, 0]], ref.centres[mt[seeds, 1]]
+    R1, t1 = _yaw_hypotheses(p, q, _pair_sets(mt[seeds], rng), thr)
+    R2, t2 = _box_yaw_hypotheses(src, ref, mt[seeds])
     R, t = np.concatenate([R1, R2]), np.concatenate([t1, t2])
     if not len(R):
         return None

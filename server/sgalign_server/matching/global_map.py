@@ -33,8 +33,8 @@ from sgalign_server.matching.verify import Verification, VerifyConfig, verify_pa
 class MergeConfig:
     """Knobs of :class:`MapState`."""
 
-    candidate_score: float = 0.3  # symmetric alignment score a stored fragment needs to be verified
-    max_candidates: int = 16  # stored fragments verified per upload (best scores first)
+    candidate_score: float = 0.4  # symmetric alignment score a stored fragment needs to be verified
+    max_candidates: int = 4  # stored fragments verified per upload (best scores first)
     voxel: float = 0.02  # metres, fused point clouds
     verify: VerifyConfig = field(default_factory=VerifyConfig)
     poses: PoseConfig = field(default_factory=PoseConfig)

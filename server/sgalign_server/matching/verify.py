@@ -100,7 +100,7 @@ def verify_pair(source: Fragment, reference: Fragment, sim: np.ndarray, config: 
     score = alignment_score(src_embeddings, ref_embeddings) if src_embeddings is not None else float("nan")
     cands = tuple(m for m in top_k_matches(sim, config.top_k, config.min_candidate_similarity)
                   if src.placed[m.source] and ref.placed[m.reference])
-    if not cands:
+    if not cands or score < config.min_alignment_score:  # cannot overlap: skip the registration
         return Verification((), (), None, score, 0.0, False)
     pairs = np.array([[m.source, m.reference] for m in cands], dtype=np.int64)
     distinct = dual_softmax(sim, config.temperature)

@@ -36,11 +36,14 @@ class MapServicer(pb_grpc.MapServiceServicer):
     # -- upload -------------------------------------------------------------------------------
     def _upload_reply(self, result: UploadResult) -> pb.UploadFragmentResponse:
         s = result.fragment
-        return pb.UploadFragmentResponse(
+        reply = pb.UploadFragmentResponse(
             fragment=tr.info_to_proto(s), node_ids=[int(i) for i in s.node_ids], node_keys=list(s.node_keys),
             created=result.created, overlaps=[tr.overlap_to_proto(o) for o in result.overlaps],
             overlap_threshold=self.maps.config.overlap_threshold,
         )
+        if result.pose is not None:
+            tr.pose_to_proto(result.pose, reply.pose)
+        return reply
 
     @rpc
     def UploadFragment(self, request: pb.UploadFragmentRequest, context: grpc.ServicerContext):
@@ -123,7 +126,7 @@ class MapServicer(pb_grpc.MapServiceServicer):
 
     @rpc
     def GetUnifiedGraph(self, request: pb.GetUnifiedGraphRequest, context: grpc.ServicerContext):
-        for page in self.maps.unified_graph(request.map_id, request.page_size or 1000):
+        for page in self.maps.unified_graph(request.map_id, request.page_size or 1000, request.include_points):
             yield tr.graph_page_to_proto(page)
 
     # -- listing and deletion -----------------------------------------------------------------

@@ -116,11 +116,19 @@ def _box_to_proto(box: Box, out: fragment_pb2.Box) -> None:
     out.yaw = float(box.yaw)
 
 
+def pose_to_proto(pose, out: pb.FragmentPose) -> None:  # noqa: ANN001 - a map_values.FragmentPose
+    out.fragment_id, out.session = pose.fragment_id, pose.session
+    out.transform.matrix.extend(float(v) for v in np.asarray(pose.transform, dtype=np.float64).reshape(16))
+    out.component, out.in_map_frame = int(pose.component), bool(pose.in_map_frame)
+
+
 def graph_page_to_proto(page: GraphPage) -> pb.UnifiedGraphPage:
     msg = pb.UnifiedGraphPage(map_id=page.map_id, page=page.page, last=page.last, total_nodes=page.total_nodes,
                               merged=page.merged)
+    for p in page.poses:
+        pose_to_proto(p, msg.poses.add())
     for n in page.nodes:
-        node = msg.nodes.add(cluster_id=n.cluster_id, members=[
+        node = msg.nodes.add(cluster_id=n.cluster_id, component=n.component, members=[
             pb.NodeProvenance(node_id=m.node_id, node_key=m.node_key, fragment_id=m.fragment_id, session=m.session,
                               similarity=m.similarity) for m in n.members])
         if n.label is not None:
@@ -129,6 +137,11 @@ def graph_page_to_proto(page: GraphPage) -> pb.UnifiedGraphPage:
             node.caption = n.caption
         if n.box is not None:
             _box_to_proto(n.box, node.box)
+        if n.points is not None and len(n.points):
+            node.points.num_points = len(n.points)
+            node.points.xyz = np.ascontiguousarray(n.points, dtype="<f4").tobytes()
+            if n.colors is not None:
+                node.points.rgb = np.ascontiguousarray(n.colors, dtype=np.uint8).tobytes()
     msg.edges.extend(pb.FusedEdge(source=e.source, target=e.target, relations=list(e.relations)) for e in page.edges)
     return msg
 

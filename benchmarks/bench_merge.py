@@ -1,0 +1,90 @@
+"""Merge latency on a large map: 200 fragments (~6,000 nodes) uploaded one by one into one map.
+
+Measures, per fragment, the upload-to-merged time of the merge layer (candidate scoring against
+the whole map, pair verification, poses): :meth:`MapState.add` plus the clusters being brought up
+to date; and at the end the full unified graph with fused geometry. Rooms are generated here (no
+real data): 50 rooms of 45 objects, each cut into 4 overlapping windows of 30 objects seen from
+their own random frame; baseline encoder.
+
+    .venv/bin/python benchmarks/bench_merge.py [--rooms 50] [--json out.json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+
+import numpy as np
+
+from sgalign_client.fragment import Box, Edge, Fragment, Node
+from sgalign_client.geometry import transform_fragment, yaw_transform
+from sgalign_server.matching.baseline import BaselineEncoder
+from sgalign_server.matching.global_map import MapState
+
+LABELS = ("chair", "table", "sofa", "lamp", "bed", "desk", "shelf", "plant", "cabinet", "monitor", "door", "window",
+          "rug", "stool", "bin", "box", "tv", "sink", "toilet", "mirror")
+
+
+def room(seed: int, n: int = 45) -> list[Node]:
+    rng = np.random.default_rng(seed)
+    nodes = []
+    for i in range(n):
+        size = rng.uniform(0.2, 1.6, 3)
+        centre = np.array([i * 0.35 + rng.uniform(-0.1, 0.1), rng.uniform(0, 4), size[2] / 2])  # along x
+        pts = (centre + (rng.random((48, 3)) - 0.5) * size).astype(np.float32)
+        rgb = rng.integers(0, 255, 3)
+        label = LABELS[int(rng.integers(len(LABELS)))]
+        nodes.append(Node(id=f"o{i}", points=pts, colors=np.tile(rgb, (48, 1)).astype(np.uint8), box=Box(centre, size),
+                          caption=f"a {label}", label=label, attributes={"rgb": ",".join(map(str, rgb))}))
+    return nodes
+
+
+def fragments(rooms: int, seed: int = 0) -> list[tuple[str, Fragment]]:
+    rng = np.random.default_rng(seed)
+    out = []
+    for r in range(rooms):
+        nodes = room(seed * 1000 + r)
+        for k in range(4):
+            part = nodes[k * 5:k * 5 + 30]  # windows of 30 objects, neighbours share 25
+            edges = tuple(Edge(part[i].id, part[i + 1].id, "next to") for i in range(len(part) - 1))
+            frag = Fragment(nodes=tuple(part), edges=edges, map_id="bench", session=f"robot{k}", key=f"r{r}/{k}")
+            T = yaw_transform(float(rng.uniform(0, 2 * np.pi)), rng.uniform(-2, 2, 3) * [1, 1, 0])
+            out.append((f"r{r}/{k}", transform_fragment(T, frag)))
+    order = rng.permutation(len(out))  # robots of different rooms interleave
+    return [out[i] for i in order]
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--rooms", type=int, default=50)
+    ap.add_argument("--json")
+    args = ap.parse_args()
+    frags = fragments(args.rooms)
+    enc = BaselineEncoder()
+    vectors = [enc.encode(f) for _, f in frags]
+    state = MapState()
+    lat = []
+    for (name, frag), vec in zip(frags, vectors):
+        t0 = time.perf_counter()
+        state.add(name, frag, vec, order_key=name)
+        state.clusters()
+        lat.append(time.perf_counter() - t0)
+    t0 = time.perf_counter()
+    graph = state.unified_graph()
+    fuse_s = time.perf_counter() - t0
+    ms = 1000 * np.asarray(lat)
+    result = {
+        "fragments": len(frags), "nodes": sum(len(f.nodes) for _, f in frags), "fused_nodes": len(graph.nodes),
+        "links": len(state.links), "p50_ms": float(np.median(ms)), "p99_ms": float(np.percentile(ms, 99)),
+        "p50_last50_ms": float(np.median(ms[-50:])), "unified_graph_s": fuse_s,
+        "components": len(state.poses().anchors),
+    }
+    print(json.dumps(result, indent=1))
+    if args.json:
+        with open(args.json, "w") as fh:
+            json.dump(result, fh, indent=1)
+
+
+if __name__ == "__main__":
+    main()
