@@ -77,6 +77,7 @@ class UnifiedGraph:
     nodes: tuple[pb.FusedNode, ...]
     edges: tuple[pb.FusedEdge, ...]
     merged: bool
+    poses: tuple[pb.FragmentPose, ...] = ()  # every fragment's pose in the map
 
 
 def _scope(map_id: str = "", sessions: Sequence[str] = (), fragment_ids: Sequence[str | int] = ()) -> pb.Scope:
@@ -209,21 +210,24 @@ class MapClient:
             req.min_similarity = min_similarity
         return self._call(self._stub.AlignFragments, req, timeout=timeout, idempotent=True)
 
-    def unified_graph_pages(self, map_id: str, *, page_size: int = 1000,
+    def unified_graph_pages(self, map_id: str, *, page_size: int = 1000, include_points: bool = False,
                             timeout: float | None = None) -> Iterator[pb.UnifiedGraphPage]:
-        """The pages as they arrive (not retried midway: a broken stream raises)."""
-        req = pb.GetUnifiedGraphRequest(map_id=map_id, page_size=page_size)
+        """The pages as they arrive (not retried midway: a broken stream raises); ``include_points``
+        adds each fused node's points (map frame)."""
+        req = pb.GetUnifiedGraphRequest(map_id=map_id, page_size=page_size, include_points=include_points)
         yield from self._stub.GetUnifiedGraph(req, timeout=self.timeout if timeout is None else timeout,
                                               metadata=self._metadata)
 
-    def unified_graph(self, map_id: str, *, page_size: int = 1000, timeout: float | None = None) -> UnifiedGraph:
+    def unified_graph(self, map_id: str, *, page_size: int = 1000, include_points: bool = False,
+                      timeout: float | None = None) -> UnifiedGraph:
         """All pages joined (the whole stream is retried on UNAVAILABLE)."""
         def fetch(_req, **_kw):  # noqa: ANN001, ANN202
-            return list(self.unified_graph_pages(map_id, page_size=page_size, timeout=timeout))
+            return list(self.unified_graph_pages(map_id, page_size=page_size, include_points=include_points,
+                                                 timeout=timeout))
 
         pages = self._call(fetch, None, timeout=timeout, idempotent=True)
         return UnifiedGraph(map_id, tuple(n for p in pages for n in p.nodes), tuple(e for p in pages for e in p.edges),
-                            all(p.merged for p in pages))
+                            all(p.merged for p in pages), tuple(q for p in pages for q in p.poses))
 
     # -- listing ------------------------------------------------------------------------------
     def list_maps(self, *, timeout: float | None = None) -> list[pb.MapInfo]:
