@@ -143,3 +143,18 @@ class MapMerger:
             last = start + page_size >= total
             yield GraphPage(map_id, page, last, tuple(chunk), tuple(ready), total, merged=True,
                             poses=poses if page == 0 else ())
+
+    def forget_stale(self, changes: Sequence[tuple[str, str, int]]) -> list[str]:
+        """Drop the loaded maps that committed changes ``(kind, map id, fragment id)`` left stale:
+        an add of a fragment the state lacks or a delete of one it holds, i.e. a write of another
+        server process on the same database (index/follower.py feeds them). A dropped map is
+        rebuilt from the store on its next use. Returns the maps dropped."""
+        stale: set[str] = set()
+        with self._registry:
+            for kind, map_id, fragment_id in changes:
+                entry = self._maps.get(map_id)
+                if entry is not None and (kind == "add") != (str(int(fragment_id)) in entry.stored):
+                    stale.add(map_id)
+            for map_id in stale:
+                self._maps.pop(map_id, None)
+        return sorted(stale)

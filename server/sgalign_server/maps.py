@@ -35,6 +35,7 @@ from sgalign_server.map_values import (
     Query, QueryNodeMatches, Scope, UploadResult,
 )
 from sgalign_server.store.errors import DuplicateKey, NotFound
+from sgalign_server.store.locks import map_lock
 
 if TYPE_CHECKING:
     from sgalign_server.store.repository import Store, StoredFragment
@@ -115,7 +116,9 @@ class Maps:
         self.index.sync(self.store)
         self._remember(_Loaded(stored, fragment, vectors, _centroids(fragment), tuple(n.points for n in fragment.nodes)))
         overlaps = self._summary(stored, fragment, vectors)
-        pose = self.merger.add(stored, fragment, vectors)
+        with map_lock(self.store, stored.map_id), self._merging(stored.fragment_id):  # across processes
+            self._follow_other_processes()
+            pose = self.merger.add(stored, fragment, vectors)
         log.info("stored fragment %s (%d nodes) in map %r", stored.fragment_id, len(stored.node_ids), stored.map_id)
         return UploadResult(stored, True, overlaps, pose)
 
@@ -123,8 +126,19 @@ class Maps:
         if existing.content_hash != digest:
             raise KeyConflict(existing)
         loaded = self._load(existing.fragment_id)
+        self._follow_other_processes()
         return UploadResult(existing, False, self._summary(existing, loaded.fragment, loaded.vectors),
                             self.merger.pose(existing))
+
+    def _merging(self, fragment_id: int):  # noqa: ANN202 - a context manager
+        watcher = getattr(self, "merge_watcher", None)
+        return watcher.merging(fragment_id) if watcher is not None else contextlib.nullcontext()
+
+    def _follow_other_processes(self) -> None:
+        """Drop merge state that writes of other server processes left stale (index/follower.py)."""
+        watcher = getattr(self, "merge_watcher", None)
+        if watcher is not None:
+            watcher.poll()
 
     def _summary(self, stored: StoredFragment, fragment: Fragment, vectors: np.ndarray) -> tuple[OverlapScore, ...]:
         scores = self._score(fragment, vectors, Scope(map_id=stored.map_id), stored.fragment_id,

@@ -27,6 +27,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     from sgalign_server.service.security import add_serve_arguments
 
     add_serve_arguments(p)  # --auth, --insecure, --tls-*, --metrics-port, --max-* limits
+    p.add_argument("--follow-interval-ms", type=float, default=None,
+                   help=f"poll the store for other replicas' writes this often, 0 = never "
+                   f"(env {ENV['follow_interval_ms']}; default 150)")
+    p.add_argument("--index", choices=("faiss", "milvus"), default=None,
+                   help=f"vector index backend (env {ENV['index']}; default faiss)")
+    p.add_argument("--milvus-uri", default=None,
+                   help=f"Milvus server URI or Milvus Lite file (env {ENV['milvus_uri']}; default <data-dir>/milvus.db)")
     p.add_argument("--json-logs", action="store_true", help="every log line as JSON (request lines are JSON anyway)")
     p.set_defaults(func=run)
 

@@ -79,9 +79,16 @@ class MapServer:
     def __init__(self, server: grpc.Server, health_servicer: health.HealthServicer, maps: Maps, settings: Settings):
         self.grpc_server, self.health, self.maps, self.settings = server, health_servicer, maps, settings
         self._stopped = threading.Event()
+        self.follower = None  # index/follower.py, when settings.follow_interval_s > 0
 
     def start(self) -> None:
         self.grpc_server.start()
+        if self.settings.follow_interval_s > 0:  # catch up with writes of other replicas
+            from sgalign_server.index.follower import IndexFollower
+
+            watcher = getattr(self.maps, "merge_watcher", None)
+            self.follower = IndexFollower(self.maps.index, self.maps.store, self.settings.follow_interval_s, watcher)
+            self.follower.start()
         for name in ("", SERVICE_NAME):
             self.health.set(name, health_pb2.HealthCheckResponse.SERVING)
         log.info("serving %s", SERVICE_NAME)
@@ -93,6 +100,8 @@ class MapServer:
         self._stopped.set()
         self.health.enter_graceful_shutdown()
         self.grpc_server.stop(self.settings.grace_s if grace is None else grace).wait()
+        if self.follower is not None:
+            self.follower.stop()
         try:
             self.maps.index.save(self.settings.snapshot_path)
         finally:
@@ -123,12 +132,22 @@ def create_server(settings: Settings, encoder: FragmentEncoder | None = None,
     store = Store.open(settings.db_url)
     try:
         check_model_versions(store, encoder)
-        index = FaissIndex.open(store, settings.snapshot_path, encoder.dim, encoder.version)
+        if settings.index_backend == "milvus":
+            from sgalign_server.index.milvus_index import MilvusIndex
+
+            index = MilvusIndex.open(store, settings.milvus_uri or str(settings.data_dir / "milvus.db"),
+                                     encoder.dim, encoder.version)
+        else:
+            index = FaissIndex.open(store, settings.snapshot_path, encoder.dim, encoder.version)
     except BaseException:
         store.close()
         raise
     maps = Maps(store, index, encoder, MapsConfig(overlap_threshold=overlap_threshold_of(encoder, settings.overlap_threshold),
                                                   max_top_k=settings.request_limits.max_top_k))
+    if settings.follow_interval_s > 0 and hasattr(maps, "merger"):  # replicas: merge state follows the store
+        from sgalign_server.index.follower import MergeStateWatcher
+
+        maps.merge_watcher = MergeStateWatcher(store, maps.merger)
     from sgalign_server.service import security, tls
 
     try:  # auth, metrics, request limits; the loopback rule (service/security.py)

@@ -21,6 +21,9 @@ ENV = {
     "port": "SGALIGN_PORT",
     "workers": "SGALIGN_WORKERS",
     "model": "SGALIGN_MODEL",
+    "follow_interval_ms": "SGALIGN_FOLLOW_INTERVAL_MS",
+    "index": "SGALIGN_INDEX",
+    "milvus_uri": "SGALIGN_MILVUS_URI",
 }
 
 
@@ -47,6 +50,11 @@ class Settings:
         faiss_threads: OpenMP threads per FAISS search. 1 by default: requests already run in
             parallel, and on a small shared machine OpenMP's spinning threads made one 30-query
             search over 1,200 vectors 40x slower (30 ms instead of 0.7 ms, 2 cores).
+        follow_interval_s: how often the index follower polls the store for other replicas'
+            writes (index/follower.py); 0 = no follower.
+        index_backend: "faiss" (in process, the default) or "milvus" (index/milvus_index.py).
+        milvus_uri: the Milvus server (``http://host:19530``) or a Milvus Lite file; empty =
+            ``<data_dir>/milvus.db``.
     """
 
     data_dir: Path = Path("./sgalign-data")
@@ -62,6 +70,9 @@ class Settings:
     grace_s: float = 10.0
     index_snapshot: str = ""
     faiss_threads: int = 1
+    follow_interval_s: float = 0.15
+    index_backend: str = "faiss"
+    milvus_uri: str = ""
     request_limits: "RequestLimits" = field(default_factory=lambda: _default_request_limits())
     security: "Security" = field(default_factory=lambda: _default_security())
 
@@ -103,6 +114,12 @@ class Settings:
         from sgalign_server.service.limits import limits_from_args
         from sgalign_server.service.security import security_from_args
 
+        follow_ms = float(pick("follow_interval_ms", cls.follow_interval_s * 1000))
+        if follow_ms < 0:
+            raise ValueError(f"--follow-interval-ms: must be >= 0, got {follow_ms}")
+        index_backend = str(pick("index", cls.index_backend))
+        if index_backend not in ("faiss", "milvus"):
+            raise ValueError(f"--index: 'faiss' or 'milvus', got {index_backend!r}")
         limits, request_limits, sizes = limits_from_args(args, environ)
         max_message = sizes.get("max_message_bytes", cls.max_message_bytes)
         return cls(
@@ -111,6 +128,7 @@ class Settings:
             data_dir=Path(pick("data_dir", str(cls.data_dir))), db=pick("db", ""), host=pick("host", cls.host),
             port=port, workers=workers, model=pick("model", ""), max_message_bytes=int(max_message),
             overlap_threshold=getattr(args, "overlap_threshold", None),
+            follow_interval_s=follow_ms / 1000, index_backend=index_backend, milvus_uri=pick("milvus_uri", ""),
         )
 
 
