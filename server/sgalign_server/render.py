@@ -1,11 +1,8 @@
 """Exports of a map's unified graph: JSON, spark_dsg JSON, PLY of fused points, a top-down PNG.
 
 Every function takes the domain :class:`~sgalign_server.matching.merge.UnifiedGraph` (map frame,
-metres) and writes one file; nothing here talks to the store or the network. The PNG is meant to
-be read at a glance: fused points in grey, each object's box coloured by cluster (objects merged
-from several fragments drawn thick and labelled with their member count), edges as thin lines, and
-each fragment's outline (the convex hull of its objects in the map frame) dashed in its session's
-colour. Large footprints (floors) are outlines only, so they hide nothing.
+metres) and writes one file; nothing here talks to the store or the network. The pictures are
+drawn by :mod:`sgalign_client.map_picture`, which ``sgalign graph`` uses too.
 """
 
 from __future__ import annotations
@@ -17,12 +14,13 @@ from typing import Mapping
 
 import numpy as np
 
+from sgalign_client import map_picture
 from sgalign_client.fragment import Edge, Fragment, Node
+from sgalign_client.geometry import apply
+from sgalign_client.map_picture import MapEdge, MapNode, footprint
 from sgalign_server.matching.merge import FusedNode, UnifiedGraph
 
 FORMATS = ("json", "spark-dsg", "ply", "png")
-#: Boxes with a larger footprint (m^2) are drawn as thin outlines, unlabelled, so they hide nothing.
-LARGE_FOOTPRINT_M2 = 2.0
 
 
 def _node_id(n: FusedNode) -> str:
@@ -78,111 +76,40 @@ def write_spark_dsg(graph: UnifiedGraph, path: str | os.PathLike, map_id: str = 
     return export_spark_dsg(graph_to_fragment(graph, map_id), path)
 
 
-def cluster_colours(n: int) -> np.ndarray:
-    """uint8 (n, 3) distinct colours (golden-angle hues), the same for the same cluster id."""
-    import colorsys
+def map_nodes(graph: UnifiedGraph) -> tuple[list[MapNode], list[MapEdge]]:
+    """The picture's plain values of ``graph``."""
+    nodes = [MapNode(n.id, n.label, n.box, len(n.members), n.component, n.points, n.colors) for n in graph.nodes]
+    return nodes, [MapEdge(e.source, e.target) for e in graph.edges]
 
-    hues = (np.arange(n) * 0.618033988749895) % 1.0
-    rgb = np.array([colorsys.hsv_to_rgb(h, 0.75, 0.9) for h in hues], dtype=np.float64).reshape(-1, 3)
-    return np.round(rgb * 255).astype(np.uint8)
+
+def fragment_outlines(fragments: Mapping[str, Fragment], poses: Mapping[str, np.ndarray],
+                      sessions: Mapping[str, str] | None = None) -> dict[str, list[np.ndarray]]:
+    """Per session, each fragment's footprint in the map frame (hull of its boxes' corners and points)."""
+    out: dict[str, list[np.ndarray]] = {}
+    for k in sorted(fragments):
+        if k not in poses:
+            continue
+        T = np.asarray(poses[k])
+        xy = [apply(T, n.box.corners())[:, :2] for n in fragments[k].nodes if n.box is not None]
+        xy += [apply(T, n.points)[:, :2] for n in fragments[k].nodes if n.box is None and n.points is not None]
+        hull = footprint(np.concatenate(xy)) if xy else None
+        if hull is not None:
+            out.setdefault((sessions or {}).get(k, k), []).append(hull)
+    return out
 
 
 def write_ply(graph: UnifiedGraph, path: str | os.PathLike) -> Path:
     """Binary PLY of every fused point, coloured by node (cluster), with the node id per vertex."""
-    from plyfile import PlyData, PlyElement
-
-    colours = cluster_colours(max(len(graph.nodes), 1))
-    chunks = [(n.points, n.id) for n in graph.nodes if n.points is not None and len(n.points)]
-    total = sum(len(p) for p, _ in chunks)
-    vertex = np.zeros(total, dtype=[("x", "f4"), ("y", "f4"), ("z", "f4"), ("red", "u1"), ("green", "u1"),
-                                    ("blue", "u1"), ("node", "i4")])
-    at = 0
-    for pts, nid in chunks:
-        sl = slice(at, at + len(pts))
-        vertex["x"][sl], vertex["y"][sl], vertex["z"][sl] = pts[:, 0], pts[:, 1], pts[:, 2]
-        vertex["red"][sl], vertex["green"][sl], vertex["blue"][sl] = colours[nid]
-        vertex["node"][sl] = nid
-        at += len(pts)
-    path = Path(path)
-    PlyData([PlyElement.describe(vertex, "vertex")], byte_order="<").write(str(path))
-    return path
+    return map_picture.write_ply(map_nodes(graph)[0], path)
 
 
 def write_png(graph: UnifiedGraph, path: str | os.PathLike, *, fragments: Mapping[str, Fragment] | None = None,
               poses: Mapping[str, np.ndarray] | None = None, sessions: Mapping[str, str] | None = None,
               title: str = "", dpi: int = 110) -> Path:
-    """Top-down map (x right, y up, metres) of component 0 (the map frame)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    from matplotlib.patches import Polygon
-    from scipy.spatial import ConvexHull, QhullError
-
-    from sgalign_client.geometry import apply
-
-    nodes = [n for n in graph.nodes if n.component == 0]
-    fig, ax = plt.subplots(figsize=(9, 9))
-    pts = [n.points for n in nodes if n.points is not None and len(n.points)]
-    if pts:
-        allp = np.concatenate(pts)
-        step = max(1, len(allp) // 60000)
-        ax.scatter(allp[::step, 0], allp[::step, 1], s=0.3, c="0.6", linewidths=0, zorder=1)
-    colours = cluster_colours(max(len(graph.nodes), 1)) / 255.0
-    centre = {}
-    for n in nodes:
-        if n.box is None:
-            continue
-        corners = n.box.corners()[[0, 2, 6, 4], :2]  # the footprint, counter-clockwise
-        merged = len(n.members) > 1
-        large = float(n.box.size[0] * n.box.size[1]) > LARGE_FOOTPRINT_M2  # floors, rugs: outline only
-        ax.add_patch(Polygon(corners, closed=True, fill=merged and not large, alpha=0.45 if merged else 1.0,
-                             facecolor=colours[n.id], edgecolor=colours[n.id],
-                             lw=0.8 if large else (2.2 if merged else 0.9), zorder=2 if large else 3))
-        centre[n.id] = n.box.center[:2]
-        if merged and not large:
-            ax.text(*n.box.center[:2], f"{n.label or ''} x{len(n.members)}", fontsize=6, ha="center", va="center",
-                    zorder=5)
-    for e in graph.edges:
-        if e.source in centre and e.target in centre:
-            a, b = centre[e.source], centre[e.target]
-            ax.plot([a[0], b[0]], [a[1], b[1]], color="0.35", lw=0.4, alpha=0.5, zorder=2)
-    if fragments is not None and poses is not None:
-        session_list = sorted({(sessions or {}).get(k, k) for k in fragments})
-        cmap = plt.get_cmap("tab10")
-        drawn = set()
-        for k in sorted(fragments):
-            if k not in poses:
-                continue
-            xy = [apply(np.asarray(poses[k]), b.corners())[:, :2] for nd in fragments[k].nodes
-                  if (b := nd.box) is not None]
-            xy += [apply(np.asarray(poses[k]), nd.points)[:, :2] for nd in fragments[k].nodes
-                   if nd.box is None and nd.points is not None]
-            if not xy:
-                continue
-            xy = np.concatenate(xy)
-            try:
-                hull = xy[ConvexHull(xy).vertices]
-            except QhullError:
-                continue
-            s = (sessions or {}).get(k, k)
-            colour = cmap(session_list.index(s) % 10)
-            ax.add_patch(Polygon(hull, closed=True, fill=False, ls="--", lw=1.6, edgecolor=colour, zorder=4,
-                                 label=None if s in drawn else f"session {s}"))
-            drawn.add(s)
-        if drawn:
-            ax.legend(loc="upper right", fontsize=8)
-    ax.set_aspect("equal")
-    ax.autoscale_view()
-    ax.set_xlabel("x (m, map frame)")
-    ax.set_ylabel("y (m)")
-    merged = sum(1 for n in nodes if len(n.members) > 1)
-    ax.set_title(title or f"unified map: {len(nodes)} objects ({merged} merged across fragments), {len(graph.edges)} edges")
-    ax.grid(True, lw=0.3, alpha=0.5)
-    path = Path(path)
-    fig.savefig(path, dpi=dpi, bbox_inches="tight")
-    plt.close(fig)
-    return path
+    """Top-down map of component 0 (the map frame), with each session's fragment outlines."""
+    nodes, edges = map_nodes(graph)
+    outlines = fragment_outlines(fragments, poses, sessions) if fragments is not None and poses is not None else None
+    return map_picture.write_png(nodes, edges, path, outlines=outlines, title=title, dpi=dpi)
 
 
 def write_graph(graph: UnifiedGraph, path: str | os.PathLike, fmt: str, **png_kwargs) -> Path:

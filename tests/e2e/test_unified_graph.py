@@ -114,3 +114,22 @@ def test_unified_graph_of_an_unknown_map_is_not_found(server) -> None:  # noqa: 
     with pytest.raises(grpc.RpcError) as err:
         server.client.unified_graph("nowhere")
     assert err.value.code() == grpc.StatusCode.NOT_FOUND
+
+
+def test_graph_command_writes_ply_and_png(server, tmp_path, capsys) -> None:  # noqa: ANN001
+    from plyfile import PlyData
+
+    from sgalign_client.cli import main as sgalign
+
+    room, c = make_room(0), server.client
+    c.upload(make_fragment(room, range(0, 18), session="robot1", seed=1, prefix="a", key="a"))
+    c.upload(make_fragment(room, range(10, 30), session="robot2", seed=2, prefix="b", key="b"))
+    ply, png = tmp_path / "map.ply", tmp_path / "map.png"
+    assert sgalign(["--server", server.target, "graph", "--map", "lab", "--format", "ply", "--out", str(ply)]) == 0
+    assert sgalign(["--server", server.target, "graph", "--map", "lab", "--format", "png", "--out", str(png)]) == 0
+    assert "wrote 30 nodes" in capsys.readouterr().out
+    graph = c.unified_graph("lab", include_points=True)
+    vertex = PlyData.read(str(ply))["vertex"]
+    assert len(vertex) == sum(n.points.num_points for n in graph.nodes)
+    assert set(np.unique(vertex["node"]).tolist()) == {n.cluster_id for n in graph.nodes}
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

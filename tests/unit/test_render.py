@@ -11,6 +11,7 @@ from sgalign_server.data.scenarios import cut_scenario
 from sgalign_server.data.synthetic import generate_scenes
 from sgalign_server.matching.baseline import BaselineEncoder
 from sgalign_server.matching.global_map import MapState
+from sgalign_client.map_picture import cluster_colours, footprint
 from sgalign_server import render
 
 
@@ -45,7 +46,7 @@ def test_ply_holds_every_fused_point_coloured_by_node(tmp_path, merged):
     _, g = merged
     v = PlyData.read(str(render.write_ply(g, tmp_path / "m.ply")))["vertex"]
     assert len(v) == sum(len(n.points) for n in g.nodes if n.points is not None)
-    colours = render.cluster_colours(len(g.nodes))
+    colours = cluster_colours([n.id for n in g.nodes])
     first = next(n for n in g.nodes if n.points is not None)
     rows = np.asarray(v["node"]) == first.id
     assert (np.stack([v["red"], v["green"], v["blue"]], axis=1)[rows] == colours[first.id]).all()
@@ -59,3 +60,10 @@ def test_png_is_written(tmp_path, merged):
     assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     with pytest.raises(ValueError, match="--format"):
         render.write_graph(g, tmp_path / "m.x", "obj")
+
+
+def test_footprint_is_the_convex_hull():
+    square = np.array([[0, 0], [2, 0], [2, 2], [0, 2], [1, 1], [1, 0]], dtype=float)
+    hull = footprint(square)
+    assert {tuple(p) for p in hull} == {(0, 0), (2, 0), (2, 2), (0, 2)}
+    assert footprint(np.array([[0, 0], [1, 1], [2, 2]], dtype=float)) is None  # collinear

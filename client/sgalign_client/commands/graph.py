@@ -1,4 +1,4 @@
-"""`sgalign graph --map M --format json --out FILE`: export a map's unified graph."""
+"""`sgalign graph --map M --format json|spark-dsg|ply|png --out FILE`: export a map's unified graph."""
 
 from __future__ import annotations
 
@@ -9,14 +9,15 @@ from pathlib import Path
 
 from sgalign_client.commands.connection import connect
 
-FORMATS = ("json", "spark-dsg")
+FORMATS = ("json", "spark-dsg", "ply", "png")
 
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("graph", help="export a map's unified graph", description=(
-        "Export a map's unified graph. Until cross-fragment merging exists every stored node is its own "
-        "cluster (the JSON says \"merged\": false) and boxes stay in their own fragment's frame. "
-        "spark-dsg writes the spark_dsg JSON that DynamicSceneGraph.load reads (nodes with a box only)."))
+        "Export a map's unified graph: objects merged across fragments, in the map frame. "
+        "spark-dsg writes the spark_dsg JSON that DynamicSceneGraph.load reads (nodes with a box only); "
+        "ply the fused points coloured by object; png a top-down picture (fused points, object boxes "
+        "coloured by cluster, edges, each session's fragment outlines; needs matplotlib)."))
     p.add_argument("--map", required=True, dest="map_id")
     p.add_argument("--format", choices=FORMATS, default="json", help="output format (default %(default)s)")
     p.add_argument("--out", type=Path, required=True, help="output file ('-' for stdout)")
@@ -27,8 +28,23 @@ def register(sub: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     from sgalign_client.commands.output import message_to_dict
 
+    pictures = args.format in ("ply", "png")
     with connect(args) as client:
-        graph = client.unified_graph(args.map_id, page_size=args.page_size)
+        graph = client.unified_graph(args.map_id, page_size=args.page_size, include_points=pictures)
+        if args.format == "png":
+            outlines = _outlines(client, graph)
+    if pictures:
+        from sgalign_client import map_picture
+
+        nodes = [_map_node(n) for n in graph.nodes]
+        if args.format == "ply":
+            map_picture.write_ply(nodes, args.out)
+        else:
+            edges = [map_picture.MapEdge(e.source, e.target) for e in graph.edges]
+            map_picture.write_png(nodes, edges, args.out, outlines=outlines, title=f"map {graph.map_id}: "
+                                  f"{len(nodes)} objects, {sum(n.members > 1 for n in nodes)} merged across fragments")
+        print(f"wrote {len(graph.nodes)} nodes of map {graph.map_id!r} to {args.out}")
+        return 0
     if args.format == "spark-dsg":
         fragment, skipped = graph_fragment(graph)
         from sgalign_client.io.spark_dsg import export_spark_dsg
@@ -71,3 +87,38 @@ def graph_fragment(graph):  # noqa: ANN001, ANN201 - UnifiedGraph -> (Fragment, 
     fragment = Fragment(nodes=tuple(nodes), edges=edges, map_id=graph.map_id, frame=f"{graph.map_id}/map",
                         limits=whole_map)
     return fragment, len(graph.nodes) - len(nodes)
+
+
+def _map_node(n):  # noqa: ANN001, ANN202 - pb.FusedNode -> map_picture.MapNode
+    import numpy as np
+
+    from sgalign_client.fragment import Box
+    from sgalign_client.map_picture import MapNode
+
+    box = Box(center=list(n.box.center), size=list(n.box.size), yaw=n.box.yaw) if n.HasField("box") else None
+    points = colors = None
+    if n.HasField("points") and n.points.num_points:
+        points = np.frombuffer(n.points.xyz, dtype="<f4").reshape(-1, 3)
+        if n.points.rgb:
+            colors = np.frombuffer(n.points.rgb, dtype=np.uint8).reshape(-1, 3)
+    return MapNode(int(n.cluster_id), n.label if n.HasField("label") else None, box, len(n.members),
+                   int(n.component), points, colors)
+
+
+def _outlines(client, graph):  # noqa: ANN001, ANN202 - per session, fragment footprints in the map frame
+    import numpy as np
+
+    from sgalign_client.geometry import apply
+    from sgalign_client.map_picture import footprint
+
+    out: dict[str, list] = {}
+    for pose in graph.poses:
+        if not pose.in_map_frame:
+            continue
+        _, fragment, _ = client.get_fragment(pose.fragment_id)
+        T = np.asarray(pose.transform.matrix, dtype=np.float64).reshape(4, 4)
+        xy = [apply(T, nd.box.corners())[:, :2] for nd in fragment.nodes if nd.box is not None]
+        hull = footprint(np.concatenate(xy)) if xy else None
+        if hull is not None:
+            out.setdefault(pose.session, []).append(hull)
+    return out
