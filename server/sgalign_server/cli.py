@@ -17,6 +17,7 @@ COMMAND_MODULES: list[str] = [
     "sgalign_server.commands.evaluate",
     "sgalign_server.commands.train",
     "sgalign_server.commands.token",
+    "sgalign_server.commands.backup",
 ]
 
 

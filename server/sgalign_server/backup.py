@@ -1,0 +1,198 @@
+"""Backups: a consistent, portable archive of the store (and the index snapshot), and restore.
+
+The archive is a gzip'ed tar:
+
+* ``manifest.json``: format, schema revision (Alembic head), store id, last sequence number,
+  row counts and sha256 of every table file, whether an index snapshot is included;
+* ``tables/<name>.jsonl``: every row of each of our tables as one JSON object (binary columns as
+  ``{"$b64": ...}``), written in one read transaction: ``REPEATABLE READ`` on PostgreSQL, one
+  WAL read transaction on SQLite, so the dump is one consistent state of the whole store while
+  the server keeps serving. A logical dump (not SQLite's page copy or ``pg_dump``) is portable
+  across backends: a SQLite backup restores into PostgreSQL and back.
+* ``index.faiss``: the index snapshot, copied *before* the dump transaction opens, so it never
+  holds a change the dump lacks; after a restore the server loads it and replays the newer rows
+  (or rebuilds, e.g. when none was included).
+
+Restore goes into an empty store (migrated to the same schema revision), keeping the archive's
+store id so the carried snapshot is accepted, and moves the sequences past the restored ids.
+"""
+
+from __future__ import annotations
+
+import base64
+import hashlib
+import io
+import json
+import shutil
+import tarfile
+import tempfile
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+from sqlalchemy import func, insert, select, text
+from sqlalchemy.orm import Session
+
+FORMAT = "sgalign.backup/1"
+_BATCH = 1000
+
+
+@dataclass(frozen=True)
+class BackupInfo:
+    """What an archive holds (its manifest)."""
+
+    path: Path
+    revision: str
+    store_id: str
+    last_seq: int
+    rows: dict[str, int]
+    has_index: bool
+    created_at: float
+
+
+def _tables():  # noqa: ANN202 - our tables in foreign-key order
+    from sgalign_server.store import token_models  # noqa: F401 - registers api_tokens on Base
+    from sgalign_server.store.models import Base
+
+    return list(Base.metadata.sorted_tables)
+
+
+def _encode(value: object) -> object:
+    if isinstance(value, (bytes, bytearray, memoryview)):
+        return {"$b64": base64.b64encode(bytes(value)).decode("ascii")}
+    return value
+
+
+def _decode(value: object) -> object:
+    if isinstance(value, dict) and "$b64" in value:
+        return base64.b64decode(value["$b64"])
+    return value
+
+
+def _revision(conn) -> str:  # noqa: ANN001 - a Connection
+    return str(conn.execute(text("SELECT version_num FROM alembic_version")).scalar() or "")
+
+
+def backup(db_url: str, out: str | Path, snapshot_path: str | Path | None = None) -> BackupInfo:
+    """Write a consistent archive of the store at ``db_url`` (and the snapshot, when it exists)."""
+    from sgalign_server.store.db import make_engine
+
+    out = Path(out)
+    engine = make_engine(db_url, create=False)
+    try:
+        with tempfile.TemporaryDirectory(prefix="sgalign-backup-") as tmp_dir:
+            tmp = Path(tmp_dir)
+            has_index = False
+            if snapshot_path is not None and Path(snapshot_path).exists():
+                shutil.copyfile(snapshot_path, tmp / "index.faiss")  # before the dump: never ahead of it
+                has_index = True
+            conn = engine.connect()
+            if engine.dialect.name == "postgresql":
+                conn = conn.execution_options(isolation_level="REPEATABLE READ")
+            rows, digests = {}, {}
+            with conn, conn.begin():
+                revision = _revision(conn)
+                from sgalign_server.store.models import ChangeRow, MetaRow
+
+                last_seq = int(conn.execute(select(func.coalesce(func.max(ChangeRow.seq), 0))).scalar())
+                store_id = conn.execute(select(MetaRow.value).where(MetaRow.key == "store_id")).scalar() or ""
+                for table in _tables():
+                    path = tmp / f"{table.name}.jsonl"
+                    digest, n = hashlib.sha256(), 0
+                    order = list(table.primary_key.columns)
+                    with open(path, "w", encoding="utf-8") as f:
+                        for row in conn.execute(select(table).order_by(*order)).mappings():
+                            line = json.dumps({k: _encode(v) for k, v in row.items()}, separators=(",", ":")) + "\n"
+                            f.write(line)
+                            digest.update(line.encode())
+                            n += 1
+                    rows[table.name], digests[table.name] = n, digest.hexdigest()
+            manifest = {"format": FORMAT, "revision": revision, "store_id": store_id, "last_seq": last_seq,
+                        "rows": rows, "sha256": digests, "has_index": has_index, "created_at": time.time(),
+                        "source_dialect": engine.dialect.name}
+            out.parent.mkdir(parents=True, exist_ok=True)
+            partial = out.with_name(out.name + ".partial")
+            with tarfile.open(partial, "w:gz") as tar:
+                data = json.dumps(manifest, indent=1).encode()
+                member = tarfile.TarInfo("manifest.json")
+                member.size, member.mtime = len(data), int(time.time())
+                tar.addfile(member, io.BytesIO(data))
+                for table in _tables():
+                    tar.add(tmp / f"{table.name}.jsonl", arcname=f"tables/{table.name}.jsonl")
+                if has_index:
+                    tar.add(tmp / "index.faiss", arcname="index.faiss")
+            partial.replace(out)
+    finally:
+        engine.dispose()
+    return _info(out, manifest)
+
+
+def _info(path: Path, manifest: dict) -> BackupInfo:
+    return BackupInfo(path, manifest["revision"], manifest["store_id"], int(manifest["last_seq"]),
+                      dict(manifest["rows"]), bool(manifest["has_index"]), float(manifest["created_at"]))
+
+
+def read_manifest(archive: str | Path) -> BackupInfo:
+    with tarfile.open(archive, "r:gz") as tar:
+        manifest = json.load(tar.extractfile("manifest.json"))
+    if manifest.get("format") != FORMAT:
+        raise ValueError(f"archive {archive}: format {manifest.get('format')!r}, expected {FORMAT!r}")
+    return _info(Path(archive), manifest)
+
+
+def restore(archive: str | Path, db_url: str, snapshot_path: str | Path | None = None) -> BackupInfo:
+    """Restore ``archive`` into the empty store at ``db_url`` (created and migrated if needed);
+    the carried index snapshot goes to ``snapshot_path``. Raises ValueError when the store is
+    not empty, the schema revisions differ or a table file does not match its checksum."""
+    from sgalign_server.store.models import ChangeRow, FragmentRow, MetaRow
+    from sgalign_server.store.repository import Store
+    from sgalign_server.store.token_models import TokenRow
+
+    info = read_manifest(archive)
+    store = Store.open(db_url)
+    try:
+        engine = store.engine
+        with Session(engine) as s:
+            if any(s.scalar(select(func.count()).select_from(m)) for m in (FragmentRow, ChangeRow, TokenRow)):
+                raise ValueError(f"db: the store at {store.dialect} is not empty; restore needs an empty store")
+        with tarfile.open(archive, "r:gz") as tar, engine.connect() as conn:
+            manifest = json.load(tar.extractfile("manifest.json"))
+            revision = _revision(conn)
+            conn.rollback()  # end the autobegun read; the restore is one transaction below
+            if revision != info.revision:
+                raise ValueError(f"archive schema revision {info.revision!r}, this store's is {revision!r}: "
+                                 "restore with the server version that made the backup, then upgrade")
+            with conn.begin():
+                conn.execute(MetaRow.__table__.delete())
+                for table in _tables():
+                    member = tar.extractfile(f"tables/{table.name}.jsonl")
+                    digest, batch, n = hashlib.sha256(), [], 0
+                    for line in io.TextIOWrapper(member, encoding="utf-8"):
+                        digest.update(line.encode())
+                        batch.append({k: _decode(v) for k, v in json.loads(line).items()})
+                        if len(batch) >= _BATCH:
+                            conn.execute(insert(table), batch)
+                            n, batch = n + len(batch), []
+                    if batch:
+                        conn.execute(insert(table), batch)
+                        n += len(batch)
+                    if digest.hexdigest() != manifest["sha256"][table.name] or n != manifest["rows"][table.name]:
+                        raise ValueError(f"archive {archive}: tables/{table.name}.jsonl does not match its checksum")
+                if engine.dialect.name == "postgresql":  # sequences past the restored ids
+                    for table in _tables():
+                        for col in table.primary_key.columns:
+                            if col.autoincrement is True:
+                                conn.execute(text(
+                                    f"SELECT setval(pg_get_serial_sequence('{table.name}', '{col.name}'), "
+                                    f"COALESCE((SELECT MAX({col.name}) FROM {table.name}), 0) + 1, false)"))
+            if snapshot_path is not None:
+                target = Path(snapshot_path)
+                target.unlink(missing_ok=True)
+                if info.has_index:
+                    target.parent.mkdir(parents=True, exist_ok=True)
+                    with tar.extractfile("index.faiss") as src, open(target.with_name(target.name + ".partial"), "wb") as dst:
+                        shutil.copyfileobj(src, dst)
+                    target.with_name(target.name + ".partial").replace(target)
+    finally:
+        store.close()
+    return info

@@ -1,0 +1,98 @@
+"""`sgalign-server backup` while the server runs, `restore` into an empty store (SQLite and
+PostgreSQL, across backends too): the restored server answers exactly as the original did."""
+
+from __future__ import annotations
+
+import tarfile
+
+import pytest
+
+from sgalign_server.backup import read_manifest
+from sgalign_server.cli import main as server_main
+
+from map_fixtures import make_fragment, make_room, running_server, sqlite_settings
+
+
+def _fill(client) -> list[str]:  # noqa: ANN001
+    room, other = make_room(0), make_room(5)
+    ids = [client.upload(make_fragment(room, range(0, 14), session="r1", seed=1, prefix="a", key="a")),
+           client.upload(make_fragment(room, range(8, 22), session="r2", seed=2, prefix="b", key="b")),
+           client.upload(make_fragment(other, range(0, 12), map_id="hall", session="r3", seed=3, prefix="c"))]
+    client.delete_fragment(client.upload(make_fragment(room, range(3, 9), session="r5", seed=5)).fragment.fragment_id)
+    return [r.fragment.fragment_id for r in ids]
+
+
+def _state(client, ids):  # noqa: ANN001, ANN202
+    def rows(reply):  # noqa: ANN001, ANN202
+        return [(r.node_key, [(m.node_id, m.fragment_id, round(m.similarity, 5)) for m in r.matches]) for r in reply.nodes]
+
+    return {
+        "maps": [(m.map_id, m.num_fragments, m.num_nodes) for m in client.list_maps()],
+        "fragments": [(f.fragment_id, f.key, f.content_hash, f.num_nodes) for f in client.list_fragments()],
+        "matches": [rows(client.match(q, top_k=3)) for q in ids],
+        "overlap": [[(o.fragment_id, round(o.alignment_score, 5), o.mutual_matches) for o in client.overlap(q).results]
+                    for q in ids],
+        "graph": sorted(n.cluster_id for n in client.unified_graph("lab").nodes),
+    }
+
+
+def _backup_running(tmp_path, baseline_encoder, source_db: str = ""):  # noqa: ANN001, ANN202
+    settings = sqlite_settings(tmp_path / "src", db=source_db)
+    archive = tmp_path / "backup.tar.gz"
+    with running_server(settings, baseline_encoder) as r:
+        ids = _fill(r.client)
+        expected = _state(r.client, ids)
+        db_args = ["--db", source_db] if source_db else []
+        assert server_main(["backup", "--data-dir", str(settings.data_dir), *db_args, "--out", str(archive)]) == 0
+        r.client.upload(make_fragment(make_room(7), range(6), session="late", seed=7))  # after the backup
+    return archive, ids, expected
+
+
+def _restore_and_compare(tmp_path, baseline_encoder, archive, ids, expected, target_db: str = "") -> None:  # noqa: ANN001
+    target = sqlite_settings(tmp_path / "restored", db=target_db)
+    db_args = ["--db", target_db] if target_db else []
+    assert server_main(["restore", str(archive), "--data-dir", str(target.data_dir), *db_args]) == 0
+    assert target.snapshot_path.exists()
+    with running_server(target, baseline_encoder) as r:
+        assert _state(r.client, ids) == expected
+        late = r.client.upload(make_fragment(make_room(7), range(6), session="late", seed=7))
+        assert int(late.fragment.fragment_id) > max(int(i) for i in ids)  # ids continue past the restored ones
+    # a second restore into the now non-empty store is refused
+    assert server_main(["restore", str(archive), "--data-dir", str(target.data_dir), *db_args]) == 2
+
+
+def test_backup_restore_sqlite(tmp_path, baseline_encoder) -> None:
+    archive, ids, expected = _backup_running(tmp_path, baseline_encoder)
+    info = read_manifest(archive)
+    assert info.rows["fragments"] == 3 and info.has_index and info.last_seq == 5
+    with tarfile.open(archive) as tar:
+        assert {"manifest.json", "index.faiss", "tables/fragments.jsonl"} <= set(tar.getnames())
+    _restore_and_compare(tmp_path, baseline_encoder, archive, ids, expected)
+
+
+def test_backup_restore_postgres_and_across_backends(tmp_path, baseline_encoder, postgres_url) -> None:
+    archive, ids, expected = _backup_running(tmp_path, baseline_encoder, source_db=postgres_url)
+    _restore_and_compare(tmp_path / "to-sqlite", baseline_encoder, archive, ids, expected)
+    from sgalign_server.store.testing import temporary_postgres_database
+
+    with temporary_postgres_database(prefix="sgalign_restore") as url:
+        _restore_and_compare(tmp_path / "to-pg", baseline_encoder, archive, ids, expected, target_db=url)
+
+
+def test_corrupted_archive_is_refused(tmp_path, baseline_encoder) -> None:
+    archive, _, _ = _backup_running(tmp_path, baseline_encoder)
+    bad = tmp_path / "bad.tar.gz"
+    with tarfile.open(archive) as src, tarfile.open(bad, "w:gz") as dst:
+        for member in src.getmembers():
+            data = src.extractfile(member).read()
+            if member.name == "tables/nodes.jsonl":
+                assert b'"a1"' in data
+                data = data.replace(b'"a1"', b'"aX"', 1)
+            member.size = len(data)
+            import io
+
+            dst.addfile(member, io.BytesIO(data))
+    with pytest.raises(ValueError, match="checksum"):
+        from sgalign_server.backup import restore
+
+        restore(bad, f"sqlite:///{tmp_path / 'r' / 'sgalign.db'}", tmp_path / "r" / "index.faiss")
