@@ -48,7 +48,7 @@ def record() -> dict:
 
 @pytest.fixture(scope="module")
 def figures() -> dict:
-    from conftest import DATA
+    from shared_data import DATA
 
     env = dict(os.environ, PYTHONHASHSEED="0")
     out = subprocess.run([sys.executable, "-c", _CHILD, str(DATA)], env=env, capture_output=True, text=True,
@@ -65,7 +65,7 @@ def test_shipped_weights_load_by_default_with_their_version(encoder, record):
 @pytest.mark.parametrize("name", ["synthetic", "scannet-layouts"])
 def test_shipped_weights_reproduce_the_recorded_figures(figures, record, name):
     if name == "scannet-layouts":
-        from conftest import data_path
+        from shared_data import data_path
 
         data_path("scannet-layouts", "train")
     expected = record["check_set"]["figures"][name]

@@ -124,10 +124,11 @@ def test_fusion_ignores_missing_rows_any_subset():
     phis = torch.nn.functional.normalize(torch.randn(1, 5, 8), dim=-1)
     for mask_bits in range(1, 32):
         mask = torch.tensor([[bool(mask_bits >> k & 1) for k in range(5)]])
-        out, _ = fusion(phis, mask)
         garbage = phis.clone()
         garbage[~mask] = 100.0  # whatever sits in an absent modality's row must not matter
-        out2, _ = fusion(garbage, mask)
+        with torch.no_grad():
+            out, _ = fusion(phis, mask)
+            out2, _ = fusion(garbage, mask)
         assert torch.allclose(out, out2, atol=1e-6) and math.isclose(float(out.norm()), 1.0, rel_tol=1e-5)
 
 
