@@ -170,9 +170,20 @@ def match_rows(target: str, fragment_ids: list[str]) -> list:
         out = []
         for fid in fragment_ids:
             reply = client.match(fid, top_k=5)
-            out.append([(r.node_key, [(m.node_id, m.fragment_id, round(m.similarity, 5)) for m in r.matches])
+            out.append([(r.node_key, _canonical([(round(m.similarity, 5), m.node_id, m.fragment_id) for m in r.matches]))
                         for r in reply.nodes])
         return out
+
+
+def _canonical(matches: list[tuple[float, int, str]]) -> list:
+    """Matches in (similarity desc, node id) order. Exactly tied similarities come back in index
+    insertion order, which differs between a replayed and a rebuilt index, so ties are ordered
+    by id, and ties at the cut-off (the last similarity) keep their similarity only."""
+    if not matches:
+        return []
+    last = min(sim for sim, _, _ in matches)
+    return [(sim, None, None) if sim == last else (sim, nid, fid)
+            for sim, nid, fid in sorted(matches, key=lambda m: (-m[0], m[1]))]
 
 
 def run_cycles(work: Path, db: str, cycles: int, clients: int = 8, *, ingest_s: tuple[float, float] = (0.6, 1.4),
