@@ -85,11 +85,12 @@ def test_joint_embedding_is_invariant_to_yaw_and_translation(encoder):
         assert (e * moved).sum(axis=1).min() >= 0.99
 
 
-@pytest.mark.parametrize("subset", ["".join(c) for r in range(1, 6) for c in itertools.combinations("PMSTR", r)])
-def test_any_modality_subset_embeds(encoder, subset):
-    e = encoder.encode(make_fragment(4).with_modalities(subset))
-    assert e.shape == (4, 32) and np.isfinite(e).all()
-    assert np.allclose(np.linalg.norm(e, axis=1), 1.0, atol=1e-5)
+def test_any_modality_subset_embeds(encoder):
+    subsets = ["".join(c) for r in range(1, 6) for c in itertools.combinations("PMSTR", r)]
+    f = make_fragment(4)
+    for subset, e in zip(subsets, encoder.encode_many([f.with_modalities(s) for s in subsets])):
+        assert e.shape == (4, 32) and np.isfinite(e).all(), subset
+        assert np.allclose(np.linalg.norm(e, axis=1), 1.0, atol=1e-5), subset
 
 
 def test_single_modality_nodes_share_the_space(encoder):

@@ -15,7 +15,7 @@ from sgalign_server.train import _lr_at, augment, load_train_config, train
 
 SMALL = ModelConfig(dim=32, head_hidden=32, fusion_hidden=32, point_widths=(16, 32), p_points=64, m_points=128,
                     gat_hidden=16)
-TINY = TrainConfig(epochs=1, synthetic_scenes=2, synthetic_pairs=3, scannet_scans=0, scene0000_pairs=0,
+TINY = TrainConfig(epochs=1, synthetic_scenes=2, synthetic_pairs=2, scannet_scans=0, scene0000_pairs=0,
                    val_synthetic_scenes=1, val_synthetic_pairs=1, batch_pairs=2, warmup_steps=1,
                    train_p_points=32, train_m_points=32, model=SMALL)
 
@@ -33,7 +33,10 @@ def _one_thread():
 
 @pytest.fixture
 def cache(tmp_path, monkeypatch):
+    import sgalign_server.train as T
+
     monkeypatch.setenv("SGALIGN_CACHE", str(tmp_path / "cache"))
+    monkeypatch.setitem(T.CHECK_SET, "synthetic", dict(T.CHECK_SET["synthetic"], scenes=1, pairs=1))
     return tmp_path
 
 
