@@ -200,9 +200,13 @@ def run_cycles(work: Path, db: str, cycles: int, clients: int = 8, *, ingest_s: 
         before = len(ingest.acked)
         stop = threading.Event()
         threads = ingest.run(server.target, stop)
-        deadline = time.monotonic() + float(rng.uniform(*ingest_s))
-        while time.monotonic() < deadline or len(ingest.acked) == before:  # at least one ack per cycle
-            time.sleep(0.02)
+        give_up = time.monotonic() + 60
+        while len(ingest.acked) == before:  # the kill comes a random time after the cycle's first ack
+            if time.monotonic() > give_up or not any(t.is_alive() for t in threads):
+                server.kill()
+                raise RuntimeError(f"no upload acknowledged in cycle {cycle}: {ingest.errors[:3]}")
+            time.sleep(0.01)
+        time.sleep(float(rng.uniform(*ingest_s)))
         server.kill()  # SIGKILL mid-ingest
         stop.set()
         for t in threads:
