@@ -137,6 +137,11 @@ def run(out: Path, seed: int, model: str) -> int:
             graph = client.unified_graph("lab")
             print(f"\nunified graph of map 'lab': {len(graph.nodes)} nodes, {len(graph.edges)} edges "
                   f"({'merged' if graph.merged else 'unmerged: one node per stored object'})")
+            from sgalign_client.commands.graph import save_picture
+
+            out.mkdir(parents=True, exist_ok=True)
+            save_picture(client, "lab", "png", out / "unified_map.png")
+            print(f"unified map picture: {out / 'unified_map.png'}")
             maps = client.list_maps()
             print("maps:", ", ".join(f"{m.map_id} ({m.num_fragments} fragments, {m.num_nodes} nodes)" for m in maps))
     finally:

@@ -13,6 +13,7 @@ with other content).
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import hashlib
 import logging
 import threading
@@ -27,7 +28,7 @@ from sgalign_client.fragment import Fragment, LimitExceeded, ValidationError
 from sgalign_client.geometry import node_centroid
 from sgalign_server.encoding import FragmentEncoder
 from sgalign_server.matching.metrics import alignment_score
-from sgalign_server.matching.registration import register_matches
+from sgalign_server.matching.verify import Verification, verify_pair
 from sgalign_server.matching.similarity import cosine_similarity, mutual_nearest_neighbours
 from sgalign_server.map_merge import MapMerger
 from sgalign_server.map_values import (
@@ -226,9 +227,10 @@ class Maps:
         src = self._load_at(source_id, "source_fragment_id")
         ref = self._load_at(reference_id, "reference_fragment_id")
         score, mutual = self._similarity(src.vectors, ref, min_similarity)
-        reg = self._register(src.centroids, src.points, ref, mutual)
+        check = self._verify(src.fragment, src.vectors, ref)
         matches = tuple(Correspondence(m.source, m.reference, m.similarity) for m in mutual)
-        return Alignment(src.stored, ref.stored, matches, score, score >= self.config.overlap_threshold, reg)
+        return Alignment(src.stored, ref.stored, matches, score, score >= self.config.overlap_threshold and check.overlaps,
+                         check.registration)
 
     def unified_graph(self, map_id: str, page_size: int = 1000, include_points: bool = False) -> Iterator[GraphPage]:
         """The map's fused graph in pages of ``page_size`` nodes (see :class:`MapMerger`): nodes
@@ -311,12 +313,12 @@ class Maps:
             score, mutual = self._similarity(vectors, ref, None)
             scored.append((score, mutual, ref))
         scored.sort(key=lambda x: (-x[0], -len(x[1]), x[2].stored.fragment_id))
-        q_centroids, q_points = _centroids(fragment), tuple(n.points for n in fragment.nodes)
-        return [  # registration (the costly part) only for the fragments returned
-            OverlapScore(ref.stored, score, len(mutual), score >= self.config.overlap_threshold,
-                         self._register(q_centroids, q_points if icp else None, ref, mutual))
-            for score, mutual, ref in scored[:limit]
-        ]
+        out = []
+        for score, mutual, ref in scored[:limit]:  # registration (the costly part) only for those returned
+            check = self._verify(fragment, vectors, ref, icp)
+            out.append(OverlapScore(ref.stored, score, len(mutual), score >= self.config.overlap_threshold
+                                    and check.overlaps, check.registration))
+        return out
 
     @staticmethod
     def _similarity(vectors: np.ndarray, ref: _Loaded, min_similarity: float | None) -> tuple[float, list]:
@@ -326,17 +328,14 @@ class Maps:
                                            -np.inf if min_similarity is None else min_similarity)
         return score, mutual
 
-    def _register(self, centroids: np.ndarray, points: Sequence[np.ndarray | None] | None, ref: _Loaded, mutual: list):
-        """The registration of the mutual matches that have positions on both sides, or None
-        (refined by ICP when ``points`` are given and both sides have them)."""
-        placed = [m for m in mutual if np.isfinite(centroids[m.source]).all() and np.isfinite(ref.centroids[m.reference]).all()]
-        if not placed:
-            return None
-        pairs = np.array([[m.source, m.reference] for m in placed], dtype=np.int64)
-        weights = np.array([max(m.similarity, 1e-3) for m in placed])
-        return register_matches(np.nan_to_num(centroids), np.nan_to_num(ref.centroids), pairs, weights=weights,
-                                src_points=points, ref_points=None if points is None else ref.points,
-                                config=self.config.registration)
+    def _verify(self, fragment: Fragment, vectors: np.ndarray, ref: _Loaded, icp: bool = True) -> Verification:
+        """Geometric verification of a fragment against a stored one (box-aware RANSAC over top-k
+        candidates, ICP when ``icp`` and both sides have points): the overlap verdict needs it, so
+        two rooms that look alike but cannot be put into one frame are not said to overlap."""
+        cfg = self.config.merge.verify
+        if not icp:
+            cfg = dataclasses.replace(cfg, registration=dataclasses.replace(cfg.registration, icp=False))
+        return verify_pair(fragment, ref.fragment, cosine_similarity(vectors, ref.vectors), cfg)
 
     def _load_at(self, fragment_id: str, field_path: str) -> _Loaded:
         """:meth:`_load` of a wire id, errors naming the request field."""

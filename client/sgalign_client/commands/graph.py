@@ -28,23 +28,13 @@ def register(sub: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     from sgalign_client.commands.output import message_to_dict
 
-    pictures = args.format in ("ply", "png")
-    with connect(args) as client:
-        graph = client.unified_graph(args.map_id, page_size=args.page_size, include_points=pictures)
-        if args.format == "png":
-            outlines = _outlines(client, graph)
-    if pictures:
-        from sgalign_client import map_picture
-
-        nodes = [_map_node(n) for n in graph.nodes]
-        if args.format == "ply":
-            map_picture.write_ply(nodes, args.out)
-        else:
-            edges = [map_picture.MapEdge(e.source, e.target) for e in graph.edges]
-            map_picture.write_png(nodes, edges, args.out, outlines=outlines, title=f"map {graph.map_id}: "
-                                  f"{len(nodes)} objects, {sum(n.members > 1 for n in nodes)} merged across fragments")
-        print(f"wrote {len(graph.nodes)} nodes of map {graph.map_id!r} to {args.out}")
+    if args.format in ("ply", "png"):
+        with connect(args) as client:
+            n = save_picture(client, args.map_id, args.format, args.out, page_size=args.page_size)
+        print(f"wrote {n} nodes of map {args.map_id!r} to {args.out}")
         return 0
+    with connect(args) as client:
+        graph = client.unified_graph(args.map_id, page_size=args.page_size)
     if args.format == "spark-dsg":
         fragment, skipped = graph_fragment(graph)
         from sgalign_client.io.spark_dsg import export_spark_dsg
@@ -87,6 +77,21 @@ def graph_fragment(graph):  # noqa: ANN001, ANN201 - UnifiedGraph -> (Fragment, 
     fragment = Fragment(nodes=tuple(nodes), edges=edges, map_id=graph.map_id, frame=f"{graph.map_id}/map",
                         limits=whole_map)
     return fragment, len(graph.nodes) - len(nodes)
+
+
+def save_picture(client, map_id: str, fmt: str, path, page_size: int = 1000) -> int:  # noqa: ANN001
+    """Write map ``map_id``'s unified graph as ``fmt`` ("ply" or "png") to ``path``; returns its node count."""
+    from sgalign_client import map_picture
+
+    graph = client.unified_graph(map_id, page_size=page_size, include_points=True)
+    nodes = [_map_node(n) for n in graph.nodes]
+    if fmt == "ply":
+        map_picture.write_ply(nodes, path)
+    else:
+        edges = [map_picture.MapEdge(e.source, e.target) for e in graph.edges]
+        map_picture.write_png(nodes, edges, path, outlines=_outlines(client, graph), title=(
+            f"map {map_id}: {len(nodes)} objects, {sum(n.members > 1 for n in nodes)} merged across fragments"))
+    return len(nodes)
 
 
 def _map_node(n):  # noqa: ANN001, ANN202 - pb.FusedNode -> map_picture.MapNode
