@@ -68,7 +68,7 @@ class EvalOptions:
     transform: str = "random"
     modalities: str | None = None
     ref_modalities: str | None = None
-    model: str | None = None  # None/"baseline" -> BaselineEncoder; "shipped" or a path -> learned
+    model: str | None = None  # None/"shipped" -> the shipped SGAligner++; "baseline"; or a weights path
     threshold: float = 0.5
     split: str = "validation"  # scannet-layouts scans: train, validation, test or all
     task: str = "match"
@@ -283,10 +283,13 @@ def _restrict(ps: PairSet, src_mods: frozenset[str], ref_mods: frozenset[str], d
 
 
 def load_matcher(model: str | None) -> FragmentEncoder:
-    """None or ``"baseline"``: :class:`BaselineEncoder`; ``"shipped"``: the learned model's shipped
-    weights; anything else: a weights path for ``sgalign_server.model.encoder.load_encoder``."""
-    if model in (None, "", "baseline"):
+    """``"baseline"``: the non-learned :class:`BaselineEncoder`; None, ``""`` or ``"shipped"``: the
+    SGAligner++ weights shipped in the package; anything else: a weights path for
+    ``sgalign_server.model.encoder.load_encoder``."""
+    if model == "baseline":
         return BaselineEncoder()
+    if model in (None, ""):
+        model = "shipped"
     try:
         from sgalign_server.model.encoder import load_encoder
     except ImportError as e:

@@ -95,4 +95,5 @@ def running_server(settings, encoder, **client_options) -> Iterator[Running]:  #
 def sqlite_settings(data_dir: Path, **changes):  # noqa: ANN201
     from sgalign_server.service.settings import Settings
 
-    return Settings(data_dir=data_dir, host="127.0.0.1", port=0, workers=4, model="baseline", **changes)
+    options = {"data_dir": data_dir, "host": "127.0.0.1", "port": 0, "workers": 4, "model": "baseline", **changes}
+    return Settings(**options)

@@ -39,7 +39,10 @@ def test_evaluate_synthetic_writes_json(tmp_path, capsys):
     assert KEYS <= set(result)
     assert result["dataset"] == "synthetic" and result["seed"] == 1
     assert (result["positive_pairs"], result["negative_pairs"]) == (3, 3)
-    assert result["model"] == {"name": "baseline", "version": "baseline-1"}
+    from sgalign_server.model.encoder import load_encoder
+
+    shipped = load_encoder()  # the default matcher is the shipped SGAligner++
+    assert result["model"] == {"name": shipped.name, "version": shipped.version}
     assert result["modalities"]["source"] == "PMSTR"
     for key in ("mrr", "hits@1", "hits@3", "hits@5", "pgm_mrr", "pgm_hits@1"):
         assert 0.0 <= result[key] <= 1.0

@@ -28,7 +28,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="random: yaw in [0, 2pi) + translation in [-2, 2] m (default); so3: any rotation")
     p.add_argument("--modalities", help="source modalities, e.g. P,M,S,T,R (default: the dataset's best)")
     p.add_argument("--ref-modalities", help="reference modalities (default: as --modalities)")
-    p.add_argument("--model", help="'baseline' (the default for now), 'shipped', or a weights file")
+    p.add_argument("--model", help="'shipped' (the SGAligner++ weights in the package; the default), 'baseline' (non-learned), or a weights file")
     p.add_argument("--split", default="validation", choices=("train", "validation", "test", "all"),
                    help="scannet-layouts: which scans of the folder (default %(default)s, held out)")
     p.add_argument("--threshold", type=float, default=0.5, help="alignment-score threshold for overlap")
