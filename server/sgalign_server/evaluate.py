@@ -311,7 +311,7 @@ def score_pairs(pairs: Sequence[ScenePair], encoder: FragmentEncoder, *, thresho
     """Every figure of the benchmark for ``pairs`` encoded by ``encoder`` (a JSON-ready dict)."""
     frags = [f for p in pairs for f in (p.source, p.reference)]
     embs, encode_s = _encode_all(encoder, frags)
-    sg_ranks, pgm, scores, labels, reg_errors, per_pair = [], [], [], [], [], []
+    sg_ranks, pgm, scores, labels, reg_errors, per_pair, verdicts = [], [], [], [], [], [], []
     t_reg = 0.0
     for k, p in enumerate(pairs):
         es, er = embs[2 * k], embs[2 * k + 1]
@@ -328,10 +328,15 @@ def score_pairs(pairs: Sequence[ScenePair], encoder: FragmentEncoder, *, thresho
         row = {"scan_id": p.scan_id, "overlap": bool(p.overlap), "n_source": len(si), "n_reference": len(ri),
                "n_anchors": int(len(anchors)), "alignment_score": round(a, 4),
                "mrr": round(float(np.mean(1.0 / r1)), 4) if len(r1) else None}
+        # The service's verdict (issue 5): the alignment score AND a geometric verification that
+        # the matches can be put into one frame; run on every pair, positives and negatives alike.
+        t0 = time.perf_counter()
+        check = verify_pair(p.source, p.reference, cosine_similarity(es, er), VerifyConfig(registration=registration),
+                            src_embeddings=es, ref_embeddings=er)
+        t_reg += time.perf_counter() - t0
+        verdicts.append(bool(check.overlaps))
+        row["verified_overlap"] = bool(check.overlaps)
         if p.overlap and p.T_ref_from_src is not None and len(anchors):
-            t0 = time.perf_counter()
-            check = verify_pair(p.source, p.reference, cosine_similarity(es, er), VerifyConfig(registration=registration))
-            t_reg += time.perf_counter() - t0
             src_pos, _ = node_positions(p.source)
             gt_pts = src_pos[anchors[:, 0]]
             gt_pts = gt_pts[np.isfinite(gt_pts).all(axis=1)]
@@ -343,6 +348,8 @@ def score_pairs(pairs: Sequence[ScenePair], encoder: FragmentEncoder, *, thresho
     pooled, per = M.pooled_rank_metrics(sg_ranks), M.per_pair_rank_metrics(pgm)
     ov = M.overlap_metrics(scores, labels, threshold)
     reg = M.summarise_registration(reg_errors)
+    # verdicts are 0/1 scores: at threshold 0.5 the metrics count them as they are
+    vov = M.overlap_metrics([float(v) for v in verdicts], labels, 0.5)
     n_frag = max(len(frags), 1)
     return {
         "pairs": len(pairs),
@@ -355,13 +362,14 @@ def score_pairs(pairs: Sequence[ScenePair], encoder: FragmentEncoder, *, thresho
         "pgm_hits@5": _num(per.hits[5]),
         "overlap": {"threshold": ov.threshold, "precision": ov.precision, "recall": ov.recall, "f1": ov.f1,
                     "auc": ov.auc, "positives": ov.n_positive, "negatives": ov.n_negative},
+        "overlap_verified": {"precision": vov.precision, "recall": vov.recall, "f1": vov.f1},
         "registration": None if reg is None else {
             "success_rate": reg.success_rate, "median_rre_deg": reg.median_rre_deg,
             "median_rte_m": reg.median_rte_m, "median_rmse_m": reg.median_rmse_m, "pairs": reg.n,
             "estimated": reg.n_estimated, "mode": registration.mode,
             "success_rmse_m": M.REGISTRATION_SUCCESS_RMSE_M},
         "encode_ms_per_fragment": 1000.0 * encode_s / n_frag,
-        "register_ms_per_pair": 1000.0 * t_reg / max(len(reg_errors), 1),
+        "verify_ms_per_pair": 1000.0 * t_reg / max(len(pairs), 1),
         "per_pair": per_pair,
     }
 

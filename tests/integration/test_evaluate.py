@@ -48,6 +48,8 @@ def test_evaluate_synthetic_writes_json(tmp_path, capsys):
         assert 0.0 <= result[key] <= 1.0
     assert result["hits@1"] <= result["hits@3"] <= result["hits@5"]
     assert set(result["overlap"]) >= {"threshold", "precision", "recall", "f1", "auc"}
+    assert set(result["overlap_verified"]) == {"precision", "recall", "f1"}
+    assert sum(row["verified_overlap"] for row in result["per_pair"]) <= len(result["per_pair"])
     assert result["overlap"]["threshold"] == 0.5
     reg = result["registration"]
     assert reg is not None and 0.0 <= reg["success_rate"] <= 1.0

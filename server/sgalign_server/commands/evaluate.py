@@ -79,6 +79,10 @@ def print_table(result: dict) -> None:
     ov = result["overlap"]
     rows += [(f"overlap P/R/F1 @ {ov['threshold']}", f"{_fmt(ov['precision'], 3)} / {_fmt(ov['recall'], 3)} / "
                                                      f"{_fmt(ov['f1'], 3)}"), ("overlap AUC", ov["auc"])]
+    vo = result.get("overlap_verified")
+    if vo:
+        rows.append(("overlap verified P/R/F1 (score + geometry)",
+                     f"{_fmt(vo['precision'], 3)} / {_fmt(vo['recall'], 3)} / {_fmt(vo['f1'], 3)}"))
     reg = result["registration"]
     if reg is None:
         rows.append(("registration", "n/a"))
