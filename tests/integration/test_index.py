@@ -6,34 +6,12 @@ from __future__ import annotations
 import logging
 
 import numpy as np
-import pytest
 
 from sgalign_client.fragment import Box, Fragment, Node
 from sgalign_server.index import FaissIndex
 from sgalign_server.store import Store
-from sgalign_server.store.testing import postgres_unreachable_reason, reset_store, temporary_postgres_database
 
 D = 16
-
-
-@pytest.fixture(scope="module")
-def pg_url():
-    reason = postgres_unreachable_reason()
-    if reason:
-        pytest.skip(reason)
-    with temporary_postgres_database() as url:
-        yield url
-
-
-@pytest.fixture(params=["sqlite", pytest.param("postgres", marks=pytest.mark.postgres)])
-def store(request, tmp_path):
-    if request.param == "sqlite":
-        st = Store.open(Store.sqlite_url(tmp_path))
-    else:
-        st = Store.open(request.getfixturevalue("pg_url"))
-        reset_store(st)
-    yield st
-    st.close()
 
 
 def upload(store: Store, rng: np.random.Generator, map_id: str, session: str, n: int = 5, version: str = "v1"):

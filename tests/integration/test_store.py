@@ -10,29 +10,8 @@ from sqlalchemy import text
 
 from sgalign_client.fragment import Box, Edge, Fragment, Mesh, Node
 from sgalign_server.store import DuplicateKey, NotFound, Store, StoreError
-from sgalign_server.store.testing import postgres_unreachable_reason, reset_store, temporary_postgres_database
 
 D = 16
-
-
-@pytest.fixture(scope="module")
-def pg_url():
-    reason = postgres_unreachable_reason()
-    if reason:
-        pytest.skip(reason)
-    with temporary_postgres_database() as url:
-        yield url
-
-
-@pytest.fixture(params=["sqlite", pytest.param("postgres", marks=pytest.mark.postgres)])
-def store(request, tmp_path):
-    if request.param == "sqlite":
-        st = Store.open(Store.sqlite_url(tmp_path))
-    else:
-        st = Store.open(request.getfixturevalue("pg_url"))
-        reset_store(st)
-    yield st
-    st.close()
 
 
 def full_fragment(rng: np.random.Generator, *, map_id="lab", session="robot1", key="", n=4) -> Fragment:
