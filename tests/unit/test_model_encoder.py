@@ -16,20 +16,10 @@ from sgalign_server.model.checkpoint import build_model, load_checkpoint, save_c
 from sgalign_server.model.config import ModelConfig
 from sgalign_server.model.encoder import SGAlignerEncoder, load_encoder
 from sgalign_server.model.text_encoder import TextEncoder
+from torch_threads import one_torch_thread  # noqa: F401 - autouse fixture
 
 SMALL = ModelConfig(dim=32, head_hidden=32, fusion_hidden=32, point_widths=(16, 32), p_points=64, m_points=128,
                     gat_hidden=16)
-
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    """One torch thread: on the shared 2-core machine two threads spin against other jobs."""
-    import torch as _torch
-
-    before = _torch.get_num_threads()
-    _torch.set_num_threads(1)
-    yield
-    _torch.set_num_threads(before)
-
 
 
 def make_fragment(n: int = 8, seed: int = 0) -> Fragment:

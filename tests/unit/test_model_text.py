@@ -6,17 +6,7 @@ import numpy as np
 import pytest
 
 from sgalign_server.model.text_encoder import TEXT_DIM, TextEncoder, load_disk_cache, save_disk_cache
-
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    """One torch thread: on the shared 2-core machine two threads spin against other jobs."""
-    import torch as _torch
-
-    before = _torch.get_num_threads()
-    _torch.set_num_threads(1)
-    yield
-    _torch.set_num_threads(before)
-
+from torch_threads import one_torch_thread  # noqa: F401 - autouse fixture
 
 
 @pytest.fixture(scope="module")

@@ -12,23 +12,13 @@ from sgalign_server.model.checkpoint import load_checkpoint
 from sgalign_server.model.config import ModelConfig, TrainConfig
 from sgalign_server.model.features import featurize
 from sgalign_server.train import _lr_at, augment, load_train_config, train
+from torch_threads import one_torch_thread  # noqa: F401 - autouse fixture
 
 SMALL = ModelConfig(dim=32, head_hidden=32, fusion_hidden=32, point_widths=(16, 32), p_points=64, m_points=128,
                     gat_hidden=16)
 TINY = TrainConfig(epochs=1, synthetic_scenes=2, synthetic_pairs=2, scannet_scans=0, scene0000_pairs=0,
                    val_synthetic_scenes=1, val_synthetic_pairs=1, batch_pairs=2, warmup_steps=1,
                    train_p_points=32, train_m_points=32, model=SMALL)
-
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    """One torch thread: on the shared 2-core machine two threads spin against other jobs."""
-    import torch as _torch
-
-    before = _torch.get_num_threads()
-    _torch.set_num_threads(1)
-    yield
-    _torch.set_num_threads(before)
-
 
 
 @pytest.fixture
