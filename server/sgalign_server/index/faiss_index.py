@@ -21,6 +21,8 @@ from typing import TYPE_CHECKING, Sequence
 import faiss
 import numpy as np
 
+from sgalign_server.index.arguments import checked_vectors, node_ids as node_ids_of, search_arguments
+
 from sgalign_server.index.rwlock import ReadWriteLock
 from sgalign_server.index.shard import Shard
 from sgalign_server.index.snapshot import SnapshotError, open_snapshot, write_snapshot
@@ -36,21 +38,9 @@ _REPLAY_BATCH = 20_000  # consecutive adds to one map applied together during a 
 
 def _normalised(vectors: np.ndarray, dim: int, what: str) -> np.ndarray:
     """float32 C-contiguous (n, dim) copy with unit rows (zero rows stay zero)."""
-    arr = np.asarray(vectors, dtype=np.float32)
-    if arr.ndim != 2 or arr.shape[1] != dim:
-        raise ValueError(f"{what}: shape {tuple(arr.shape)}, expected (n, {dim})")
-    if not np.isfinite(arr).all():
-        raise ValueError(f"{what}: contains NaN or Inf")
-    arr = np.array(arr, dtype=np.float32, order="C", copy=True)
+    arr = checked_vectors(vectors, dim, what)
     faiss.normalize_L2(arr)
     return arr
-
-
-def _ids(node_ids: np.ndarray, n: int | None = None) -> np.ndarray:
-    ids = np.ascontiguousarray(np.asarray(node_ids).reshape(-1), dtype=np.int64)
-    if n is not None and len(ids) != n:
-        raise ValueError(f"node_ids: {len(ids)} ids for {n} vectors")
-    return ids
 
 
 class FaissIndex:
@@ -81,7 +71,7 @@ class FaissIndex:
     def add(self, map_id: str, node_ids: np.ndarray, vectors: np.ndarray) -> None:
         """Insert or replace vectors float32 (n, dim) under ids int64 (n,) in ``map_id``."""
         vecs = _normalised(vectors, self.dim, "vectors")
-        ids = _ids(node_ids, len(vecs))
+        ids = node_ids_of(node_ids, len(vecs))
         if not len(ids):
             return
         with self._lock.write():
@@ -90,7 +80,7 @@ class FaissIndex:
 
     def remove(self, map_id: str, node_ids: np.ndarray) -> None:
         """Remove ids from ``map_id`` (absent ids are ignored)."""
-        ids = _ids(node_ids)
+        ids = node_ids_of(node_ids)
         with self._lock.write():
             shard = self._shards.get(map_id)
             if shard is None:
@@ -107,15 +97,8 @@ class FaissIndex:
         Returns (sims float32 (Q, k), ids int64 (Q, k)), best first; empty slots are id -1 with
         similarity -inf.
         """
-        if k <= 0:
-            raise ValueError(f"k: must be positive, got {k}")
-        if isinstance(map_ids, str):
-            raise TypeError("map_ids: a sequence of map ids, not one string")
-        q = _normalised(queries, self.dim, "queries")
-        allowed = None if allowed_ids is None else np.unique(_ids(allowed_ids))
-        out_sims = np.full((len(q), k), -np.inf, dtype=np.float32)
-        out_ids = np.full((len(q), k), -1, dtype=np.int64)
-        if not len(q) or (allowed is not None and not len(allowed)):
+        q, allowed, out_sims, out_ids, empty = search_arguments(queries, k, map_ids, allowed_ids, self.dim, _normalised)
+        if empty:
             return out_sims, out_ids
         parts: list[tuple[np.ndarray, np.ndarray]] = []
         with self._lock.read():

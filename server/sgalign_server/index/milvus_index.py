@@ -29,6 +29,8 @@ from typing import TYPE_CHECKING, Sequence
 
 import numpy as np
 
+from sgalign_server.index.arguments import checked_vectors, node_ids as node_ids_of, search_arguments
+
 if TYPE_CHECKING:
     from sgalign_server.store.repository import Store
 
@@ -45,20 +47,9 @@ def collection_name(map_id: str) -> str:
 
 
 def _normalised(vectors: np.ndarray, dim: int, what: str) -> np.ndarray:
-    arr = np.asarray(vectors, dtype=np.float32)
-    if arr.ndim != 2 or arr.shape[1] != dim:
-        raise ValueError(f"{what}: shape {tuple(arr.shape)}, expected (n, {dim})")
-    if not np.isfinite(arr).all():
-        raise ValueError(f"{what}: contains NaN or Inf")
+    arr = checked_vectors(vectors, dim, what)
     norms = np.linalg.norm(arr, axis=1, keepdims=True)
     return np.ascontiguousarray(arr / np.where(norms > 0, norms, 1), dtype=np.float32)
-
-
-def _ids(node_ids: np.ndarray, n: int | None = None) -> np.ndarray:
-    ids = np.ascontiguousarray(np.asarray(node_ids).reshape(-1), dtype=np.int64)
-    if n is not None and len(ids) != n:
-        raise ValueError(f"node_ids: {len(ids)} ids for {n} vectors")
-    return ids
 
 
 class MilvusIndex:
@@ -125,7 +116,7 @@ class MilvusIndex:
     def add(self, map_id: str, node_ids: np.ndarray, vectors: np.ndarray) -> None:
         """Insert or replace vectors float32 (n, dim) under ids int64 (n,) in ``map_id``."""
         vecs = _normalised(vectors, self.dim, "vectors")
-        ids = _ids(node_ids, len(vecs))
+        ids = node_ids_of(node_ids, len(vecs))
         if not len(ids):
             return
         with self._write_lock:
@@ -135,7 +126,7 @@ class MilvusIndex:
                 self._client.upsert(name, rows)
 
     def remove(self, map_id: str, node_ids: np.ndarray) -> None:
-        ids = _ids(node_ids)
+        ids = node_ids_of(node_ids)
         with self._write_lock:
             name = self._name_of(map_id)
             if name is None or not len(ids):
@@ -151,15 +142,8 @@ class MilvusIndex:
                allowed_ids: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """Top ``k`` by cosine over ``map_ids`` (and ``allowed_ids`` int64 when given); missing
         slots id -1, similarity -inf."""
-        if k <= 0:
-            raise ValueError(f"k: must be positive, got {k}")
-        if isinstance(map_ids, str):
-            raise TypeError("map_ids: a sequence of map ids, not one string")
-        q = _normalised(queries, self.dim, "queries")
-        allowed = None if allowed_ids is None else np.unique(_ids(allowed_ids))
-        out_sims = np.full((len(q), k), -np.inf, dtype=np.float32)
-        out_ids = np.full((len(q), k), -1, dtype=np.int64)
-        if not len(q) or (allowed is not None and not len(allowed)):
+        q, allowed, out_sims, out_ids, empty = search_arguments(queries, k, map_ids, allowed_ids, self.dim, _normalised)
+        if empty:
             return out_sims, out_ids
         flt = "" if allowed is None else f"id in [{','.join(str(int(i)) for i in allowed)}]"
         sims = [[] for _ in range(len(q))]
