@@ -109,9 +109,8 @@ class Maps:
             if existing is not None:
                 return self._replay(existing, digest)
         vectors = self._encode(fragment)
-        try:
-            with self._write_lock:
-                stored = self.store.add_fragment(fragment, vectors, self.model_version, digest)
+        try:  # group-committed with concurrent uploads; returns once its transaction committed
+            stored = self.store.add_fragment(fragment, vectors, self.model_version, digest)
         except DuplicateKey as dup:  # a concurrent upload with the same key won the race
             return self._replay(dup.existing, digest)
         self.index.sync(self.store)

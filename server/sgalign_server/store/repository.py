@@ -20,12 +20,14 @@ rebuilt while writes continue may safely replay changes it already holds.
 
 from __future__ import annotations
 
+import threading
 import time
 from contextlib import contextmanager
+from dataclasses import dataclass
 from typing import Iterator, Sequence
 
 import numpy as np
-from sqlalchemy import Engine, delete, func, insert, select
+from sqlalchemy import Engine, bindparam, delete, func, insert, select, update
 from sqlalchemy.dialects.postgresql import insert as pg_insert
 from sqlalchemy.dialects.sqlite import insert as sqlite_insert
 from sqlalchemy.exc import IntegrityError
@@ -35,6 +37,7 @@ from sgalign_client.fragment import Fragment
 from sgalign_server.store import codec
 from sgalign_server.store.db import make_engine, migrate, sqlite_url, take_seq_lock, write_connection
 from sgalign_server.store.errors import DuplicateKey, NotFound
+from sgalign_server.store.group_commit import GroupCommit
 from sgalign_server.store.models import (
     ChangeRow, EdgeRow, EmbeddingRow, FragmentRow, MapRow, MetaRow, NodeRow, SessionRow,
 )
@@ -51,6 +54,25 @@ def _chunks(ids: Sequence[int]) -> Iterator[list[int]]:
         yield ids[i:i + _CHUNK]
 
 
+def _chunks_of(values: Sequence[str]) -> Iterator[list[str]]:
+    for i in range(0, len(values), _CHUNK):
+        yield list(values[i:i + _CHUNK])
+
+
+_FRAGMENTS, _NODES, _EDGES, _EMBEDDINGS, _CHANGES = (
+    m.__table__ for m in (FragmentRow, NodeRow, EdgeRow, EmbeddingRow, ChangeRow))
+
+
+@dataclass(frozen=True)
+class _Insert:
+    """One fragment to store: its embeddings already checked (float32 (len(nodes), D))."""
+
+    fragment: Fragment
+    vectors: np.ndarray
+    model_version: str
+    content_hash: str
+
+
 def _check_vectors(vectors: np.ndarray, num_nodes: int) -> np.ndarray:
     arr = np.asarray(vectors)
     if arr.ndim != 2 or arr.shape[0] != num_nodes:
@@ -62,19 +84,27 @@ def _check_vectors(vectors: np.ndarray, num_nodes: int) -> np.ndarray:
 
 
 class Store:
-    """The source of truth. Thread-safe: each call uses its own connection and transaction."""
+    """The source of truth. Thread-safe: each call uses its own connection and transaction.
 
-    def __init__(self, engine: Engine):
+    ``group_commit`` (default on): concurrent :meth:`add_fragment` calls share transactions of up
+    to ``max_batch`` fragments (group_commit.py); off, each call is its own transaction.
+    """
+
+    def __init__(self, engine: Engine, *, group_commit: bool = True, max_batch: int = 64):
         self._engine = engine
         self._store_id: str | None = None
+        # SQLite has one writer at a time and its busy handler polls with growing sleeps, so the
+        # writers of this process queue here instead (woken at once on release).
+        self._local_writer = threading.Lock() if engine.dialect.name == "sqlite" else None
+        self._group: GroupCommit | None = GroupCommit(self._commit_group, max_batch=max_batch) if group_commit else None
 
     # -- lifecycle ---------------------------------------------------------------------------
     @classmethod
-    def open(cls, url: str, *, create: bool = True) -> "Store":
+    def open(cls, url: str, *, create: bool = True, group_commit: bool = True, max_batch: int = 64) -> "Store":
         """Connect to ``url`` and migrate its schema to head."""
         engine = make_engine(url, create=create)
         migrate(engine)
-        return cls(engine)
+        return cls(engine, group_commit=group_commit, max_batch=max_batch)
 
     sqlite_url = staticmethod(sqlite_url)
 
@@ -100,9 +130,16 @@ class Store:
     @contextmanager
     def _write(self) -> Iterator[Session]:
         """One write transaction (BEGIN IMMEDIATE on SQLite); committed when the block ends."""
-        with write_connection(self._engine) as conn, conn.begin(), Session(bind=conn, autoflush=False) as s:
-            yield s
-            s.flush()
+        local = self._local_writer
+        if local is not None:
+            local.acquire()
+        try:
+            with write_connection(self._engine) as conn, conn.begin(), Session(bind=conn, autoflush=False) as s:
+                yield s
+                s.flush()
+        finally:
+            if local is not None:
+                local.release()
 
     def _log(self, s: Session, kind: str, map_name: str, fragment_id: int, node_ids: np.ndarray,
              model_version: str | None) -> int:
@@ -121,60 +158,155 @@ class Store:
     # -- writes ------------------------------------------------------------------------------
     def add_fragment(self, fragment: Fragment, embeddings: np.ndarray, model_version: str,
                      content_hash: str) -> StoredFragment:
-        """Store a fragment with its embeddings float32 (len(nodes), D) in one transaction.
+        """Store a fragment with its embeddings float32 (len(nodes), D), committed before it returns.
 
-        Raises DuplicateKey when ``fragment.key`` is non-empty and already stored in its map.
+        Concurrent calls are group-committed (see group_commit.py): several fragments may share
+        one transaction, each caller released only after the commit that holds its rows.
+        Raises DuplicateKey when ``fragment.key`` is non-empty and already stored in its map
+        (also when an earlier fragment of the same transaction took the key).
         """
-        vectors = _check_vectors(embeddings, len(fragment.nodes))
-        try:
-            with self._write() as s:
-                now = time.time()
-                self._insert_ignore(s, MapRow, ["name"], name=fragment.map_id, created_at=now)
-                map_pk = s.scalar(select(MapRow.id).where(MapRow.name == fragment.map_id))
-                self._insert_ignore(s, SessionRow, ["map_pk", "name"], map_pk=map_pk, name=fragment.session,
-                                    created_at=now)
-                session_pk = s.scalar(select(SessionRow.id).where(SessionRow.map_pk == map_pk,
-                                                                  SessionRow.name == fragment.session))
-                if fragment.key:
-                    existing = self._find_by_key(s, fragment.map_id, fragment.key)
-                    if existing is not None:
-                        raise DuplicateKey(existing)
-                frag = FragmentRow(
-                    map_pk=map_pk, session_pk=session_pk, key=fragment.key, content_hash=content_hash,
-                    frame=fragment.frame, timestamp=fragment.timestamp,
-                    attributes=codec.fragment_attributes_json(fragment), num_nodes=len(fragment.nodes),
-                    num_edges=len(fragment.edges), model_version=model_version, seq=0, created_at=now,
+        item = _Insert(fragment, _check_vectors(embeddings, len(fragment.nodes)), model_version, content_hash)
+        if self._group is None:
+            outcome = self._insert_batch([item], strict=False)[0]
+            if isinstance(outcome, DuplicateKey):
+                raise outcome
+            return outcome
+        return self._group.submit(item)
+
+    def add_fragments(self, items: Sequence[tuple[Fragment, np.ndarray, str]], model_version: str) -> list[StoredFragment]:
+        """Store many fragments in ONE transaction (one fsync); their StoredFragments in order.
+
+        ``items``: (fragment, embeddings float32 (len(nodes), D), content hash) per fragment.
+        Idempotent by key: a fragment whose non-empty key is already stored in its map (or
+        taken by an earlier item of the same call) with the same content hash is not written
+        again, its entry is the original; with another content hash it raises DuplicateKey and
+        nothing of the call is stored. Bad embeddings raise ValueError before anything is written.
+        """
+        prepared = [_Insert(f, _check_vectors(v, len(f.nodes)), model_version, h) for f, v, h in items]
+        if not prepared:
+            return []
+        return self._insert_batch(prepared, strict=True)  # type: ignore[return-value]
+
+    def _commit_group(self, items: list["_Insert"]) -> list[StoredFragment | DuplicateKey]:
+        return self._insert_batch(items, strict=False)
+
+    def _insert_batch(self, items: list["_Insert"], *, strict: bool) -> list[StoredFragment | DuplicateKey]:
+        """Insert ``items`` in one transaction. A key already stored (or taken earlier in the batch):
+        ``strict`` -> the original when the content hash is equal, else DuplicateKey is raised and
+        the transaction rolled back; not ``strict`` -> a DuplicateKey entry, the others still stored.
+
+        PostgreSQL: a concurrent transaction (another process) may commit the same key between
+        our check and our insert; the unique index refuses ours, the transaction is rolled back
+        and retried, and the retry's check sees the committed key.
+        """
+        for attempt in range(len(items) + 2):
+            try:
+                with self._write() as s:
+                    return self._insert_rows(s.connection(), s, items, strict)
+            except IntegrityError:
+                if attempt >= len(items) + 1 or not any(it.fragment.key for it in items):
+                    raise
+        raise AssertionError("unreachable")
+
+    def _insert_rows(self, conn, s: Session, items: list["_Insert"], strict: bool) -> list[StoredFragment | DuplicateKey]:  # noqa: ANN001
+        out: list[StoredFragment | DuplicateKey | None] = [None] * len(items)
+        # 1. Keys: already stored, or repeated within the batch.
+        wanted: dict[str, set[str]] = {}
+        for it in items:
+            if it.fragment.key:
+                wanted.setdefault(it.fragment.map_id, set()).add(it.fragment.key)
+        existing: dict[tuple[str, str], StoredFragment] = {}
+        for map_id, keys in sorted(wanted.items()):
+            for chunk in _chunks_of(sorted(keys)):
+                rows = s.execute(self._fragment_query().where(MapRow.name == map_id, FragmentRow.key.in_(chunk))).all()
+                existing.update(((f.map_id, f.key), f) for f in self._stored(s, rows))
+        claimed: dict[tuple[str, str], int] = {}  # key -> index of the batch item that stores it
+        new: list[int] = []
+        for i, it in enumerate(items):
+            k = (it.fragment.map_id, it.fragment.key)
+            if not it.fragment.key:
+                new.append(i)
+            elif k in existing:
+                out[i] = self._duplicate(existing[k], it, strict)
+            elif k in claimed:
+                out[i] = -claimed[k] - 1  # type: ignore[assignment]  # resolved below, once stored
+            else:
+                claimed[k] = i
+                new.append(i)
+        now = time.time()
+        if new:
+            # 2. Maps and sessions of what is written (a refused item creates neither).
+            map_pk: dict[str, int] = {}
+            for name in sorted({items[i].fragment.map_id for i in new}):
+                self._insert_ignore(s, MapRow, ["name"], name=name, created_at=now)
+                map_pk[name] = int(s.scalar(select(MapRow.id).where(MapRow.name == name)))
+            session_pk: dict[tuple[str, str], int] = {}
+            for m, sess in sorted({(items[i].fragment.map_id, items[i].fragment.session) for i in new}):
+                self._insert_ignore(s, SessionRow, ["map_pk", "name"], map_pk=map_pk[m], name=sess, created_at=now)
+                session_pk[(m, sess)] = int(s.scalar(select(SessionRow.id).where(
+                    SessionRow.map_pk == map_pk[m], SessionRow.name == sess)))
+            # 3. Bulk inserts (Core executemany, ids back in parameter order).
+            frag_ids = [int(i) for i in conn.execute(
+                insert(_FRAGMENTS).returning(_FRAGMENTS.c.id, sort_by_parameter_order=True),
+                [dict(map_pk=map_pk[items[i].fragment.map_id],
+                      session_pk=session_pk[(items[i].fragment.map_id, items[i].fragment.session)],
+                      key=items[i].fragment.key, content_hash=items[i].content_hash, frame=items[i].fragment.frame,
+                      timestamp=items[i].fragment.timestamp,
+                      attributes=codec.fragment_attributes_json(items[i].fragment),
+                      num_nodes=len(items[i].fragment.nodes), num_edges=len(items[i].fragment.edges),
+                      model_version=items[i].model_version, seq=0, created_at=now) for i in new],
+            ).scalars()]
+            node_rows = [codec.node_values(n, fid, p) for i, fid in zip(new, frag_ids)
+                         for p, n in enumerate(items[i].fragment.nodes)]
+            all_node_ids = np.zeros(0, dtype=np.int64)
+            if node_rows:
+                all_node_ids = np.array(conn.execute(
+                    insert(_NODES).returning(_NODES.c.id, sort_by_parameter_order=True), node_rows,
+                ).scalars().all(), dtype=np.int64)
+            edge_rows = [e for i, fid in zip(new, frag_ids) for e in codec.edge_values(items[i].fragment, fid)]
+            if edge_rows:
+                conn.execute(insert(_EDGES), edge_rows)
+            node_ids: list[np.ndarray] = []
+            at = 0
+            for i in new:
+                n = len(items[i].fragment.nodes)
+                node_ids.append(all_node_ids[at:at + n])
+                at += n
+            conn.execute(insert(_EMBEDDINGS), [
+                dict(fragment_id=fid, model_version=items[i].model_version, num_nodes=len(ids),
+                     dim=int(items[i].vectors.shape[1]), node_ids=codec.ids_to_blob(ids),
+                     vectors=items[i].vectors.astype(codec.F32, copy=False).tobytes(), created_at=now)
+                for i, fid, ids in zip(new, frag_ids, node_ids)])
+            # 4. The change rows last (see the module docstring), one seq per fragment.
+            take_seq_lock(conn)
+            seqs = [int(q) for q in conn.execute(
+                insert(_CHANGES).returning(_CHANGES.c.seq, sort_by_parameter_order=True),
+                [dict(kind="add", map_name=items[i].fragment.map_id, fragment_id=fid,
+                      model_version=items[i].model_version, node_ids=codec.ids_to_blob(ids), created_at=now)
+                 for i, fid, ids in zip(new, frag_ids, node_ids)],
+            ).scalars()]
+            conn.execute(update(_FRAGMENTS).where(_FRAGMENTS.c.id == bindparam("fid")).values(seq=bindparam("s")),
+                         [dict(fid=fid, s=q) for fid, q in zip(frag_ids, seqs)])
+            for i, fid, ids, q in zip(new, frag_ids, node_ids, seqs):
+                f = items[i].fragment
+                out[i] = StoredFragment(
+                    fragment_id=fid, map_id=f.map_id, session=f.session, key=f.key,
+                    content_hash=items[i].content_hash, node_ids=tuple(int(x) for x in ids),
+                    node_keys=tuple(n.id for n in f.nodes), seq=q, created_at=now,
+                    model_version=items[i].model_version, num_edges=len(f.edges),
                 )
-                s.add(frag)
-                s.flush()
-                node_ids = np.zeros(0, dtype=np.int64)
-                if fragment.nodes:  # one bulk INSERT ... RETURNING, ids in node order
-                    node_ids = np.array(s.scalars(
-                        insert(NodeRow).returning(NodeRow.id, sort_by_parameter_order=True),
-                        [codec.node_values(n, frag.id, i) for i, n in enumerate(fragment.nodes)],
-                    ).all(), dtype=np.int64)
-                if fragment.edges:
-                    s.execute(insert(EdgeRow), codec.edge_values(fragment, frag.id))
-                s.add(EmbeddingRow(
-                    fragment_id=frag.id, model_version=model_version, num_nodes=len(node_ids),
-                    dim=int(vectors.shape[1]), node_ids=codec.ids_to_blob(node_ids),
-                    vectors=vectors.astype(codec.F32).tobytes(), created_at=now,
-                ))
-                s.flush()
-                frag.seq = self._log(s, "add", fragment.map_id, frag.id, node_ids, model_version)
-                stored = StoredFragment(
-                    fragment_id=int(frag.id), map_id=fragment.map_id, session=fragment.session,
-                    key=fragment.key, content_hash=content_hash, node_ids=tuple(int(i) for i in node_ids),
-                    node_keys=tuple(n.id for n in fragment.nodes), seq=int(frag.seq), created_at=now,
-                    model_version=model_version, num_edges=len(fragment.edges),
-                )
-        except IntegrityError:
-            # PostgreSQL: a concurrent upload of the same key committed first.
-            existing = self.find_by_key(fragment.map_id, fragment.key) if fragment.key else None
-            if existing is None:
-                raise
-            raise DuplicateKey(existing) from None
-        return stored
+        for i, o in enumerate(out):  # a key repeated within the batch: against the item that stored it
+            if isinstance(o, int):
+                out[i] = self._duplicate(out[-o - 1], items[i], strict)  # type: ignore[arg-type]
+        return out  # type: ignore[return-value]
+
+    @staticmethod
+    def _duplicate(original: StoredFragment, item: "_Insert", strict: bool) -> StoredFragment | DuplicateKey:
+        if not strict:
+            return DuplicateKey(original)
+        if original.content_hash == item.content_hash:
+            return original
+        raise DuplicateKey(original)
 
     def _delete_fragment_rows(self, s: Session, frag_id: int, map_name: str) -> int:
         node_ids = np.array(
