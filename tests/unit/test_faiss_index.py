@@ -202,3 +202,65 @@ def test_concurrent_searches_while_writing():
         t.join()
     assert not errors, errors
     assert index.kind("m") == "ivf" and len(index) == 2_000 - 50
+
+
+def test_ivf_scans_codes_but_returns_exact_similarities_and_keeps_them_in_step(tmp_path):
+    """The IVF shard scans 8-bit codes and re-ranks by exact inner product: the similarities it
+    returns are the exact ones of the ids it returns; vectors added after training and removed
+    ones are seen by the codes too; a snapshot restores the codes exactly."""
+    rng = np.random.default_rng(8)
+    vecs = clustered(rng, 4_000)
+    ids = np.arange(4_000, dtype=np.int64) + 10
+    index = FaissIndex(D, exact_max=1_000, nprobe=16)
+    index.add("m", ids[:3_000], vecs[:3_000])
+    assert index.kind("m") == "ivf"
+    index.add("m", ids[3_000:], vecs[3_000:])  # after training: encoded into the codes as well
+    q = clustered(np.random.default_rng(9), 50)
+    sims, got = index.search(q, 10, map_ids=["m"])
+    assert (got >= 0).all() and (np.diff(sims, axis=1) <= 1e-7).all()
+    np.testing.assert_allclose(sims, np.einsum("qd,qkd->qk", q, vecs[got - 10]), atol=1e-5)
+    _, want = brute_force(q, ids, vecs, 10)
+    assert np.mean([len(set(g) & set(w)) / 10 for g, w in zip(got, want)]) >= 0.95
+    # A vector added after training is found as its own best match, with similarity 1.
+    late = clustered(np.random.default_rng(10), 3)
+    index.add("m", np.array([90_001, 90_002, 90_003]), late)
+    s1, i1 = index.search(late, 1, map_ids=["m"])
+    np.testing.assert_array_equal(i1[:, 0], [90_001, 90_002, 90_003])
+    np.testing.assert_allclose(s1[:, 0], 1.0, atol=1e-5)
+    index.remove("m", np.array([90_002]))
+    assert 90_002 not in index.search(late, 10, map_ids=["m"])[1]
+    path = tmp_path / "ivf.snapshot"
+    index.save(path)
+    loaded = FaissIndex.load(path)
+    for a, b in zip(index.search(q, 10, map_ids=["m"]), loaded.search(q, 10, map_ids=["m"])):
+        np.testing.assert_array_equal(a, b)
+
+
+def test_search_sets_faiss_threads_in_the_calling_thread():
+    """OpenMP's thread count is per thread: a search in a request thread must run with the
+    index's setting, not the process default (all cores)."""
+    import faiss
+
+    rng = np.random.default_rng(11)
+    seen: dict[str, int] = {}
+
+    def in_thread(name: str, index: FaissIndex) -> None:
+        def run() -> None:
+            index.search(unit(rng, 3), 2, map_ids=["m"])
+            seen[name] = faiss.omp_get_max_threads()
+        t = threading.Thread(target=run)
+        t.start()
+        t.join()
+
+    before = faiss.omp_get_max_threads()
+    try:
+        faiss.omp_set_num_threads(1)
+        captured = FaissIndex(D)  # threads=None: the constructing thread's setting
+        captured.add("m", np.arange(50), unit(rng, 50))
+        in_thread("captured", captured)
+        lone = FaissIndex(D, threads=1, idle_threads=2)
+        lone.add("m", np.arange(50), unit(rng, 50))
+        in_thread("alone", lone)
+    finally:
+        faiss.omp_set_num_threads(before)
+    assert seen == {"captured": 1, "alone": 2}

@@ -6,6 +6,12 @@ Concurrency: searches hold the read side of a readers-writer lock and run in par
 releases the GIL while searching); add/remove/rebuild hold the write side. ``sync`` is further
 serialised by its own lock so two callers never replay the same changes at once.
 
+Threads: OpenMP's thread count is a per-thread setting (``omp_set_num_threads`` in the main thread
+leaves every other thread at the process default, all cores), so each search sets it in the
+thread that runs it: ``threads`` while other searches are in flight, ``idle_threads`` when it is
+the only one (a lone 30-query search on a quiet machine may use both cores; concurrent ones
+never oversubscribe them).
+
 The store is the truth: anything wrong with a snapshot (missing, corrupted, another model
 version or dimension, another database, ahead of the store) means a rebuild from the store.
 """
@@ -50,12 +56,19 @@ class FaissIndex:
         nlist: IVF lists; None = ~4 sqrt(n) of the shard when it is (re)trained.
         nprobe: IVF lists probed per query.
         model_version: the encoder version whose embeddings this index holds.
+        threads: OpenMP threads per search while other searches run; None = the constructing
+            thread's current setting (``faiss.omp_set_num_threads`` before building the index).
+        idle_threads: threads for a search that runs alone; None = ``threads``.
     """
 
     def __init__(self, dim: int, *, exact_max: int = 50_000, nlist: int | None = None, nprobe: int = 16,
-                 model_version: str = ""):
+                 model_version: str = "", threads: int | None = None, idle_threads: int | None = None):
         if dim <= 0:
             raise ValueError(f"dim: must be positive, got {dim}")
+        self.threads = max(1, int(threads if threads is not None else faiss.omp_get_max_threads()))
+        self.idle_threads = max(1, int(idle_threads)) if idle_threads is not None else self.threads
+        self._in_flight = 0
+        self._count_lock = threading.Lock()
         self.dim = int(dim)
         self.exact_max = int(exact_max)
         self.nlist = nlist
@@ -101,12 +114,28 @@ class FaissIndex:
         if empty:
             return out_sims, out_ids
         parts: list[tuple[np.ndarray, np.ndarray]] = []
-        with self._lock.read():
-            for map_id in sorted(set(map_ids)):
-                shard = self._shards.get(map_id)
-                if shard is not None and shard.ntotal:
-                    parts.append(shard.search(q, min(k, shard.ntotal), self.nprobe, allowed))
+        with self._count_lock:
+            self._in_flight += 1
+            alone = self._in_flight == 1
+        try:
+            faiss.omp_set_num_threads(self.idle_threads if alone else self.threads)  # this thread only
+            with self._lock.read():
+                for map_id in sorted(set(map_ids)):
+                    shard = self._shards.get(map_id)
+                    if shard is not None and shard.ntotal:
+                        parts.append(shard.search(q, min(k, shard.ntotal), self.nprobe, allowed))
+        finally:
+            with self._count_lock:
+                self._in_flight -= 1
         if not parts:
+            return out_sims, out_ids
+        if len(parts) == 1:  # one map (the usual scope): no merge
+            sims, ids = parts[0]
+            width = sims.shape[1]
+            out_sims[:, :width] = sims
+            out_ids[:, :width] = ids
+            out_ids[~np.isfinite(out_sims)] = -1
+            out_sims[out_ids < 0] = -np.inf
             return out_sims, out_ids
         sims = np.concatenate([p[0] for p in parts], axis=1)
         ids = np.concatenate([p[1] for p in parts], axis=1)
@@ -215,7 +244,8 @@ class FaissIndex:
                 "format": SNAPSHOT_FORMAT, "dim": self.dim, "model_version": self.model_version,
                 "applied_seq": self.applied_seq, "store_id": self.store_id, "exact_max": self.exact_max,
                 "nlist": self.nlist, "nprobe": self.nprobe,
-                "shards": [{"map_id": m, "trained_on": s.trained_on, "max_id": s.max_id, "ntotal": s.ntotal}
+                "shards": [{"map_id": m, "trained_on": s.trained_on, "max_id": s.max_id, "ntotal": s.ntotal,
+                            "codes_range": None if s.codes_range is None else s.codes_range.tolist()}
                            for m, s in zip(names, shards)],
             }
             write_snapshot(path, header, [s.write_to for s in shards])  # under the read lock: consistent
@@ -241,7 +271,7 @@ class FaissIndex:
                 raise ValueError(f"{len(metas)} shards listed, {len(snap.blob_sizes)} stored")
             for i, meta in enumerate(metas):
                 shard = snap.read_blob(i, lambda read: Shard.read_from(  # noqa: B023 - called at once
-                    index.dim, read, int(meta["trained_on"]), int(meta["max_id"])))
+                    index.dim, read, int(meta["trained_on"]), int(meta["max_id"]), meta.get("codes_range")))
                 if shard.ntotal != int(meta["ntotal"]):
                     raise ValueError(f"shard {meta['map_id']!r} holds {shard.ntotal} vectors, header says {meta['ntotal']}")
                 index._shards[str(meta["map_id"])] = shard
@@ -256,7 +286,7 @@ class FaissIndex:
              save_after_rebuild: bool = True, **options) -> "FaissIndex":
         """The index for ``store``: the snapshot plus a replay of newer changes when the snapshot
         is usable, else a rebuild from the store (logged with the reason, then saved).
-        ``options`` are the constructor's (exact_max, nlist, nprobe)."""
+        ``options`` are the constructor's (exact_max, nlist, nprobe, threads, idle_threads)."""
         start = time.perf_counter()
         reason, index = None, None
         path = Path(snapshot_path) if snapshot_path is not None else None
@@ -289,6 +319,10 @@ class FaissIndex:
         for name in ("exact_max", "nlist", "nprobe"):
             if name in options:
                 setattr(index, name, options[name])
+        if options.get("threads") is not None:
+            index.threads = index.idle_threads = max(1, int(options["threads"]))
+        if options.get("idle_threads") is not None:
+            index.idle_threads = max(1, int(options["idle_threads"]))
         replayed = index.sync(store)
         log.info("index loaded from %s and replayed %d changes to seq %d: %d vectors, %.2f s",
                  path, replayed, index.applied_seq, len(index), time.perf_counter() - start)

@@ -3,8 +3,16 @@
 Exact: ``IndexIDMap2(IndexFlatIP)``. IVF: ``IVF{nlist},Flat`` with inner-product metric, trained
 on the map's own stored vectors, with a hash-table direct map so removing a few ids costs O(ids),
 not a scan of the whole index. IVF rather than HNSW: HNSW cannot remove ids (a delete would mean
-a rebuild or tombstones that slowly rot recall), while IVF removes in place, trains in seconds
-and, on clustered embeddings like ours, reaches recall@10 >= 0.95 at nprobe 16.
+a rebuild or tombstones that slowly rot recall), while IVF removes in place and trains in seconds.
+
+An IVF shard searches in two steps. Scanning the probed lists of float32 vectors is bound by
+memory traffic (2 KiB per vector at D = 512), so the lists are mirrored as 8-bit scalar-quantised
+codes (``IndexIVFScalarQuantizer``, 512 B per vector, the same coarse quantizer and the same list
+of every vector): the scan runs over the codes for ``RERANK_FACTOR`` x k candidates per query, and
+those are re-ranked by their exact float32 inner products, read from the float lists through the
+direct map. The similarities returned are therefore exact; only which candidates are considered
+is approximate. The codes are derived from the float lists (never stored in snapshots): a
+shard read from a snapshot rebuilds them from its lists without touching the coarse quantizer.
 
 Not thread-safe on its own: :class:`~sgalign_server.index.faiss_index.FaissIndex` locks around it.
 """
@@ -25,11 +33,41 @@ TRAIN_ITERATIONS = 12
 STREAM_CHUNK = 4 << 20
 #: Retrain an IVF shard once it holds this many times the vectors it was trained on.
 RETRAIN_GROWTH = 4.0
+#: Candidates scanned on the 8-bit codes per result, re-ranked by exact inner product.
+RERANK_FACTOR = 4
+#: ... and at least this many more than k (small k: near-ties among the codes).
+RERANK_EXTRA = 30
+#: The 8-bit codes' range per dimension: the stored vectors' min..max widened by this share of it
+#: on either side (later vectors beyond it are clipped, which only blurs their candidate score).
+SQ_MARGIN = 0.05
 
 
 def default_nlist(n: int) -> int:
     """~4 sqrt(n) lists, but never fewer than ~39 training points per list."""
     return max(1, min(int(4 * math.sqrt(n)), n // 39))
+
+
+def _codes_index(ivf: faiss.IndexIVF, lo: np.ndarray, hi: np.ndarray) -> faiss.IndexIVFScalarQuantizer:
+    """An empty 8-bit scalar-quantised IVF sharing ``ivf``'s coarse quantizer, its per-dimension
+    range ``lo``..``hi`` (float32 (d,)) widened by SQ_MARGIN."""
+    span = np.maximum(hi - lo, 1e-6)
+    bounds = np.stack([lo - SQ_MARGIN * span, hi + SQ_MARGIN * span]).astype(np.float32)
+    codes = faiss.IndexIVFScalarQuantizer(ivf.quantizer, ivf.d, ivf.nlist, faiss.ScalarQuantizer.QT_8bit,
+                                          faiss.METRIC_INNER_PRODUCT, False)
+    codes.sq.train(bounds)  # min/max range statistic over two rows = exactly these bounds
+    codes.is_trained = True
+    return codes
+
+
+def _float_lists(ivf: faiss.IndexIVF):  # noqa: ANN202 - yields (list_no, ids view, vectors view)
+    """Every non-empty inverted list of a float IVF as zero-copy views (valid until it changes)."""
+    lists = ivf.invlists
+    for lst in range(ivf.nlist):
+        size = lists.list_size(lst)
+        if size:
+            ids = faiss.rev_swig_ptr(lists.get_ids(lst), size)
+            vecs = faiss.rev_swig_ptr(lists.get_codes(lst), size * lists.code_size).view(np.float32)
+            yield lst, ids, vecs.reshape(size, ivf.d)
 
 
 @dataclass
@@ -39,10 +77,37 @@ class Shard:
     trained_on: int = 0  # vectors the IVF was trained on (0: exact)
     max_id: int = -1  # the largest id ever added (new ids above it cannot be present)
     _keep: list = field(default_factory=list, repr=False)
+    #: IVF only: the 8-bit codes' range (float32 (2, dim): the per-dimension min and max of the
+    #: vectors it was trained on); kept in snapshots so a loaded shard encodes exactly as before.
+    codes_range: np.ndarray | None = None
+    _codes: faiss.IndexIVFScalarQuantizer | None = field(default=None, repr=False)  # IVF only
 
     def __post_init__(self) -> None:
         if self.index is None:
             self.index = faiss.IndexIDMap2(faiss.IndexFlatIP(self.dim))
+        if self.trained_on and self._codes is None:
+            self._mirror_codes()
+
+    def _mirror_codes(self) -> None:
+        """(Re)build the 8-bit codes of every vector from the float lists, list by list (their
+        range: ``codes_range``, else the min and max of the vectors now stored)."""
+        ivf = faiss.extract_index_ivf(self.index)
+        if self.codes_range is None:
+            lo = np.full(self.dim, np.inf, np.float32)
+            hi = np.full(self.dim, -np.inf, np.float32)
+            for _, _, vecs in _float_lists(ivf):
+                np.minimum(lo, vecs.min(axis=0), out=lo)
+                np.maximum(hi, vecs.max(axis=0), out=hi)
+            if not np.isfinite(lo).all():  # no vectors at all
+                lo, hi = np.full(self.dim, -1.0, np.float32), np.full(self.dim, 1.0, np.float32)
+            self.codes_range = np.stack([lo, hi])
+        lo, hi = np.asarray(self.codes_range, np.float32)
+        codes = _codes_index(ivf, lo, hi)
+        for lst, ids, vecs in _float_lists(ivf):
+            packed = codes.sq.compute_codes(np.ascontiguousarray(vecs))
+            codes.invlists.add_entries(lst, len(ids), faiss.swig_ptr(ids), faiss.swig_ptr(packed))
+        codes.ntotal = ivf.ntotal
+        self._codes = codes
 
     @property
     def kind(self) -> str:
@@ -65,16 +130,10 @@ class Shard:
             flat = faiss.downcast_index(self.index.index)
             vecs = faiss.vector_to_array(flat.codes).view(np.float32).reshape(n, d).copy()
             return ids, vecs
-        ivf = faiss.extract_index_ivf(self.index)
-        lists = ivf.invlists
         ids_parts, vec_parts = [], []
-        for lst in range(ivf.nlist):
-            size = lists.list_size(lst)
-            if not size:
-                continue
-            ids_parts.append(faiss.rev_swig_ptr(lists.get_ids(lst), size).copy())
-            codes = faiss.rev_swig_ptr(lists.get_codes(lst), size * lists.code_size)
-            vec_parts.append(np.frombuffer(codes.tobytes(), dtype=np.float32).reshape(size, d))
+        for _, ids, vecs in _float_lists(faiss.extract_index_ivf(self.index)):
+            ids_parts.append(ids)  # views: concatenate copies them before anything changes
+            vec_parts.append(vecs)
         if not ids_parts:
             return np.zeros(0, np.int64), np.zeros((0, d), np.float32)
         return np.concatenate(ids_parts).astype(np.int64), np.concatenate(vec_parts)
@@ -85,10 +144,11 @@ class Shard:
             return
         ids = np.ascontiguousarray(ids, dtype=np.int64)
         if self.trained_on:  # the hash-table direct map accepts only an array selector
-            sel = faiss.IDSelectorArray(len(ids), faiss.swig_ptr(ids))
+            self.index.remove_ids(faiss.IDSelectorArray(len(ids), faiss.swig_ptr(ids)))
+            # the codes have no direct map: one pass over their ids (~1M hash look-ups, a few ms)
+            self._codes.remove_ids(faiss.IDSelectorBatch(len(ids), faiss.swig_ptr(ids)))
         else:
-            sel = faiss.IDSelectorBatch(len(ids), faiss.swig_ptr(ids))
-        self.index.remove_ids(sel)
+            self.index.remove_ids(faiss.IDSelectorBatch(len(ids), faiss.swig_ptr(ids)))
 
     def add(self, ids: np.ndarray, vectors: np.ndarray, *, exact_max: int, nlist: int | None) -> None:
         """Upsert; ``vectors`` already float32 L2-normalised. May switch exact -> IVF or retrain."""
@@ -97,6 +157,8 @@ class Shard:
         if int(ids.min()) <= self.max_id:
             self.remove(ids)  # some may be present already: replace, never duplicate
         self.index.add_with_ids(vectors, ids)
+        if self.trained_on:
+            self._codes.add_with_ids(vectors, ids)  # same quantizer: the same list as the floats
         self.max_id = max(self.max_id, int(ids.max()))
         n = self.ntotal
         if (not self.trained_on and n > exact_max) or (self.trained_on and n > RETRAIN_GROWTH * self.trained_on):
@@ -110,7 +172,7 @@ class Shard:
             index = faiss.IndexIDMap2(faiss.IndexFlatIP(self.dim))
             if n:
                 index.add_with_ids(vectors, ids)
-            self.index, self.trained_on = index, 0
+            self.index, self.trained_on, self._codes, self.codes_range = index, 0, None, None
         else:
             lists = nlist or default_nlist(n)
             index = faiss.index_factory(self.dim, f"IVF{lists},Flat", faiss.METRIC_INNER_PRODUCT)
@@ -121,7 +183,8 @@ class Shard:
             index.train(vectors)
             ivf.set_direct_map_type(faiss.DirectMap.Hashtable)
             index.add_with_ids(vectors, ids)
-            self.index, self.trained_on = index, n
+            self.index, self.trained_on, self.codes_range = index, n, None
+            self._mirror_codes()
         self.max_id = int(ids.max()) if n else -1
 
     # -- reads -------------------------------------------------------------------------------
@@ -140,18 +203,39 @@ class Shard:
                 share = min(1.0, len(allowed) / max(1, self.ntotal))
                 probe = math.ceil(nprobe / share)
             params = faiss.SearchParametersIVF(nprobe=min(probe, self.nlist), sel=sel)
-        else:
-            params = faiss.SearchParameters(sel=sel) if sel is not None else None
+            wide = min(self.ntotal, max(RERANK_FACTOR * k, k + RERANK_EXTRA))
+            _, candidates = self._codes.search(queries, wide, params=params)
+            return self._rerank(queries, candidates, k)
+        params = faiss.SearchParameters(sel=sel) if sel is not None else None
         sims, ids = self.index.search(queries, k, params=params)
         return sims, ids
 
+    def _rerank(self, queries: np.ndarray, candidates: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+        """The top ``k`` of ``candidates`` int64 (Q, m) (-1 = none) by exact inner product."""
+        rows, cols = np.nonzero(candidates >= 0)
+        sims = np.full(candidates.shape, -np.inf, dtype=np.float32)
+        if len(rows):
+            vecs = self.index.reconstruct_batch(candidates[rows, cols])  # via the hash-table direct map
+            sims[rows, cols] = np.einsum("ij,ij->i", vecs, queries[rows])
+        order = np.argsort(-sims, axis=1, kind="stable")[:, :k]
+        top_sims = np.take_along_axis(sims, order, axis=1)
+        top_ids = np.take_along_axis(candidates, order, axis=1)
+        top_ids[np.isneginf(top_sims)] = -1
+        return top_sims, top_ids
+
     @staticmethod
-    def read_from(dim: int, read, trained_on: int, max_id: int) -> "Shard":  # noqa: ANN001 - read(n) -> bytes
-        """A shard from a stream written by :meth:`write_to` (FAISS's own index format)."""
+    def read_from(dim: int, read, trained_on: int, max_id: int,  # noqa: ANN001 - read(n) -> bytes
+                  codes_range: np.ndarray | None = None) -> "Shard":
+        """A shard from a stream written by :meth:`write_to` (FAISS's own index format); an IVF
+        shard's 8-bit codes are rebuilt from its lists (in ``codes_range`` when given)."""
         index = faiss.read_index(faiss.PyCallbackIOReader(read, STREAM_CHUNK))
         if index.d != dim:
             raise ValueError(f"shard has dimension {index.d}, expected {dim}")
-        return Shard(dim=dim, index=index, trained_on=trained_on, max_id=max_id)
+        if codes_range is not None:
+            codes_range = np.asarray(codes_range, dtype=np.float32)
+            if codes_range.shape != (2, dim) or not np.isfinite(codes_range).all():
+                raise ValueError(f"codes range of shape {codes_range.shape}, expected (2, {dim})")
+        return Shard(dim=dim, index=index, trained_on=trained_on, max_id=max_id, codes_range=codes_range)
 
     def write_to(self, write) -> None:  # noqa: ANN001 - write(bytes)
         """Stream the index out in FAISS's format (no in-memory copy of it)."""
