@@ -63,6 +63,22 @@ _FRAGMENTS, _NODES, _EDGES, _EMBEDDINGS, _CHANGES = (
     m.__table__ for m in (FragmentRow, NodeRow, EdgeRow, EmbeddingRow, ChangeRow))
 
 
+def _pg_unnest_insert(conn, table, rows: list[dict], returning: Sequence[str] = ()) -> list[tuple]:  # noqa: ANN001
+    """PostgreSQL: ``rows`` (dicts with the same keys) in ONE ``INSERT ... SELECT FROM unnest(arrays)``
+    with binary parameters; RETURNING ``returning`` columns (in no particular order).
+
+    10x faster than SQLAlchemy's multi-VALUES executemany for 1,000 node rows here (40 vs 400 ms):
+    psycopg parses one short statement instead of one with 15,000 placeholders, and bytea goes
+    binary instead of hex-escaped."""
+    cols = list(rows[0])
+    types = {c: table.c[c].type.compile(dialect=conn.dialect) for c in cols}
+    sql = (f"INSERT INTO {table.name} ({', '.join(cols)}) SELECT * FROM unnest("
+           + ", ".join(f"%({c})b::{types[c]}[]" for c in cols) + ")"
+           + (f" RETURNING {', '.join(returning)}" if returning else ""))
+    result = conn.exec_driver_sql(sql, {c: [r[c] for r in rows] for c in cols})
+    return [tuple(r) for r in result] if returning else []
+
+
 @dataclass(frozen=True)
 class _Insert:
     """One fragment to store: its embeddings already checked (float32 (len(nodes), D))."""
@@ -259,13 +275,17 @@ class Store:
             node_rows = [codec.node_values(n, fid, p) for i, fid in zip(new, frag_ids)
                          for p, n in enumerate(items[i].fragment.nodes)]
             all_node_ids = np.zeros(0, dtype=np.int64)
-            if node_rows:
+            if node_rows and self.dialect == "postgresql":
+                got = {(int(f), int(p)): int(n) for n, f, p in _pg_unnest_insert(
+                    conn, _NODES, node_rows, returning=("id", "fragment_id", "position"))}
+                all_node_ids = np.array([got[(r["fragment_id"], r["position"])] for r in node_rows], dtype=np.int64)
+            elif node_rows:
                 all_node_ids = np.array(conn.execute(
                     insert(_NODES).returning(_NODES.c.id, sort_by_parameter_order=True), node_rows,
                 ).scalars().all(), dtype=np.int64)
             edge_rows = [e for i, fid in zip(new, frag_ids) for e in codec.edge_values(items[i].fragment, fid)]
             if edge_rows:
-                conn.execute(insert(_EDGES), edge_rows)
+                self._insert_many(conn, _EDGES, edge_rows)
             node_ids: list[np.ndarray] = []
             at = 0
             for i in new:
@@ -299,6 +319,12 @@ class Store:
             if isinstance(o, int):
                 out[i] = self._duplicate(out[-o - 1], items[i], strict)  # type: ignore[arg-type]
         return out  # type: ignore[return-value]
+
+    def _insert_many(self, conn, table, rows: list[dict]) -> None:  # noqa: ANN001
+        if self.dialect == "postgresql":
+            _pg_unnest_insert(conn, table, rows)
+        else:
+            conn.execute(insert(table), rows)
 
     @staticmethod
     def _duplicate(original: StoredFragment, item: "_Insert", strict: bool) -> StoredFragment | DuplicateKey:
