@@ -54,8 +54,15 @@ def vectors_from_blob(blob: bytes, rows: int, dim: int) -> np.ndarray:
     return np.frombuffer(blob, dtype=F32).astype(np.float32).reshape(rows, dim)
 
 
+#: What ``json.dumps(value, sort_keys=True, ensure_ascii=False)`` uses, built once (dumps builds
+#: an encoder per call when given options: half of a box-only node row's encoding time).
+_ENCODER = json.JSONEncoder(sort_keys=True, ensure_ascii=False)
+
+
 def _json(value: object) -> str:
-    return json.dumps(value, sort_keys=True, ensure_ascii=False)
+    if not value:  # the common empty list / dict
+        return "[]" if isinstance(value, list) else "{}" if isinstance(value, dict) else _ENCODER.encode(value)
+    return _ENCODER.encode(value)
 
 
 def node_values(node: Node, fragment_id: int, position: int) -> dict:

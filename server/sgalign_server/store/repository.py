@@ -279,10 +279,14 @@ class Store:
                 got = {(int(f), int(p)): int(n) for n, f, p in _pg_unnest_insert(
                     conn, _NODES, node_rows, returning=("id", "fragment_id", "position"))}
                 all_node_ids = np.array([got[(r["fragment_id"], r["position"])] for r in node_rows], dtype=np.int64)
-            elif node_rows:
-                all_node_ids = np.array(conn.execute(
-                    insert(_NODES).returning(_NODES.c.id, sort_by_parameter_order=True), node_rows,
-                ).scalars().all(), dtype=np.int64)
+            elif node_rows:  # SQLite: a plain executemany (RETURNING in order went row by row), ids read back
+                conn.execute(insert(_NODES), node_rows)
+                got = {}
+                for chunk in _chunks(frag_ids):
+                    got.update(((int(f), int(p)), int(n)) for n, f, p in conn.execute(
+                        select(_NODES.c.id, _NODES.c.fragment_id, _NODES.c.position)
+                        .where(_NODES.c.fragment_id.in_(chunk))))
+                all_node_ids = np.array([got[(r["fragment_id"], r["position"])] for r in node_rows], dtype=np.int64)
             edge_rows = [e for i, fid in zip(new, frag_ids) for e in codec.edge_values(items[i].fragment, fid)]
             if edge_rows:
                 self._insert_many(conn, _EDGES, edge_rows)
