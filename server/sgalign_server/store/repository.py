@@ -1,7 +1,11 @@
 """The repository: every read and write of the store, each write one transaction.
 
-Sequence numbers. Every write appends a row to ``changes`` in its own transaction; the row's
-autoincrement ``seq`` is the write's sequence number. An index records the last ``seq`` it
+Group commit: concurrent ``add_fragment`` calls share one transaction (one fsync), each caller
+released only after that transaction committed (group_commit.py); ``add_fragments`` stores a
+whole batch in one transaction. Either way each fragment still gets its own change row.
+
+Sequence numbers. Every write appends a row to ``changes`` in its transaction (one per fragment
+added or deleted); the row's autoincrement ``seq`` is the write's sequence number. An index records the last ``seq`` it
 applied and replays ``changes_since`` it. Replay is only safe if no change with a smaller ``seq``
 can become visible after a larger one was seen:
 
