@@ -141,3 +141,36 @@ def test_adding_a_fragment_twice_is_refused():
     state.add("a", f, BaselineEncoder().encode(f))
     with pytest.raises(ValueError, match="already"):
         state.add("a", f, BaselineEncoder().encode(f))
+
+
+def test_geometric_association_recovers_the_pairs_embedding_matches_miss_on_real_layouts():
+    """Real ScanNet layouts (validation scans), cut into 4 robots' fragments each: once fragments
+    share a frame, associating nodes by box overlap + label finds far more of the true pairs than
+    the verified embedding matches alone, and keeps precision."""
+    from dataclasses import replace
+
+    from shared_data import data_path
+    from sgalign_client.io.scannet import load_scannet_layout
+    from sgalign_server.evaluate_merge import pair_counts
+    from sgalign_server.matching.global_map import MergeConfig
+    from sgalign_server.matching.verify import AssociationConfig
+
+    folder = data_path("scannet-layouts", "train")
+    scans = [load_scannet_layout(folder / f"{s}.json") for s in ("scene0007_00", "scene0017_00", "scene0057_00")]
+    enc = BaselineEncoder()
+    off = MergeConfig(associate=AssociationConfig(min_overlap=2.0, max_distance=0.0), associate_posed_pairs=False)
+    totals = {}
+    for name, config in (("on", MergeConfig()), ("off", off)):
+        pred = true = correct = 0
+        for i, scan in enumerate(scans):
+            sc = cut_scenario(scan, 4, np.random.default_rng(i))
+            state, truth = MapState(config), {}
+            for k, f in enumerate(sc.fragments):
+                state.add(f"f{k}", f, enc.encode(f), order_key=f"{k}")
+                truth.update({(f"f{k}", j): n.id for j, n in enumerate(f.nodes)})
+            c = pair_counts(state, truth)
+            pred, true, correct = pred + c.predicted, true + c.true, correct + c.correct
+        totals[name] = (correct / pred, correct / true)
+    (p_on, r_on), (p_off, r_off) = totals["on"], totals["off"]
+    assert r_on >= r_off + 0.1, totals
+    assert p_on >= 0.95, totals

@@ -48,8 +48,27 @@ def test_face_residual_is_zero_for_a_cropped_box_under_the_true_transform_only()
     centre_gap = np.linalg.norm(g_src.centres @ T[:3, :3].T + T[:3, 3] - g_ref.centres, axis=1)
     assert (centre_gap > 0.1).all()
     T_off = yaw_transform(0.7, (1.3, -2.0, 0.0))
-    res_off, _, _ = face_residuals(T_off[None, :3, :3], T_off[None, :3, 3], g_src, g_ref, matches)
+    res_off, _, _ = face_residuals(T_off[None, :3, :3], T_off[None, :3, 3], g_src, g_ref, matches, long_slack=False)
     assert (res_off[0] > 0.1).all()
+
+
+def test_long_boxes_cut_on_both_ends_are_loose_along_their_length_only():
+    """Two robots see one 4 m wall through windows of one width: same size, 1 m apart along it.
+    Under the true transform that wall is within its slack (and weighs little); a small box is exact."""
+    T = yaw_transform(0.4, (1.0, 2.0, 0.0))
+    wall_a = Box(center=np.array([0.0, 0.0, 1.0]), size=np.array([2.0, 0.1, 2.0]))
+    wall_b = Box(center=np.array([1.0, 0.0, 1.0]), size=np.array([2.0, 0.1, 2.0]))  # the next window along x
+    cup = Box(center=np.array([0.5, 1.0, 0.8]), size=np.array([0.1, 0.1, 0.15]))
+    src, ref = node_geometry(frag([wall_a, cup])), node_geometry(transform_fragment(T, frag([wall_b, cup])))
+    m = np.array([[0, 0], [1, 1]])
+    res, _, cert = face_residuals(T[None, :3, :3], T[None, :3, 3], src, ref, m)
+    exact, _, cert_exact = face_residuals(T[None, :3, :3], T[None, :3, 3], src, ref, m, long_slack=False)
+    assert exact[0, 0] > 0.15 and res[0, 0] < 0.2  # the wall: 1 m off, slack 0.6 * (2.0 - 0.5) = 0.9
+    assert res[0, 1] == exact[0, 1] == 0.0 and cert[0, 1] == 1.0  # the small cup is untouched
+    assert cert[0, 0] < 0.5 * cert_exact[0, 0]  # a loose agreement proves less
+    across = yaw_transform(0.4, (1.0, 2.0, 0.0)) @ yaw_transform(0.0, (0.0, 0.5, 0.0))  # 0.5 m across the wall
+    res_x, _, _ = face_residuals(across[None, :3, :3], across[None, :3, 3], src, ref, m)
+    assert res_x[0, 0] > 0.4  # no slack across a wall's thickness
 
 
 def test_register_boxes_recovers_the_transform_with_crops_and_wrong_candidates():
@@ -97,3 +116,36 @@ def test_verify_pair_registers_sub_scans_and_refuses_different_rooms():
         v = verify_pair(neg.source, neg.reference, cosine_similarity(es, er), src_embeddings=es, ref_embeddings=er)
         refused += int(not v.overlaps)
     assert refused == 3
+
+
+def test_geometric_assignment_pairs_overlapping_crops_and_leaves_look_alikes_apart():
+    """After registration: a table cut in half (low similarity) is found by its overlap, of two
+    look-alike chairs the one on top is taken, and a lamp overlapping a shelf is not merged into it."""
+    from sgalign_server.matching.verify import AssociationConfig, geometric_assignment
+
+    T = yaw_transform(1.2, (0.5, -1.0, 0.0))
+    table = Box(center=np.array([0.0, 0.0, 0.4]), size=np.array([2.0, 1.0, 0.8]))
+    chair1 = Box(center=np.array([2.0, 0.0, 0.5]), size=np.array([0.5, 0.5, 1.0]))
+    chair2 = Box(center=np.array([2.0, 1.5, 0.5]), size=np.array([0.5, 0.5, 1.0]))
+    shelf = Box(center=np.array([-2.0, 0.0, 1.0]), size=np.array([0.6, 0.6, 2.0]))
+    lamp = Box(center=np.array([-2.0, 0.0, 1.0]), size=np.array([0.3, 0.3, 0.5]))
+    src = Fragment(nodes=(Node("t", box=table, label="table"), Node("c1", box=chair1, label="chair"),
+                          Node("c2", box=chair2, label="chair"), Node("s", box=shelf, label="shelf")))
+    ref_local = Fragment(nodes=(Node("c", box=chair1, label="chair"), Node("t", box=cut(table, 0.5), label="table"),
+                                Node("l", box=lamp, label="lamp")))
+    ref = transform_fragment(T, ref_local)
+    sim = np.array([[0.2, 0.45, 0.1],  # the half table looks unlike the whole one
+                    [0.9, 0.1, 0.1],
+                    [0.95, 0.1, 0.1],  # the other chair looks even more alike
+                    [0.1, 0.1, 0.7]])  # shelf vs lamp: alike-ish, labels differ
+    got = geometric_assignment(T, node_geometry(src), node_geometry(ref), sim, [n.label for n in src.nodes],
+                               [n.label for n in ref.nodes])
+    assert [(m.source, m.reference) for m in got] == [(0, 1), (1, 0)]
+    # a similarity floor: below it even a perfect overlap is refused
+    strict = geometric_assignment(T, node_geometry(src), node_geometry(ref), sim, [n.label for n in src.nodes],
+                                  [n.label for n in ref.nodes], AssociationConfig(min_similarity=0.5))
+    assert [(m.source, m.reference) for m in strict] == [(1, 0)]
+    # under a wrong transform nothing overlaps: nothing is associated
+    wrong = yaw_transform(1.2, (3.5, -1.0, 0.0))
+    assert geometric_assignment(wrong, node_geometry(src), node_geometry(ref), sim, [n.label for n in src.nodes],
+                                [n.label for n in ref.nodes]) == []

@@ -39,6 +39,12 @@ PAIR_BUDGET = 1500
 HYPOTHESIS_CANDIDATES = 40
 #: Metres of summed half-size difference at which a box match's vote falls to 1/e.
 CROP_SCALE = 0.4
+#: A box's position along one of its horizontal axes is known only up to LONG_SHARE * (its extent
+#: along that axis beyond LONG_MIN metres): walls, floors and long furniture are cut by the edge of
+#: what a robot saw, often on both ends, and two such crops can have one size yet lie apart.
+LONG_SHARE = 0.6
+LONG_MIN = 0.5
+POLISH = True
 #: Spread (radians, weighted std) within which the inlier boxes' yaw differences are trusted.
 YAW_AGREEMENT = math.radians(2.0)
 #: ICP correspondence distances (metres), coarse to fine.
@@ -86,7 +92,7 @@ def node_geometry(fragment: Fragment) -> NodeGeometry:
 
 
 def face_residuals(R: np.ndarray, t: np.ndarray, src: NodeGeometry, ref: NodeGeometry,
-                   matches: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                   matches: np.ndarray, long_slack: bool = True) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Residuals of ``matches`` int (M, 2) under H yaw transforms ``R`` (H, 3, 3), ``t`` (H, 3).
 
     Returns (float64 (H, M) residual metres, float64 (H, M, 3) the per-axis offset, in the
@@ -116,8 +122,42 @@ def face_residuals(R: np.ndarray, t: np.ndarray, src: NodeGeometry, ref: NodeGeo
     offset = np.take_along_axis(options, pick, axis=-1)[..., 0]  # (H, M, 3)
     boxed = (src.has_box[s] & ref.has_box[r])[None, :, None]
     offset = np.where(boxed, offset, local)
+    if long_slack and LONG_SHARE > 0:  # long axes: a slack of LONG_SHARE * (extent - LONG_MIN) on the horizontal axes
+        ext = 2.0 * np.maximum(half_mapped[..., :2], hr[..., :2])  # (H, M, 2)
+        slack = np.where(boxed, LONG_SHARE * np.maximum(ext - LONG_MIN, 0.0), 0.0)
+        xy = offset[..., :2]
+        scored = np.concatenate([np.sign(xy) * np.maximum(np.abs(xy) - slack, 0.0), offset[..., 2:]], axis=-1)
+    else:
+        scored = offset
     certainty = np.where(boxed[..., 0], np.exp(-np.abs(half_mapped - hr).sum(axis=-1) / CROP_SCALE), 1.0)
-    return np.linalg.norm(offset, axis=-1), offset, certainty
+    if long_slack and LONG_SHARE > 0:
+        certainty = certainty * np.exp(-slack.sum(axis=-1) / CROP_SCALE)
+    return np.linalg.norm(scored, axis=-1), scored, certainty
+
+
+def box_overlap(T: np.ndarray, src: NodeGeometry, ref: NodeGeometry, pairs: np.ndarray) -> np.ndarray:
+    """float64 (M,) intersection over the smaller volume of the boxes of node pairs int (M, 2)
+    ``[source, reference]`` under the yaw transform ``T`` (4, 4) reference-from-source.
+
+    The mapped source box is taken as its bounding box in the reference box's axes (exact when the
+    two yaws differ by a multiple of a quarter turn, a slight overestimate otherwise). Two crops of
+    one object overlap where both robots saw it; two distinct objects hardly interpenetrate.
+    Pairs without a box on either side give 0."""
+    s, r = pairs[:, 0], pairs[:, 1]
+    if not len(pairs):
+        return np.zeros(0)
+    yaw_t = math.atan2(T[1, 0], T[0, 0])
+    d = src.centres[s] @ T[:3, :3].T + T[:3, 3] - ref.centres[r]  # (M, 3)
+    cr, sr = np.cos(ref.yaw[r]), np.sin(ref.yaw[r])
+    local = np.stack([cr * d[:, 0] + sr * d[:, 1], -sr * d[:, 0] + cr * d[:, 1], d[:, 2]], axis=1)
+    phi = yaw_t + src.yaw[s] - ref.yaw[r]
+    c, si = np.abs(np.cos(phi)), np.abs(np.sin(phi))
+    hs, hr = src.half[s], ref.half[r]
+    hm = np.stack([c * hs[:, 0] + si * hs[:, 1], si * hs[:, 0] + c * hs[:, 1], hs[:, 2]], axis=1)
+    inter = np.clip(np.minimum(local + hm, hr) - np.maximum(local - hm, -hr), 0.0, None).prod(axis=1)
+    smaller = np.minimum((2 * hs).prod(axis=1), (2 * hr).prod(axis=1))
+    out = np.where(smaller > 0, inter / np.maximum(smaller, 1e-12), 0.0)
+    return np.where(src.has_box[s] & ref.has_box[r], np.nan_to_num(out), 0.0)
 
 
 def _box_yaw_hypotheses(src: NodeGeometry, ref: NodeGeometry, matches: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -214,6 +254,10 @@ def register_boxes(src: NodeGeometry, ref: NodeGeometry, matches: np.ndarray | S
     T = np.eye(4)
     T[:3, :3], T[:3, 3] = R[best], t[best]
     T, inl = _refit(T, src, ref, mt, w, thr, config)
+    if POLISH:
+        T2, inl2 = _refit(T, src, ref, mt, w, thr, config, long_slack=False)  # polish on the exact faces
+        if len(inl2) >= config.min_inliers:
+            T = T2
     if len(inl) < config.min_inliers:
         return None
     if config.icp:
@@ -235,11 +279,11 @@ def register_boxes(src: NodeGeometry, ref: NodeGeometry, matches: np.ndarray | S
 
 
 def _refit(T: np.ndarray, src: NodeGeometry, ref: NodeGeometry, mt: np.ndarray, w: np.ndarray, thr: float,
-           config: RegistrationConfig) -> tuple[np.ndarray, np.ndarray]:
+           config: RegistrationConfig, long_slack: bool = True) -> tuple[np.ndarray, np.ndarray]:
     """Least squares on the inliers against face-corrected targets until the inlier set is stable."""
     inl = np.zeros(0, dtype=np.int64)
     for _ in range(10):
-        res, offset, cert = face_residuals(T[None, :3, :3], T[None, :3, 3], src, ref, mt)
+        res, offset, cert = face_residuals(T[None, :3, :3], T[None, :3, 3], src, ref, mt, long_slack)
         new = _one_to_one(res[0], mt, w, thr)
         if len(new) < 2:
             return T, new
@@ -304,4 +348,11 @@ def _icp(T: np.ndarray, src: NodeGeometry, ref: NodeGeometry, mt: np.ndarray, w:
             config, icp_max_distance=distance, icp_iterations=min(config.icp_iterations, 10),
             icp_max_points=min(config.icp_max_points, 1500)))
     res, _, _ = face_residuals(refined[None, :3, :3], refined[None, :3, 3], src, ref, mt)
-    return refined if len(_one_to_one(res[0], mt, w, thr)) >= len(inl) else T
+    if len(_one_to_one(res[0], mt, w, thr)) < len(inl):
+        return T
+    # and it must not pull the exact faces (no long-axis slack) apart: their truncated cost may not grow
+    cost = []
+    for X in (T, refined):
+        r, _, _ = face_residuals(X[None, :3, :3], X[None, :3, 3], src, ref, mt[inl], long_slack=False)
+        cost.append(float(np.sum(w[inl] * np.minimum((r[0] / thr) ** 2, 1.0))))
+    return refined if cost[1] <= cost[0] + 1e-9 else T

@@ -26,7 +26,10 @@ from sgalign_server.matching.merge import NodeLink, NodeRef, UnifiedGraph, build
 from sgalign_server.matching.metrics import alignment_score
 from sgalign_server.matching.poses import MapPoses, PoseConfig, PoseLink, solve_poses
 from sgalign_server.matching.similarity import cosine_similarity
-from sgalign_server.matching.verify import Verification, VerifyConfig, verify_pair
+from sgalign_server.matching.similarity import Match
+from sgalign_server.matching.verify import (
+    AssociationConfig, Verification, VerifyConfig, geometric_assignment, verify_pair,
+)
 
 
 @dataclass(frozen=True)
@@ -38,6 +41,8 @@ class MergeConfig:
     voxel: float = 0.02  # metres, fused point clouds
     verify: VerifyConfig = field(default_factory=VerifyConfig)
     poses: PoseConfig = field(default_factory=PoseConfig)
+    associate: AssociationConfig = field(default_factory=AssociationConfig)
+    associate_posed_pairs: bool = True  # also associate fragments joined only through the pose graph
 
 
 @dataclass(frozen=True)
@@ -67,6 +72,15 @@ class _Entry:
     vectors: np.ndarray
     geometry: NodeGeometry
     order_key: str
+    labels: tuple[str | None, ...] = ()
+    outline: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))  # (K, 3) box corners / centres
+
+
+def _outline(fragment: Fragment, geometry: NodeGeometry) -> np.ndarray:
+    """float64 (K, 3): the box corners (else centres) of a fragment's nodes, its extent in its frame."""
+    parts = [n.box.corners() for n in fragment.nodes if n.box is not None]
+    parts.append(geometry.centres[geometry.placed & ~geometry.has_box])
+    return np.concatenate(parts) if parts else np.zeros((0, 3))
 
 
 class MapState:
@@ -77,13 +91,16 @@ class MapState:
         self._entries: dict[str, _Entry] = {}  # insertion order = upload order
         self._links: dict[tuple[str, str], PairLink] = {}
         self._poses: MapPoses | None = None
+        self._assoc: dict[tuple[str, str], tuple[np.ndarray, tuple[Match, ...]]] = {}  # (a, b) -> (T, matches)
 
     # -- writes -------------------------------------------------------------------------------
     def add(self, name: str, fragment: Fragment, vectors: np.ndarray, order_key: str | None = None) -> Placement:
         """Add a fragment with its node embeddings float32 (N, D); verify it against the map."""
         if name in self._entries:
             raise ValueError(f"fragment {name!r} is already in the map")
-        entry = _Entry(fragment, np.asarray(vectors, dtype=np.float32), node_geometry(fragment), order_key or name)
+        geometry = node_geometry(fragment)
+        entry = _Entry(fragment, np.asarray(vectors, dtype=np.float32), geometry, order_key or name,
+                       tuple(n.label for n in fragment.nodes), _outline(fragment, geometry))
         new_links = []
         for other in self._candidates(entry):
             link = self._verify(name, entry, other)
@@ -102,6 +119,7 @@ class MapState:
         for n in gone:
             self._entries.pop(n, None)
         self._links = {k: v for k, v in self._links.items() if not (set(k) & gone)}
+        self._assoc = {k: v for k, v in self._assoc.items() if not (set(k) & gone)}
         self._poses = None
 
     # -- reads --------------------------------------------------------------------------------
@@ -127,15 +145,55 @@ class MapState:
         return self._poses
 
     def node_links(self) -> list[NodeLink]:
-        """The verified node matches of the links the poses accept (a loop-rejected link's are dropped)."""
-        rejected = self.poses().rejected
+        """The node matches of the map: for every verified link the poses accept, the geometric
+        association (:func:`~sgalign_server.matching.verify.geometric_assignment`) under the link's
+        transform, seeded with its verified matches; and, with ``associate_posed_pairs``, the same
+        association for every other pair of fragments of one component whose extents meet, under
+        the relative pose the pose graph gives them (a link refused by the loop check, or two
+        fragments that were never verified against each other)."""
+        placed = self.poses()
         out = []
+        done: set[tuple[str, str]] = set()
         for lk in self.links:
-            if (lk.source, lk.reference) in rejected:
+            if (lk.source, lk.reference) in placed.rejected:
                 continue
-            for m in lk.verification.verified:
-                out.append(NodeLink(NodeRef(lk.source, m.source), NodeRef(lk.reference, m.reference), m.similarity))
+            done.add((lk.source, lk.reference))
+            T = np.asarray(lk.verification.registration.T)
+            out += self._associated(lk.source, lk.reference, T, lk.verification.verified)
+        if self.config.associate_posed_pairs:
+            by_comp: dict[int, list[str]] = {}
+            for name in self.fragments:
+                by_comp.setdefault(placed.components[name], []).append(name)
+            for members in by_comp.values():
+                ordered = sorted(members, key=lambda n: (self._entries[n].order_key, n))
+                for i, a in enumerate(ordered):
+                    for b in ordered[i + 1:]:
+                        if (a, b) in done:
+                            continue
+                        T = np.linalg.solve(np.asarray(placed.poses[b]), np.asarray(placed.poses[a]))
+                        if self._extents_meet(a, b, T):
+                            out += self._associated(a, b, T, ())
         return out
+
+    def _extents_meet(self, a: str, b: str, T: np.ndarray) -> bool:
+        pa, pb = self._entries[a].outline, self._entries[b].outline
+        if not len(pa) or not len(pb):
+            return False
+        qa = (pa @ T[:3, :3].T + T[:3, 3])[:, :2]
+        lo_a, hi_a, lo_b, hi_b = qa.min(axis=0), qa.max(axis=0), pb[:, :2].min(axis=0), pb[:, :2].max(axis=0)
+        return bool(np.all(lo_a <= hi_b) and np.all(lo_b <= hi_a))
+
+    def _associated(self, a: str, b: str, T: np.ndarray, verified: tuple[Match, ...]) -> list[NodeLink]:
+        cached = self._assoc.get((a, b))
+        if cached is not None and np.array_equal(cached[0], T):
+            matches = cached[1]
+        else:
+            ea, eb = self._entries[a], self._entries[b]
+            sim = cosine_similarity(ea.vectors, eb.vectors)
+            matches = tuple(geometric_assignment(T, ea.geometry, eb.geometry, sim, ea.labels, eb.labels,
+                                                 self.config.associate, preferred=verified))
+            self._assoc[(a, b)] = (T.copy(), matches)
+        return [NodeLink(NodeRef(a, m.source), NodeRef(b, m.reference), m.similarity) for m in matches]
 
     def clusters(self) -> list[tuple[NodeRef, ...]]:
         return cluster_nodes({k: len(e.fragment.nodes) for k, e in self._entries.items()}, self.node_links())

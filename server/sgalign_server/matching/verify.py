@@ -18,12 +18,15 @@ similarity) among all node pairs that the transform puts together and whose simi
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Sequence
 
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
 from sgalign_client.fragment import Fragment
-from sgalign_server.matching.box_registration import NodeGeometry, face_residuals, node_geometry, register_boxes
+from sgalign_server.matching.box_registration import (
+    NodeGeometry, box_overlap, face_residuals, node_geometry, register_boxes,
+)
 from sgalign_server.matching.metrics import alignment_score
 from sgalign_server.matching.registration import Registration, RegistrationConfig, register_matches
 from sgalign_server.matching.similarity import Match, top_k_matches
@@ -79,7 +82,7 @@ def verified_assignment(T: np.ndarray, src: NodeGeometry, ref: NodeGeometry, sim
     if not len(si) or not len(ri):
         return []
     pairs = np.stack(np.meshgrid(si, ri, indexing="ij"), axis=-1).reshape(-1, 2)
-    res, _, _ = face_residuals(T[None, :3, :3], T[None, :3, 3], src, ref, pairs)
+    res, _, _ = face_residuals(T[None, :3, :3], T[None, :3, 3], src, ref, pairs, long_slack=False)
     ok = (res[0] < threshold) & (sim[pairs[:, 0], pairs[:, 1]] >= min_similarity)
     if not ok.any():
         return []
@@ -87,6 +90,57 @@ def verified_assignment(T: np.ndarray, src: NodeGeometry, ref: NodeGeometry, sim
     gain[pairs[ok, 0], pairs[ok, 1]] = 1.0 + sim[pairs[ok, 0], pairs[ok, 1]]  # > 0 exactly on allowed pairs
     rows, cols = linear_sum_assignment(gain, maximize=True)
     return [Match(int(i), int(j), float(sim[i, j])) for i, j in zip(rows, cols) if gain[i, j] > 0]
+
+
+@dataclass(frozen=True)
+class AssociationConfig:
+    """Knobs of :func:`geometric_assignment` (node association once two fragments share a frame)."""
+
+    min_overlap: float = 0.3  # box intersection over the smaller box a pair of boxed nodes needs
+    max_distance: float = 0.2  # metres between centres for nodes without a box on either side
+    min_similarity: float = 0.3  # embedding similarity every associated pair needs
+    label_free_similarity: float = 0.8  # ... and this much when the labels differ or are missing
+
+
+def geometric_assignment(T: np.ndarray, src: NodeGeometry, ref: NodeGeometry, sim: np.ndarray,
+                         src_labels: Sequence[str | None], ref_labels: Sequence[str | None],
+                         config: AssociationConfig = AssociationConfig(),
+                         preferred: Sequence[Match] = ()) -> list[Match]:
+    """One-to-one node matches of two fragments put into one frame by ``T`` (4, 4) ref-from-src.
+
+    A pair is allowed when its boxes overlap (:func:`box_overlap` >= ``min_overlap``; centres
+    within ``max_distance`` when a side has no box) and it is alike: similarity >= ``min_similarity``
+    and either one (non-empty) label on both sides or similarity >= ``label_free_similarity``. The
+    ``preferred`` matches (the verified ones) are allowed too. Among the allowed pairs the
+    assignment maximises overlap + similarity (+ 1 for a preferred pair), Hungarian
+    (``scipy.optimize.linear_sum_assignment``), so a crop is given to the one object it overlaps
+    most and two nodes of one fragment never share a partner."""
+    sim = np.asarray(sim, dtype=np.float64)
+    ns, nr = sim.shape
+    if not ns or not nr:
+        return []
+    si, ri = np.nonzero(src.placed)[0], np.nonzero(ref.placed)[0]
+    gain = np.zeros((ns, nr))
+    if len(si) and len(ri):
+        pairs = np.stack(np.meshgrid(si, ri, indexing="ij"), axis=-1).reshape(-1, 2)
+        a, b = pairs[:, 0], pairs[:, 1]
+        boxed = src.has_box[a] & ref.has_box[b]
+        over = box_overlap(np.asarray(T, dtype=np.float64), src, ref, pairs)
+        dist = np.linalg.norm(src.centres[a] @ np.asarray(T)[:3, :3].T + np.asarray(T)[:3, 3] - ref.centres[b], axis=1)
+        near = np.where(boxed, over >= config.min_overlap, dist < config.max_distance)
+        ls = np.array([x or "" for x in src_labels], dtype=object)[a]
+        lr = np.array([x or "" for x in ref_labels], dtype=object)[b]
+        same_label = (ls == lr) & (ls != "")
+        s_ab = sim[a, b]
+        ok = near & (s_ab >= config.min_similarity) & (same_label | (s_ab >= config.label_free_similarity))
+        gain[a[ok], b[ok]] = np.where(boxed[ok], over[ok], 1.0) + s_ab[ok] + 1e-6
+    for m in preferred:
+        gain[m.source, m.reference] = max(gain[m.source, m.reference], 1.0 + sim[m.source, m.reference] + 1e-6) + 1.0
+    if not (gain > 0).any():
+        return []
+    rows, cols = linear_sum_assignment(gain, maximize=True)
+    return sorted((Match(int(i), int(j), float(sim[i, j])) for i, j in zip(rows, cols) if gain[i, j] > 0),
+                  key=lambda m: m.source)
 
 
 def verify_pair(source: Fragment, reference: Fragment, sim: np.ndarray, config: VerifyConfig = VerifyConfig(), *,
