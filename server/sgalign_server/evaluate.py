@@ -41,6 +41,9 @@ from sgalign_server.matching.registration import RegistrationConfig
 from sgalign_server.matching.similarity import cosine_similarity
 from sgalign_server.matching.verify import VerifyConfig, verify_pair
 
+#: The paper's overlap threshold on the alignment score, used when a model carries no calibrated one.
+DEFAULT_THRESHOLD = 0.5
+
 DATASETS = ("synthetic", "scannet-layouts", "scannet-points", "3rscan-pair", "pairs")
 DERIVABLE = frozenset({"S", "T", "R"})
 DEFAULT_MODALITIES = {
@@ -69,9 +72,10 @@ class EvalOptions:
     modalities: str | None = None
     ref_modalities: str | None = None
     model: str | None = None  # None/"shipped" -> the shipped SGAligner++; "baseline"; or a weights path
-    threshold: float = 0.5
+    threshold: float | None = None  # None: the model's calibrated threshold (checkpoint meta), else 0.5
     split: str = "validation"  # scannet-layouts scans: train, validation, test or all
     task: str = "match"
+    points: int | None = None  # P points per object fed to the PointNet (default: the model's, 512)
 
 
 @dataclass
@@ -297,6 +301,12 @@ def load_matcher(model: str | None) -> FragmentEncoder:
     return load_encoder(None if model == "shipped" else model)
 
 
+def model_threshold(encoder: FragmentEncoder) -> float:
+    """The overlap threshold calibrated for ``encoder`` (checkpoint meta), or the paper's 0.5."""
+    value = (getattr(encoder, "meta", None) or {}).get("overlap_threshold")
+    return float(value) if value is not None else DEFAULT_THRESHOLD
+
+
 # -- scoring -------------------------------------------------------------------------------------
 def _encode_all(encoder: FragmentEncoder, fragments: list[Fragment], batch: int = 64) -> tuple[list[np.ndarray], float]:
     out: list[np.ndarray] = []
@@ -306,7 +316,7 @@ def _encode_all(encoder: FragmentEncoder, fragments: list[Fragment], batch: int 
     return out, time.perf_counter() - t0
 
 
-def score_pairs(pairs: Sequence[ScenePair], encoder: FragmentEncoder, *, threshold: float = 0.5,
+def score_pairs(pairs: Sequence[ScenePair], encoder: FragmentEncoder, *, threshold: float = DEFAULT_THRESHOLD,
                 registration: RegistrationConfig = RegistrationConfig()) -> dict:
     """Every figure of the benchmark for ``pairs`` encoded by ``encoder`` (a JSON-ready dict)."""
     frags = [f for p in pairs for f in (p.source, p.reference)]
@@ -334,8 +344,9 @@ def score_pairs(pairs: Sequence[ScenePair], encoder: FragmentEncoder, *, thresho
         check = verify_pair(p.source, p.reference, cosine_similarity(es, er), VerifyConfig(registration=registration),
                             src_embeddings=es, ref_embeddings=er)
         t_reg += time.perf_counter() - t0
-        verdicts.append(bool(check.overlaps))
-        row["verified_overlap"] = bool(check.overlaps)
+        verdict = bool(check.overlaps) and a >= threshold  # what ScoreOverlap answers
+        verdicts.append(verdict)
+        row["verified_overlap"] = verdict
         if p.overlap and p.T_ref_from_src is not None and len(anchors):
             src_pos, _ = node_positions(p.source)
             gt_pts = src_pos[anchors[:, 0]]
@@ -347,6 +358,7 @@ def score_pairs(pairs: Sequence[ScenePair], encoder: FragmentEncoder, *, thresho
         per_pair.append(row)
     pooled, per = M.pooled_rank_metrics(sg_ranks), M.per_pair_rank_metrics(pgm)
     ov = M.overlap_metrics(scores, labels, threshold)
+    best = M.best_threshold(scores, labels)
     reg = M.summarise_registration(reg_errors)
     # verdicts are 0/1 scores: at threshold 0.5 the metrics count them as they are
     vov = M.overlap_metrics([float(v) for v in verdicts], labels, 0.5)
@@ -361,7 +373,9 @@ def score_pairs(pairs: Sequence[ScenePair], encoder: FragmentEncoder, *, thresho
         "pgm_mrr": _num(per.mrr), "pgm_hits@1": _num(per.hits[1]), "pgm_hits@3": _num(per.hits[3]),
         "pgm_hits@5": _num(per.hits[5]),
         "overlap": {"threshold": ov.threshold, "precision": ov.precision, "recall": ov.recall, "f1": ov.f1,
-                    "auc": ov.auc, "positives": ov.n_positive, "negatives": ov.n_negative},
+                    "auc": ov.auc, "positives": ov.n_positive, "negatives": ov.n_negative,
+                    # what the best threshold on THIS data would give (for calibration on validation only)
+                    "best_threshold_here": best.threshold, "best_f1_here": best.f1},
         "overlap_verified": {"precision": vov.precision, "recall": vov.recall, "f1": vov.f1},
         "registration": None if reg is None else {
             "success_rate": reg.success_rate, "median_rre_deg": reg.median_rre_deg,
@@ -393,10 +407,17 @@ def run_evaluation(opts: EvalOptions, command: str = "") -> dict:
     set_seed(opts.seed)
     t0 = time.perf_counter()
     encoder = load_matcher(opts.model)
+    if opts.points is not None:
+        if opts.points < 1:
+            raise ValueError(f"--points: must be >= 1, got {opts.points}")
+        if not hasattr(encoder, "p_points"):
+            raise ValueError(f"--points: the {encoder.name} matcher has no point-resolution setting")
+        encoder.p_points = int(opts.points)
+    threshold = model_threshold(encoder) if opts.threshold is None else float(opts.threshold)
     ps = load_pair_set(opts)
     t_load = time.perf_counter() - t0
     mode = "se3" if opts.transform == "so3" else "yaw"
-    result = score_pairs(ps.pairs, encoder, threshold=opts.threshold,
+    result = score_pairs(ps.pairs, encoder, threshold=threshold,
                          registration=RegistrationConfig(mode=mode, seed=opts.seed))
     head = {
         "dataset": opts.dataset,
@@ -404,6 +425,7 @@ def run_evaluation(opts: EvalOptions, command: str = "") -> dict:
         "modalities": {"source": ps.info.get("modalities"), "reference": ps.info.get("ref_modalities"),
                        "given": "".join(_letters(ps.given)), "derived": "".join(_letters(ps.derived))},
         "model": {"name": encoder.name, "version": encoder.version},
+        "points_per_object": getattr(encoder, "p_points", None),
         "seed": opts.seed,
         "transform": opts.transform,
         "data": ps.info,

@@ -135,3 +135,16 @@ def test_registration_summary_counts_missing_estimates_as_failures():
     assert s.median_rre_deg == pytest.approx((1.0 + 20.0) / 2)  # sorted: 1, 1, 20, inf
     assert M.summarise_registration([None, None]) is None
     assert M.summarise_registration([good, None, None]).median_rte_m is None  # median is infinite
+
+
+def test_best_threshold_maximises_f1_between_samples():
+    from sgalign_server.matching.metrics import best_threshold
+
+    scores = [0.9, 0.8, 0.7, 0.65, 0.4, 0.3]
+    labels = [True, True, True, False, True, False]
+    best = best_threshold(scores, labels)
+    # accepting >= 0.4 gives P 4/5, R 1, F1 0.889; >= 0.7 gives P 1, R 3/4, F1 0.857
+    assert math.isclose(best.f1, 8 / 9) and math.isclose(best.threshold, 0.35)
+    assert best_threshold([0.2, 0.9], [False, True]).threshold == pytest.approx(0.55)
+    with pytest.raises(ValueError):
+        best_threshold([], [])

@@ -164,3 +164,32 @@ def test_icl_extra_negatives_from_other_scenes_raise_the_loss():
     far = icl_loss(e, e.clone(), anchors, extra=-e[:2])
     near = icl_loss(e, e.clone(), anchors, extra=e[:2].clone())  # a look-alike in another scene
     assert float(far) < float(near) and float(base) <= float(near)
+
+
+def test_batched_mesh_sampling_equals_one_mesh_at_a_time():
+    from sgalign_server.model.point_encoder import sample_mesh_surfaces
+
+    rng = np.random.default_rng(3)
+    meshes = []
+    for nf in (2, 12, 40):
+        v = rng.normal(size=(nf + 2, 3)).astype(np.float32)
+        f = np.stack([rng.choice(nf + 2, 3, replace=False) for _ in range(nf)]).astype(np.int32)
+        meshes.append((v, f))
+    meshes.append((np.zeros((3, 3), np.float32), np.array([[0, 1, 2]], np.int32)))  # zero area
+    meshes.append((rng.normal(size=(5, 3)).astype(np.float32), np.zeros((0, 3), np.int32)))  # no faces
+    batch = sample_mesh_surfaces(meshes, 256)
+    for (v, f), b in zip(meshes, batch):
+        assert np.array_equal(sample_mesh_surface(v, f, 256), b)
+
+
+def test_batched_canonicalisation_equals_one_object_at_a_time():
+    from sgalign_server.model.point_encoder import canonicalize_batch, point_features_batch
+
+    clouds = np.stack([_cloud(128, s) for s in range(4)])
+    xyz, log_r = canonicalize_batch(clouds)
+    for c, a, lr in zip(clouds, xyz, log_r):
+        b, lr1 = canonicalize(c)
+        assert np.allclose(a, b, atol=1e-6) and math.isclose(float(lr), lr1, rel_tol=1e-9)
+    colors = np.full((4, 128, 3), 255, np.uint8)
+    feat, _ = point_features_batch(clouds, colors)
+    assert feat.shape == (4, 128, 7) and np.all(feat[..., 3:] == 1.0)

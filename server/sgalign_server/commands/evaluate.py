@@ -31,7 +31,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--model", help="'shipped' (the SGAligner++ weights in the package; the default), 'baseline' (non-learned), or a weights file")
     p.add_argument("--split", default="validation", choices=("train", "validation", "test", "all"),
                    help="scannet-layouts: which scans of the folder (default %(default)s, held out)")
-    p.add_argument("--threshold", type=float, default=0.5, help="alignment-score threshold for overlap")
+    p.add_argument("--threshold", type=float, default=None,
+                   help="alignment-score threshold for overlap (default: the model's calibrated one, see "
+                        "`sgalign-server calibrate`; 0.5 for models without one)")
+    p.add_argument("--points", type=int, default=None,
+                   help="points per object cloud (P) fed to the PointNet after farthest point sampling "
+                        "(default: the model's, 512)")
     p.add_argument("--task", default="match", choices=("match", "merge"),
                    help="match: source/reference pairs; merge: multi-robot scenarios of 3-5 fragments per scan "
                         "(--pairs = scenarios)")
@@ -48,7 +53,11 @@ def _command_line(args: argparse.Namespace) -> str:
     for t in args.text:
         parts += ["--text", str(t)]
     parts += ["--pairs", str(args.pairs), "--seed", str(args.seed), "--transform", args.transform,
-              "--split", args.split, "--threshold", str(args.threshold), "--task", args.task]
+              "--split", args.split, "--task", args.task]
+    if args.threshold is not None:
+        parts += ["--threshold", str(args.threshold)]
+    if args.points is not None:
+        parts += ["--points", str(args.points)]
     return shlex.join(parts)
 
 
@@ -125,7 +134,8 @@ def run(args: argparse.Namespace) -> int:
     opts = EvalOptions(dataset=args.dataset, data=args.data, ref_data=args.ref_data, layouts=args.layouts,
                        text=tuple(args.text), n_pairs=args.pairs, seed=args.seed, transform=args.transform,
                        modalities=args.modalities, ref_modalities=args.ref_modalities, model=args.model,
-                       threshold=args.threshold, split=args.split, task=args.task)
+                       threshold=args.threshold, split=args.split, task=args.task,
+                       points=args.points)
     result = run_evaluation(opts, command=_command_line(args))
     (print_merge_table if args.task == "merge" else print_table)(result)
     if args.json is not None:

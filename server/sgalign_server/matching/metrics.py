@@ -252,3 +252,25 @@ def summarise_registration(errors: Sequence[RegistrationError | None]) -> Regist
         n=len(errs),
         n_estimated=len(done),
     )
+
+
+def best_threshold(scores: Sequence[float], labels: Sequence[bool]) -> OverlapMetrics:
+    """The overlap check at the threshold with the highest F1 on these scores (for calibration).
+
+    Candidates are the gaps between consecutive distinct scores: the threshold returned lies midway
+    between the lowest score it accepts and the next lower score, so it does not sit on a sample.
+    Ties in F1 go to the higher threshold (fewer false overlaps)."""
+    s = np.asarray(scores, dtype=np.float64).reshape(-1)
+    y = np.asarray(labels, dtype=bool).reshape(-1)
+    if s.shape != y.shape:
+        raise ValueError(f"{len(s)} scores for {len(y)} labels")
+    if s.size == 0:
+        raise ValueError("best_threshold: no scores")
+    values = np.unique(s)  # ascending
+    best: OverlapMetrics | None = None
+    for k, v in enumerate(values):
+        lower = values[k - 1] if k else v - 0.01
+        m = overlap_metrics(s, y, float((v + lower) / 2))
+        if best is None or m.f1 >= best.f1:
+            best = m
+    return best  # type: ignore[return-value]

@@ -78,3 +78,19 @@ def load_checkpoint(path: str | Path, device: str | torch.device = "cpu") -> tup
     model.load_state_dict(state)
     model.to(device).eval()
     return model, config, dict(payload.get("meta") or {}), digest
+
+
+def update_meta(path: str | Path, updates: dict) -> dict:
+    """Merge ``updates`` into a checkpoint's meta in place (atomic rewrite); the weights, and so
+    the content hash (the model version), are unchanged. Returns the new meta."""
+    p = Path(path)
+    payload = torch.load(p, map_location="cpu", weights_only=True)
+    if not isinstance(payload, dict) or payload.get("format") != FORMAT:
+        raise ValueError(f"{p}: not an sgalign model checkpoint")
+    meta = dict(payload.get("meta") or {})
+    meta.update(updates)
+    payload["meta"] = meta
+    tmp = p.with_name(p.name + ".tmp")
+    torch.save(payload, tmp)
+    tmp.replace(p)
+    return meta

@@ -46,11 +46,12 @@ class SGAlignerEncoder:
         self.name = config.architecture
         self.dim = int(config.dim)
         self.meta = dict(meta or {})
+        self.p_points: int | None = None  # P points per object; None = the config's (evaluate --points)
         self.text = text or TextEncoder(device=str(self.device), cache_size=config.text_cache_size)
 
     @torch.no_grad()
     def encode_many(self, fragments: Sequence[Fragment]) -> list[np.ndarray]:
-        fts = featurize_many(list(fragments), self.config, self.text)
+        fts = featurize_many(list(fragments), self.config, self.text, p_points=self.p_points)
         out = []
         for ft in fts:
             if ft.n == 0:

@@ -16,7 +16,8 @@ import torch
 
 from sgalign_client.fragment import Fragment
 from sgalign_server.model.config import MODALITY_ORDER, ModelConfig
-from sgalign_server.model.point_encoder import POINT_CHANNELS, farthest_point_sample_batch, point_features, sample_mesh_surface
+from sgalign_server.model.point_encoder import (POINT_CHANNELS, farthest_point_sample_batch, point_features_batch,
+                                                sample_mesh_surfaces)
 from sgalign_server.model.structure_encoder import relation_bucket, structure_inputs
 from sgalign_server.model.text_encoder import TEXT_DIM, TextEncoder
 
@@ -74,17 +75,21 @@ def featurize(fragment: Fragment, cfg: ModelConfig, text_vectors: dict[str, np.n
     mask = np.zeros((n, len(MODALITY_ORDER)), dtype=bool)
     p_idx, p_pts, p_lr, m_idx, m_pts, m_lr = [], [], [], [], [], []
     t_idx, t_emb, r_idx, r_emb = [], [], [], []
-    with_points = [i for i, node in enumerate(nodes) if node.points is not None and node.points.shape[0] > 0]
-    samples = farthest_point_sample_batch([nodes[i].points for i in with_points], kp, cfg.fps_presample)
-    for i, idx in zip(with_points, samples):
-        colors = nodes[i].colors if cfg.use_color else None
-        f, lr = point_features(nodes[i].points, colors, kp, cfg.fps_presample, cfg.yaw_canonical, idx=idx)
-        p_idx.append(i), p_pts.append(f), p_lr.append(lr)
+    p_idx = [i for i, node in enumerate(nodes) if node.points is not None and node.points.shape[0] > 0]
+    if p_idx:
+        samples = farthest_point_sample_batch([nodes[i].points for i in p_idx], kp, cfg.fps_presample)
+        xyz = np.stack([nodes[i].points[idx] for i, idx in zip(p_idx, samples)])
+        p_pts, p_lr = point_features_batch(xyz, None, cfg.yaw_canonical)
+        if cfg.use_color:
+            for r, (i, idx) in enumerate(zip(p_idx, samples)):
+                if nodes[i].colors is not None:
+                    p_pts[r, :, 3:6] = nodes[i].colors[idx].astype(np.float32) / 255.0
+                    p_pts[r, :, 6] = 1.0
+    m_idx = [i for i, node in enumerate(nodes) if node.mesh is not None]
+    if m_idx:
+        surfaces = sample_mesh_surfaces([(nodes[i].mesh.vertices, nodes[i].mesh.faces) for i in m_idx], km)
+        m_pts, m_lr = point_features_batch(surfaces, None, cfg.yaw_canonical)
     for i, node in enumerate(nodes):
-        if node.mesh is not None:
-            pts = sample_mesh_surface(node.mesh.vertices, node.mesh.faces, km)
-            f, lr = point_features(pts, None, km, km, cfg.yaw_canonical, idx=np.arange(km))
-            m_idx.append(i), m_pts.append(f), m_lr.append(lr)
         if node.caption is not None:
             t_idx.append(i), t_emb.append(text_vectors[node.caption])
         if node.referrals:
@@ -112,9 +117,9 @@ def featurize(fragment: Fragment, cfg: ModelConfig, text_vectors: dict[str, np.n
     pc = POINT_CHANNELS
     return FragmentTensors(
         n=n, mask=t(mask, torch.bool),
-        p_index=t(p_idx, torch.int64), p_points=t(np.stack(p_pts) if p_pts else np.zeros((0, kp, pc))),
+        p_index=t(p_idx, torch.int64), p_points=t(p_pts if len(p_idx) else np.zeros((0, kp, pc))),
         p_logr=t(p_lr), m_index=t(m_idx, torch.int64),
-        m_points=t(np.stack(m_pts) if m_pts else np.zeros((0, km, pc))), m_logr=t(m_lr),
+        m_points=t(m_pts if len(m_idx) else np.zeros((0, km, pc))), m_logr=t(m_lr),
         s_index=t(s_index, torch.int64), s_feat=t(s_feat), edge_index=t(edge_index, torch.int64), edge_attr=t(edge_attr),
         t_index=t(t_idx, torch.int64), t_emb=t(np.stack(t_emb) if t_emb else np.zeros((0, TEXT_DIM))),
         r_index=t(r_idx, torch.int64), r_emb=t(np.stack(r_emb) if r_emb else np.zeros((0, TEXT_DIM))),

@@ -96,6 +96,38 @@ def sample_mesh_surface(vertices: np.ndarray, faces: np.ndarray, k: int) -> np.n
     return out.astype(np.float32)
 
 
+def sample_mesh_surfaces(meshes: list[tuple[np.ndarray, np.ndarray]], k: int) -> np.ndarray:
+    """:func:`sample_mesh_surface` of several (vertices, faces) meshes at once: float32 (B, k, 3).
+
+    The same draws as the one-mesh function (each mesh's generator is seeded by its face count and
+    consumed in the same order), with the per-point arithmetic done for all meshes together."""
+    out = np.empty((len(meshes), k, 3), dtype=np.float32)
+    tris, us, ws, rows = [], [], [], []
+    for b, (vertices, faces) in enumerate(meshes):
+        v = vertices.astype(np.float64)
+        if faces.shape[0] == 0:
+            out[b] = v[np.resize(np.arange(v.shape[0]), k)]
+            continue
+        tri = v[faces]
+        area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+        total = area.sum()
+        if not np.isfinite(total) or total <= 0:
+            out[b] = v[np.resize(np.arange(v.shape[0]), k)]
+            continue
+        rng = np.random.default_rng(faces.shape[0])
+        cdf = (area / total).cumsum()  # what Generator.choice(p=...) does, so the draws are identical
+        cdf /= cdf[-1]
+        f = cdf.searchsorted(rng.random(k), side="right")
+        tris.append(tri[f]), us.append(rng.random(k)), ws.append(rng.random(k)), rows.append(b)
+    if rows:
+        t, u, w = np.stack(tris), np.stack(us), np.stack(ws)  # (B', k, 3, 3), (B', k)
+        flip = u + w > 1
+        u[flip], w[flip] = 1 - u[flip], 1 - w[flip]
+        e1, e2 = t[:, :, 1] - t[:, :, 0], t[:, :, 2] - t[:, :, 0]
+        out[rows] = t[:, :, 0] + u[..., None] * e1 + w[..., None] * e2
+    return out
+
+
 def canonicalize(points: np.ndarray, yaw_canonical: bool = True) -> tuple[np.ndarray, float]:
     """Centre, PCA-yaw align and unit-sphere scale an object; returns (float32 (K, 3), log radius)."""
     p = points.astype(np.float64) - points.astype(np.float64).mean(axis=0)
@@ -113,6 +145,38 @@ def canonicalize(points: np.ndarray, yaw_canonical: bool = True) -> tuple[np.nda
     r = float(np.sqrt((p ** 2).sum(axis=1).max())) if p.shape[0] else 0.0
     scale = r if r > 1e-9 else 1.0
     return (p / scale).astype(np.float32), math.log(max(r, 1e-4))
+
+
+def canonicalize_batch(points: np.ndarray, yaw_canonical: bool = True) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`canonicalize` of B objects of K points each, float (B, K, 3) -> (float32 (B, K, 3), (B,) log radius)."""
+    p = points.astype(np.float64)
+    p = p - p.mean(axis=1, keepdims=True)
+    if yaw_canonical and p.shape[1] >= 2:
+        xy = p[..., :2]
+        cov = np.matmul(xy.transpose(0, 2, 1), xy) / p.shape[1]
+        _, evecs = np.linalg.eigh(cov)
+        axis = evecs[:, :, 1]  # (B, 2) principal horizontal direction
+        proj = np.matmul(xy, axis[:, :, None])[..., 0]
+        axis = np.where(((proj ** 3).sum(axis=1) < 0)[:, None], -axis, axis)
+        c, s = axis[:, 0:1], axis[:, 1:2]
+        x, y = xy[..., 0], xy[..., 1]
+        p = np.stack([c * x + s * y, -s * x + c * y, p[..., 2]], axis=-1)
+    r = np.sqrt((p ** 2).sum(axis=2).max(axis=1)) if p.shape[1] else np.zeros(p.shape[0])
+    scale = np.where(r > 1e-9, r, 1.0)
+    return (p / scale[:, None, None]).astype(np.float32), np.log(np.maximum(r, 1e-4))
+
+
+def point_features_batch(points: np.ndarray, colors: np.ndarray | None, yaw_canonical: bool = True
+                         ) -> tuple[np.ndarray, np.ndarray]:
+    """PointNet inputs of B sampled objects: points (B, K, 3), colours uint8 (B, K, 3) or None ->
+    (float32 (B, K, 7), (B,) log radius); see :func:`point_features`."""
+    xyz, log_r = canonicalize_batch(points, yaw_canonical)
+    feat = np.zeros(xyz.shape[:2] + (POINT_CHANNELS,), dtype=np.float32)
+    feat[..., :3] = xyz
+    if colors is not None:
+        feat[..., 3:6] = colors.astype(np.float32) / 255.0
+        feat[..., 6] = 1.0
+    return feat, log_r
 
 
 def point_features(points: np.ndarray, colors: np.ndarray | None, k: int, presample: int = 8192,

@@ -100,6 +100,10 @@ class TextEncoder:
             for t, v in zip(texts, vectors):
                 self._put(t, np.asarray(v, dtype=np.float32))
 
+    def clear(self) -> None:
+        """Forget every cached string embedding (the model stays loaded)."""
+        self._cache.clear()
+
     def __len__(self) -> int:
         return len(self._cache)
 
