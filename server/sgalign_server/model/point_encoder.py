@@ -99,32 +99,45 @@ def sample_mesh_surface(vertices: np.ndarray, faces: np.ndarray, k: int) -> np.n
 def sample_mesh_surfaces(meshes: list[tuple[np.ndarray, np.ndarray]], k: int) -> np.ndarray:
     """:func:`sample_mesh_surface` of several (vertices, faces) meshes at once: float32 (B, k, 3).
 
-    The same draws as the one-mesh function (each mesh's generator is seeded by its face count and
-    consumed in the same order), with the per-point arithmetic done for all meshes together."""
+    The same draws and the same float64 arithmetic as the one-mesh function (each mesh's generator
+    is seeded by its face count and consumed in the same order), so the samples are identical; the
+    per-face and per-point work is done for all meshes together."""
     out = np.empty((len(meshes), k, 3), dtype=np.float32)
-    tris, us, ws, rows = [], [], [], []
-    for b, (vertices, faces) in enumerate(meshes):
-        v = vertices.astype(np.float64)
-        if faces.shape[0] == 0:
-            out[b] = v[np.resize(np.arange(v.shape[0]), k)]
-            continue
-        tri = v[faces]
-        area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
-        total = area.sum()
+    with_faces = [b for b, (_, faces) in enumerate(meshes) if faces.shape[0] > 0]
+    for b in sorted(set(range(len(meshes))) - set(with_faces)):
+        v = meshes[b][0].astype(np.float64)
+        out[b] = v[np.resize(np.arange(v.shape[0]), k)]
+    if not with_faces:
+        return out
+    v_off = np.cumsum([0] + [meshes[b][0].shape[0] for b in with_faces])
+    f_off = np.cumsum([0] + [meshes[b][1].shape[0] for b in with_faces])
+    verts = np.concatenate([meshes[b][0] for b in with_faces]).astype(np.float64)
+    faces = np.concatenate([meshes[b][1].astype(np.int64) + v_off[r] for r, b in enumerate(with_faces)])
+    corner = verts[faces[:, 0]]
+    e1, e2 = verts[faces[:, 1]] - corner, verts[faces[:, 2]] - corner
+    area = 0.5 * np.linalg.norm(np.cross(e1, e2), axis=1)
+    picks, us, ws, rows = [], [], [], []
+    for r, b in enumerate(with_faces):
+        a = area[f_off[r]:f_off[r + 1]]
+        total = a.sum()
         if not np.isfinite(total) or total <= 0:
+            v = meshes[b][0].astype(np.float64)
             out[b] = v[np.resize(np.arange(v.shape[0]), k)]
             continue
-        rng = np.random.default_rng(faces.shape[0])
-        cdf = (area / total).cumsum()  # what Generator.choice(p=...) does, so the draws are identical
+        rng = np.random.default_rng(int(f_off[r + 1] - f_off[r]))
+        cdf = (a / total).cumsum()  # what Generator.choice(p=...) does, so the draws are identical
         cdf /= cdf[-1]
-        f = cdf.searchsorted(rng.random(k), side="right")
-        tris.append(tri[f]), us.append(rng.random(k)), ws.append(rng.random(k)), rows.append(b)
+        picks.append(cdf.searchsorted(rng.random(k), side="right") + f_off[r])
+        us.append(rng.random(k)), ws.append(rng.random(k)), rows.append(b)
     if rows:
-        t, u, w = np.stack(tris), np.stack(us), np.stack(ws)  # (B', k, 3, 3), (B', k)
+        f = np.stack(picks)  # (B', k) rows of the concatenated faces
+        u, w = np.stack(us), np.stack(ws)
         flip = u + w > 1
-        u[flip], w[flip] = 1 - u[flip], 1 - w[flip]
-        e1, e2 = t[:, :, 1] - t[:, :, 0], t[:, :, 2] - t[:, :, 0]
-        out[rows] = t[:, :, 0] + u[..., None] * e1 + w[..., None] * e2
+        u, w = np.where(flip, 1 - u, u), np.where(flip, 1 - w, w)
+        pts = corner[f]
+        pts += u[..., None] * e1[f]
+        pts += w[..., None] * e2[f]
+        out[rows] = pts
     return out
 
 
@@ -150,20 +163,22 @@ def canonicalize(points: np.ndarray, yaw_canonical: bool = True) -> tuple[np.nda
 def canonicalize_batch(points: np.ndarray, yaw_canonical: bool = True) -> tuple[np.ndarray, np.ndarray]:
     """:func:`canonicalize` of B objects of K points each, float (B, K, 3) -> (float32 (B, K, 3), (B,) log radius)."""
     p = points.astype(np.float64)
-    p = p - p.mean(axis=1, keepdims=True)
+    p -= p.mean(axis=1, keepdims=True)
     if yaw_canonical and p.shape[1] >= 2:
+        x, y = p[..., 0], p[..., 1]
         xy = p[..., :2]
         cov = np.matmul(xy.transpose(0, 2, 1), xy) / p.shape[1]
         _, evecs = np.linalg.eigh(cov)
         axis = evecs[:, :, 1]  # (B, 2) principal horizontal direction
         proj = np.matmul(xy, axis[:, :, None])[..., 0]
-        axis = np.where(((proj ** 3).sum(axis=1) < 0)[:, None], -axis, axis)
+        axis = np.where(((proj * proj * proj).sum(axis=1) < 0)[:, None], -axis, axis)
         c, s = axis[:, 0:1], axis[:, 1:2]
-        x, y = xy[..., 0], xy[..., 1]
-        p = np.stack([c * x + s * y, -s * x + c * y, p[..., 2]], axis=-1)
-    r = np.sqrt((p ** 2).sum(axis=2).max(axis=1)) if p.shape[1] else np.zeros(p.shape[0])
+        rx, ry = c * x + s * y, -s * x + c * y
+        p[..., 0], p[..., 1] = rx, ry
+    r = np.sqrt(np.einsum("bki,bki->bk", p, p).max(axis=1)) if p.shape[1] else np.zeros(p.shape[0])
     scale = np.where(r > 1e-9, r, 1.0)
-    return (p / scale[:, None, None]).astype(np.float32), np.log(np.maximum(r, 1e-4))
+    p /= scale[:, None, None]
+    return p.astype(np.float32), np.log(np.maximum(r, 1e-4))
 
 
 def point_features_batch(points: np.ndarray, colors: np.ndarray | None, yaw_canonical: bool = True
