@@ -193,3 +193,13 @@ def test_batched_canonicalisation_equals_one_object_at_a_time():
     colors = np.full((4, 128, 3), 255, np.uint8)
     feat, _ = point_features_batch(clouds, colors)
     assert feat.shape == (4, 128, 7) and np.all(feat[..., 3:] == 1.0)
+
+
+def test_pointnet_inference_path_equals_the_training_path():
+    torch.manual_seed(0)
+    net = PointNet((32, 64)).eval()
+    x, lr = torch.randn(5, 300, 7), torch.randn(5)
+    with_grad = net(x, lr)  # autograd on: the plain Sequential + max
+    with torch.no_grad():
+        fast = net(x, lr)  # bias after the max, ReLU in place
+    assert torch.allclose(with_grad, fast, atol=1e-6)

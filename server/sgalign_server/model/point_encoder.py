@@ -238,6 +238,20 @@ class PointNet(nn.Module):
     def forward(self, points: torch.Tensor, log_radius: torch.Tensor) -> torch.Tensor:
         if points.shape[0] == 0:
             return points.new_zeros((0, self.out_dim))
-        h = self.mlp(points)  # (B, K, W)
-        pooled = h.max(dim=1).values  # (B, W)
+        if torch.is_grad_enabled():
+            pooled = self.mlp(points).amax(dim=1)  # (B, K, W) -> (B, W)
+        else:
+            pooled = self._pooled_inference(points)
         return torch.cat([pooled, log_radius[:, None]], dim=1)  # (B, W + 1)
+
+    def _pooled_inference(self, points: torch.Tensor) -> torch.Tensor:
+        """The same max-pooled features with less memory traffic (inference only): ReLU in place,
+        and the last layer's bias added after the max (max_k(x_k + b) = max_k(x_k) + b exactly,
+        rounding included, since adding b is monotonic), so the largest activation tensor is
+        written once by a plain matrix product."""
+        layers = list(self.mlp)
+        h = points
+        for layer in layers[:-1]:
+            h = torch.relu_(h) if isinstance(layer, nn.ReLU) else layer(h)
+        last: nn.Linear = layers[-1]  # type: ignore[assignment]
+        return torch.matmul(h, last.weight.t()).amax(dim=1) + last.bias
