@@ -334,7 +334,7 @@ def train(cfg: TrainConfig, out: Path, *, data_root: Path | None = None, resume:
     train_pairs, val_sets = build_pair_sets(cfg, root)
     log.info("data: %d training pairs, validation %s (%.1f s)", len(train_pairs),
              {k: len(v) for k, v in val_sets.items()}, time.perf_counter() - t0)
-    text = TextEncoder(device="cpu", cache_size=1 << 30)
+    text = TextEncoder(device="cpu", cache_size=1 << 30, precision="fp32")  # the disk cache holds fp32 vectors
     all_pairs = list(train_pairs) + [p for v in val_sets.values() for p in v]
     table = embed_all_strings(all_pairs, text, default_cache_dir() / "text" / f"{text_model_id()}.npz")
     t0 = time.perf_counter()

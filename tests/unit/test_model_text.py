@@ -50,3 +50,14 @@ def test_disk_cache_round_trip(tmp_path):
     texts, back = load_disk_cache(tmp_path / "c.npz")
     assert texts == ["a chair", "ein Stuhl"] and np.array_equal(back, vecs)
     assert load_disk_cache(tmp_path / "missing.npz")[0] == []
+
+
+def test_bf16_precision_stays_close_to_fp32(text):
+    from sgalign_server.model.text_encoder import TextEncoder
+
+    strings = ["a brown wooden chair next to the table", "the lamp on the desk", "a white wall"]
+    fast = TextEncoder(precision="bf16")
+    cos = (fast.embed(strings) * text.embed(strings)).sum(axis=1)
+    assert np.all(cos > 0.999)
+    with pytest.raises(ValueError, match="precision"):
+        TextEncoder(precision="int4")

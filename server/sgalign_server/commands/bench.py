@@ -26,6 +26,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--threads", type=int, default=2, help="encode: torch threads (default %(default)s)")
     p.add_argument("--points", type=int, default=512, help="encode: points per object (default %(default)s)")
     p.add_argument("--modalities", nargs="+", help="encode: modality sets, e.g. P P+M+S (default: all rows)")
+    p.add_argument("--text-precision", choices=("fp32", "bf16"), default=None,
+                   help="encode: text encoder precision (default: $SGALIGN_TEXT_PRECISION or fp32)")
     p.add_argument("--json", type=Path, help="encode: write the rows here")
     p.add_argument("args", nargs="*", help="arguments passed to a benchmarks/ script, after --, e.g. "
                                          "`sgalign-server bench upload -- --uploads 200`")
@@ -53,9 +55,11 @@ def run(args: argparse.Namespace) -> int:
     from sgalign_server.model.encoder import load_encoder
 
     enc = load_encoder(args.model)
+    if args.text_precision:
+        enc.text.precision = args.text_precision
     console = Console()
     console.print(f"encoder {enc.name} {enc.version}: 30-node fragment, {args.points} points per object, "
-                  f"{args.threads} threads, median of {args.runs}")
+                  f"{args.threads} threads, text {enc.text.precision}, median of {args.runs}")
     rows = run_benchmark(enc, tuple(args.modalities or MODALITY_SETS), runs=args.runs, threads=args.threads,
                          points=args.points, progress=lambda r: console.print(
                              f"  {r.modalities:>10} {r.cache}: {r.median_ms:.1f} ms", highlight=False))
@@ -69,5 +73,6 @@ def run(args: argparse.Namespace) -> int:
     if args.json is not None:
         args.json.write_text(json.dumps({"model": {"name": enc.name, "version": enc.version}, "threads": args.threads,
                                          "points": args.points, "runs": args.runs,
+                                         "text_precision": enc.text.precision,
                                          "rows": [r.__dict__ for r in rows]}, indent=2) + "\n")
     return 0

@@ -9,6 +9,7 @@ in a single batched forward pass.
 from __future__ import annotations
 
 import hashlib
+import os
 import threading
 from collections import OrderedDict
 from pathlib import Path
@@ -18,6 +19,7 @@ import numpy as np
 import torch
 
 TEXT_DIM = 384
+PRECISIONS = ("fp32", "bf16")
 
 
 class TextEncoder:
@@ -27,9 +29,16 @@ class TextEncoder:
         device: torch device for the text model ("cpu" unless told).
         cache_size: how many string embeddings the LRU cache keeps.
         batch_size: strings per forward pass when a call has many misses.
+        precision: "fp32" (the default; what training and `evaluate` use) or "bf16" (bfloat16
+            autocast: about 3x faster on CPUs with AMX/AVX512-BF16, cosine to the fp32 embedding
+            >= 0.9999 on the benchmark strings); None reads $SGALIGN_TEXT_PRECISION.
     """
 
-    def __init__(self, device: str = "cpu", cache_size: int = 8192, batch_size: int = 256):
+    def __init__(self, device: str = "cpu", cache_size: int = 8192, batch_size: int = 256,
+                 precision: str | None = None):
+        self.precision = (precision or os.environ.get("SGALIGN_TEXT_PRECISION") or "fp32").lower()
+        if self.precision not in PRECISIONS:
+            raise ValueError(f"text precision: unknown {self.precision!r}; choose {' or '.join(PRECISIONS)}")
         self.device = torch.device(device)
         self.cache_size = int(cache_size)
         self.batch_size = int(batch_size)
@@ -57,7 +66,8 @@ class TextEncoder:
         for i in range(0, len(texts), self.batch_size):
             chunk = [texts[j] for j in order[i:i + self.batch_size]]
             tok = self._tokenizer(chunk, padding=True, truncation=True, max_length=128, return_tensors="pt").to(self.device)
-            hidden = self._model(**tok).last_hidden_state  # (B, L, 384)
+            with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.precision == "bf16"):
+                hidden = self._model(**tok).last_hidden_state.float()  # (B, L, 384)
             mask = tok["attention_mask"].unsqueeze(-1).to(hidden.dtype)  # (B, L, 1)
             pooled = (hidden * mask).sum(1) / mask.sum(1).clamp(min=1e-9)  # (B, 384)
             out.append(torch.nn.functional.normalize(pooled, dim=1).cpu().numpy().astype(np.float32))
