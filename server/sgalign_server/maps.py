@@ -109,16 +109,25 @@ class Maps:
             if existing is not None:
                 return self._replay(existing, digest)
         vectors = self._encode(fragment)
-        try:  # group-committed with concurrent uploads; returns once its transaction committed
-            stored = self.store.add_fragment(fragment, vectors, self.model_version, digest)
-        except DuplicateKey as dup:  # a concurrent upload with the same key won the race
-            return self._replay(dup.existing, digest)
-        self.index.sync(self.store)
-        self._remember(_Loaded(stored, fragment, vectors, _centroids(fragment), tuple(n.points for n in fragment.nodes)))
-        overlaps = self._summary(stored, fragment, vectors)
-        with map_lock(self.store, stored.map_id), self._merging(stored.fragment_id):  # across processes
-            self._follow_other_processes()
-            pose = self.merger.add(stored, fragment, vectors)
+        with contextlib.ExitStack() as pending:
+            # The fragment is marked as this process's, awaiting its merge, from INSIDE its store
+            # transaction: a change-log reader (the follower thread, or another upload's poll
+            # below) that saw it committed before the mark took it for another process's write
+            # and dropped the map's merge state, to be rebuilt from scratch by the next merge.
+            def mark(s: StoredFragment) -> None:
+                pending.enter_context(self._merging(s.fragment_id))
+
+            try:  # group-committed with concurrent uploads; returns once its transaction committed
+                stored = self.store.add_fragment(fragment, vectors, self.model_version, digest, before_commit=mark)
+            except DuplicateKey as dup:  # a concurrent upload with the same key won the race
+                return self._replay(dup.existing, digest)
+            self.index.sync(self.store)
+            self._remember(_Loaded(stored, fragment, vectors, _centroids(fragment),
+                                   tuple(n.points for n in fragment.nodes)))
+            overlaps = self._summary(stored, fragment, vectors)
+            with map_lock(self.store, stored.map_id):  # across processes
+                self._follow_other_processes()
+                pose = self.merger.add(stored, fragment, vectors)
         log.info("stored fragment %s (%d nodes) in map %r", stored.fragment_id, len(stored.node_ids), stored.map_id)
         return UploadResult(stored, True, overlaps, pose)
 

@@ -263,3 +263,25 @@ def test_group_commit_off_is_one_transaction_per_call(tmp_path):
         assert store.get_fragment(a.fragment_id)[0] == a and D == 16
     finally:
         store.close()
+
+
+def test_before_commit_runs_inside_the_transaction(store):
+    """add_fragment's hook sees the fragment's ids while no other connection sees it committed yet."""
+    rng = np.random.default_rng(15)
+    seen: list[tuple] = []
+
+    def hook(stored) -> None:  # noqa: ANN001
+        seen.append((stored, store.find_by_key("lab", "hooked"), store.last_seq()))
+
+    stored = store.add_fragment(full_fragment(rng, key="hooked"), vectors(rng, 4), "v1", "x", before_commit=hook)
+    assert len(seen) == 1
+    in_hook, visible, seq = seen[0]
+    assert in_hook == stored and visible is None and seq == stored.seq - 1
+    assert store.find_by_key("lab", "hooked") == stored
+
+    def refuse(_stored) -> None:  # noqa: ANN001
+        raise RuntimeError("no")
+
+    with pytest.raises(RuntimeError, match="no"):
+        store.add_fragment(full_fragment(rng, key="refused"), vectors(rng, 4), "v1", "x", before_commit=refuse)
+    assert store.find_by_key("lab", "refused") is None and store.last_seq() == stored.seq

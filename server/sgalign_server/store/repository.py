@@ -28,7 +28,7 @@ import threading
 import time
 from contextlib import contextmanager
 from dataclasses import dataclass
-from typing import Iterator, Sequence
+from typing import Callable, Iterator, Sequence
 
 import numpy as np
 from sqlalchemy import Engine, bindparam, delete, func, insert, select, update
@@ -91,6 +91,7 @@ class _Insert:
     vectors: np.ndarray
     model_version: str
     content_hash: str
+    before_commit: Callable[[StoredFragment], None] | None = None
 
 
 def _check_vectors(vectors: np.ndarray, num_nodes: int) -> np.ndarray:
@@ -177,15 +178,22 @@ class Store:
 
     # -- writes ------------------------------------------------------------------------------
     def add_fragment(self, fragment: Fragment, embeddings: np.ndarray, model_version: str,
-                     content_hash: str) -> StoredFragment:
+                     content_hash: str, *, before_commit: Callable[[StoredFragment], None] | None = None,
+                     ) -> StoredFragment:
         """Store a fragment with its embeddings float32 (len(nodes), D), committed before it returns.
 
         Concurrent calls are group-committed (see group_commit.py): several fragments may share
         one transaction, each caller released only after the commit that holds its rows.
         Raises DuplicateKey when ``fragment.key`` is non-empty and already stored in its map
         (also when an earlier fragment of the same transaction took the key).
+
+        ``before_commit(stored)`` runs inside the transaction, once the fragment's ids are known and
+        before the commit, so the caller can note its own write before a reader of the change log
+        (another thread of this process) can see it committed. It runs again if the transaction is
+        retried, and a fragment it was called for exists only if this call returns it.
         """
-        item = _Insert(fragment, _check_vectors(embeddings, len(fragment.nodes)), model_version, content_hash)
+        item = _Insert(fragment, _check_vectors(embeddings, len(fragment.nodes)), model_version, content_hash,
+                       before_commit)
         if self._group is None:
             outcome = self._insert_batch([item], strict=False)[0]
             if isinstance(outcome, DuplicateKey):
@@ -323,6 +331,8 @@ class Store:
                     node_keys=tuple(n.id for n in f.nodes), seq=q, created_at=now,
                     model_version=items[i].model_version, num_edges=len(f.edges),
                 )
+                if items[i].before_commit is not None:
+                    items[i].before_commit(out[i])
         for i, o in enumerate(out):  # a key repeated within the batch: against the item that stored it
             if isinstance(o, int):
                 out[i] = self._duplicate(out[-o - 1], items[i], strict)  # type: ignore[arg-type]

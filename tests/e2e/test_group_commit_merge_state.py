@@ -1,0 +1,51 @@
+"""Concurrent uploads into one map keep the map's merge state: a fragment this process committed
+and has not merged yet is never mistaken for another replica's write (which drops the state and
+makes the next merge rebuild the whole map from the store)."""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+
+from sgalign_client.client import MapClient
+
+from map_fixtures import make_fragment, make_room, running_server, sqlite_settings
+
+
+def test_own_committed_uploads_do_not_drop_the_merge_state(tmp_path, baseline_encoder, caplog) -> None:  # noqa: ANN001
+    settings = sqlite_settings(tmp_path / "data", workers=8, follow_interval_s=0.05)
+    room = make_room(70, n=12, points=16)
+    caplog.set_level(logging.INFO, logger="sgalign_server.index.follower")
+    with running_server(settings, baseline_encoder) as r:
+        maps = r.server.maps
+        assert r.server.follower is not None and maps.merge_watcher is not None
+        r.client.upload(make_fragment(room, range(0, 8), session="first", key="first", seed=1))
+        entry = maps.merger._entry("lab")
+        summary = maps._summary
+
+        def slow_summary(*args, **kwargs):  # noqa: ANN002, ANN003, ANN202 - widens commit -> merge
+            time.sleep(0.2)  # four follower polls while the fragment is committed but not merged
+            return summary(*args, **kwargs)
+
+        maps._summary = slow_summary
+        errors: list[BaseException] = []
+
+        def upload(c: int) -> None:
+            try:
+                with MapClient(r.target, timeout=60) as client:
+                    client.upload(make_fragment(room, range(c % 5, c % 5 + 7), session=f"robot{c}", key=f"k{c}",
+                                                seed=10 + c))
+            except BaseException as exc:  # noqa: BLE001 - reported below
+                errors.append(exc)
+
+        threads = [threading.Thread(target=upload, args=(c,)) for c in range(6)]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join(timeout=120)
+        assert not errors, errors
+        dropped = [rec.getMessage() for rec in caplog.records if "changed by another process" in rec.getMessage()]
+        assert dropped == []
+        assert maps.merger._entry("lab") is entry  # never rebuilt
+        assert len(entry.stored) == 7 and not maps.merge_watcher.pending
