@@ -116,6 +116,7 @@ def test_switch_to_ivf_above_threshold_keeps_recall():
     for start in range(0, n, 1_000):
         index.add("big", ids[start:start + 1_000], vecs[start:start + 1_000])
     index.add("small", ids[:50] + 1, vecs[:50])
+    assert index.wait_for_retraining(60)  # the switch to IVF trains in the background
     assert index.kind("big") == "ivf" and index.kind("small") == "exact" and len(index) == n + 50
     q = clustered(np.random.default_rng(4), 100)
     _, got = index.search(q, 10, map_ids=["big"])
@@ -144,6 +145,7 @@ def test_snapshot_round_trip_and_corruption(tmp_path):
     index = FaissIndex(D, exact_max=1_000, model_version="v7")
     index.add("big", np.arange(2_500), clustered(rng, 2_500))
     index.add("small", np.arange(5_000, 5_100), unit(rng, 100))
+    assert index.wait_for_retraining(60)
     index.applied_seq = 42
     path = tmp_path / "index.snapshot"
     index.save(path)
@@ -197,6 +199,7 @@ def test_concurrent_searches_while_writing():
     for start in range(0, 1_000, 100):  # crosses exact_max: the switch to IVF happens mid-search
         index.add("m", np.arange(1_000 + start, 1_100 + start), extra[start:start + 100])
         index.remove("m", np.arange(start // 10, start // 10 + 5))
+    assert index.wait_for_retraining(60)  # the background retrain swaps in while searches run
     stop.set()
     for t in threads:
         t.join()
@@ -213,7 +216,7 @@ def test_ivf_scans_codes_but_returns_exact_similarities_and_keeps_them_in_step(t
     ids = np.arange(4_000, dtype=np.int64) + 10
     index = FaissIndex(D, exact_max=1_000, nprobe=16)
     index.add("m", ids[:3_000], vecs[:3_000])
-    assert index.kind("m") == "ivf"
+    assert index.wait_for_retraining(60) and index.kind("m") == "ivf"
     index.add("m", ids[3_000:], vecs[3_000:])  # after training: encoded into the codes as well
     q = clustered(np.random.default_rng(9), 50)
     sims, got = index.search(q, 10, map_ids=["m"])
@@ -264,3 +267,39 @@ def test_search_sets_faiss_threads_in_the_calling_thread():
     finally:
         faiss.omp_set_num_threads(before)
     assert seen == {"captured": 1, "alone": 2}
+
+
+def test_writes_during_a_background_retrain_are_replayed_into_the_new_shard():
+    """The switch to IVF trains off the lock: meanwhile the old shard serves exact results and
+    takes adds, upserts and removes, and the new shard holds exactly the same vectors after it."""
+    rng = np.random.default_rng(12)
+    vecs = clustered(rng, 2_000)
+    ids = np.arange(2_000, dtype=np.int64)
+    index = FaissIndex(D, exact_max=1_000, nprobe=64)
+    trained, swap = threading.Event(), threading.Event()
+
+    def hold() -> None:
+        trained.set()
+        assert swap.wait(60)
+
+    index._before_swap = hold
+    index.add("m", ids[:1_500], vecs[:1_500])  # above exact_max: the retrain starts
+    assert trained.wait(60)
+    assert index.kind("m") == "exact" and index.retraining() == ["m"]
+    index.add("m", ids[1_500:], vecs[1_500:])
+    index.remove("m", ids[:100])
+    moved = clustered(rng, 10)
+    index.add("m", ids[200:210], moved)  # upsert of vectors the retrain copied
+    want_vecs = vecs.copy()
+    want_vecs[200:210] = moved
+    q = clustered(np.random.default_rng(13), 5)
+    assert_same_neighbours(index.search(q, 10, map_ids=["m"]), brute_force(q, ids[100:], want_vecs[100:], 10))
+    swap.set()
+    assert index.wait_for_retraining(60)
+    assert index.kind("m") == "ivf" and index.retraining() == [] and index.count("m") == 1_900
+    got_ids, got_vecs = index.contents("m")
+    np.testing.assert_array_equal(got_ids, ids[100:])
+    np.testing.assert_allclose(got_vecs, want_vecs[100:], atol=1e-6)
+    sims, found = index.search(moved[:3], 1, map_ids=["m"])
+    np.testing.assert_array_equal(found[:, 0], ids[200:203])
+    np.testing.assert_allclose(sims[:, 0], 1.0, atol=1e-5)

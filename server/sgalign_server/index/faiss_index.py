@@ -6,6 +6,13 @@ Concurrency: searches hold the read side of a readers-writer lock and run in par
 releases the GIL while searching); add/remove/rebuild hold the write side. ``sync`` is further
 serialised by its own lock so two callers never replay the same changes at once.
 
+Retraining (exact -> IVF above ``exact_max``, or an IVF grown 4x since it was trained) runs in a
+background thread by default: the shard's vectors are copied under the write lock, the new IVF
+is trained and filled without any lock while the old shard keeps serving (and taking writes,
+which are also journaled), then the journal is replayed into the new shard and it is swapped in
+under the write lock. Training a 1M-vector map takes minutes; done inline it would block every
+search and upload of the process for that long.
+
 Threads: OpenMP's thread count is a per-thread setting (``omp_set_num_threads`` in the main thread
 leaves every other thread at the process default, all cores), so each search sets it in the
 thread that runs it: ``threads`` while other searches are in flight, ``idle_threads`` when it is
@@ -59,10 +66,12 @@ class FaissIndex:
         threads: OpenMP threads per search while other searches run; None = the constructing
             thread's current setting (``faiss.omp_set_num_threads`` before building the index).
         idle_threads: threads for a search that runs alone; None = ``threads``.
+        background_retrain: retrain in a background thread (False: inline, under the write lock).
     """
 
     def __init__(self, dim: int, *, exact_max: int = 50_000, nlist: int | None = None, nprobe: int = 16,
-                 model_version: str = "", threads: int | None = None, idle_threads: int | None = None):
+                 model_version: str = "", threads: int | None = None, idle_threads: int | None = None,
+                 background_retrain: bool = True):
         if dim <= 0:
             raise ValueError(f"dim: must be positive, got {dim}")
         self.threads = max(1, int(threads if threads is not None else faiss.omp_get_max_threads()))
@@ -79,6 +88,10 @@ class FaissIndex:
         self._shards: dict[str, Shard] = {}
         self._lock = ReadWriteLock()
         self._sync_lock = threading.Lock()
+        self.background_retrain = bool(background_retrain)
+        self._journals: dict[str, list] = {}  # map id -> writes made while its retrain runs
+        self._retrains: dict[str, threading.Thread] = {}
+        self._before_swap = None  # tests: called by a retrain thread before it takes the write lock
 
     # -- writes ------------------------------------------------------------------------------
     def add(self, map_id: str, node_ids: np.ndarray, vectors: np.ndarray) -> None:
@@ -89,7 +102,11 @@ class FaissIndex:
             return
         with self._lock.write():
             shard = self._shards.setdefault(map_id, Shard(self.dim))
-            shard.add(ids, vecs, exact_max=self.exact_max, nlist=self.nlist)
+            shard.add(ids, vecs, exact_max=self.exact_max, nlist=self.nlist, retrain=not self.background_retrain)
+            if map_id in self._journals:
+                self._journals[map_id].append(("add", ids, vecs))
+            elif self.background_retrain and shard.needs_retrain(self.exact_max):
+                self._start_retrain(map_id, shard)
 
     def remove(self, map_id: str, node_ids: np.ndarray) -> None:
         """Remove ids from ``map_id`` (absent ids are ignored)."""
@@ -99,8 +116,70 @@ class FaissIndex:
             if shard is None:
                 return
             shard.remove(ids)
+            if map_id in self._journals:
+                self._journals[map_id].append(("remove", ids, None))
             if not shard.ntotal:
                 del self._shards[map_id]
+
+    # -- background retraining ---------------------------------------------------------------
+    def _start_retrain(self, map_id: str, shard: Shard) -> None:
+        """Under the write lock: copy the shard's vectors, start the journal, start the thread."""
+        ids, vecs = shard.contents()
+        journal: list = []
+        self._journals[map_id] = journal
+        thread = threading.Thread(target=self._retrain, args=(map_id, shard, ids, vecs, journal),
+                                  name=f"index-retrain-{map_id}", daemon=True)
+        self._retrains[map_id] = thread
+        thread.start()
+
+    def _retrain(self, map_id: str, shard: Shard, ids: np.ndarray, vecs: np.ndarray, journal: list) -> None:
+        start = time.perf_counter()
+        fresh = None
+        try:
+            faiss.omp_set_num_threads(self.threads)  # this thread only: leave the other cores to requests
+            fresh = Shard(self.dim)
+            fresh.build(ids, vecs, exact_max=self.exact_max, nlist=self.nlist)
+            del ids, vecs
+            if self._before_swap is not None:
+                self._before_swap()
+        except Exception:  # noqa: BLE001 - logged; the old shard keeps serving, the next add retries
+            log.exception("background retrain of map %r failed", map_id)
+            fresh = None
+        with self._lock.write():
+            if self._journals.get(map_id) is journal:
+                del self._journals[map_id]
+                self._retrains.pop(map_id, None)
+            if fresh is None or self._shards.get(map_id) is not shard:
+                return  # failed, or the map was emptied or the index rebuilt meanwhile
+            for op, op_ids, op_vecs in journal:
+                if op == "add":
+                    fresh.add(op_ids, op_vecs, exact_max=self.exact_max, nlist=self.nlist, retrain=False)
+                else:
+                    fresh.remove(op_ids)
+            fresh.max_id = max(fresh.max_id, shard.max_id)
+            self._shards[map_id] = fresh
+            log.info("map %r retrained in the background: %s, %d vectors (%d writes replayed), %.1f s", map_id,
+                     f"IVF{fresh.nlist}" if fresh.trained_on else "exact", fresh.ntotal, len(journal),
+                     time.perf_counter() - start)
+
+    def wait_for_retraining(self, timeout: float | None = None) -> bool:
+        """Wait until no background retrain runs (one that starts meanwhile is waited for too);
+        False when ``timeout`` seconds passed first."""
+        deadline = None if timeout is None else time.monotonic() + timeout
+        while True:
+            with self._lock.read():
+                threads = list(self._retrains.values())
+            if not threads:
+                return True
+            for thread in threads:
+                thread.join(None if deadline is None else max(0.0, deadline - time.monotonic()))
+                if thread.is_alive():
+                    return False
+
+    def retraining(self) -> list[str]:
+        """Maps whose background retrain is running."""
+        with self._lock.read():
+            return sorted(self._journals)
 
     # -- reads -------------------------------------------------------------------------------
     def search(self, queries: np.ndarray, k: int, *, map_ids: Sequence[str],
@@ -324,6 +403,11 @@ class FaissIndex:
         if options.get("idle_threads") is not None:
             index.idle_threads = max(1, int(options["idle_threads"]))
         replayed = index.sync(store)
+        if index.background_retrain:  # e.g. a snapshot of an exact shard above a lower exact_max
+            with index._lock.write():
+                for map_id, shard in sorted(index._shards.items()):
+                    if map_id not in index._journals and shard.needs_retrain(index.exact_max):
+                        index._start_retrain(map_id, shard)
         log.info("index loaded from %s and replayed %d changes to seq %d: %d vectors, %.2f s",
                  path, replayed, index.applied_seq, len(index), time.perf_counter() - start)
         return index

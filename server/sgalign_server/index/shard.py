@@ -150,8 +150,15 @@ class Shard:
         else:
             self.index.remove_ids(faiss.IDSelectorBatch(len(ids), faiss.swig_ptr(ids)))
 
-    def add(self, ids: np.ndarray, vectors: np.ndarray, *, exact_max: int, nlist: int | None) -> None:
-        """Upsert; ``vectors`` already float32 L2-normalised. May switch exact -> IVF or retrain."""
+    def needs_retrain(self, exact_max: int) -> bool:
+        """Exact above ``exact_max``, or IVF grown past RETRAIN_GROWTH x what it was trained on."""
+        n = self.ntotal
+        return (not self.trained_on and n > exact_max) or bool(self.trained_on and n > RETRAIN_GROWTH * self.trained_on)
+
+    def add(self, ids: np.ndarray, vectors: np.ndarray, *, exact_max: int, nlist: int | None,
+            retrain: bool = True) -> None:
+        """Upsert; ``vectors`` already float32 L2-normalised. With ``retrain``, switches exact ->
+        IVF or retrains here when :meth:`needs_retrain` (else the caller does it elsewhere)."""
         if not len(ids):
             return
         if int(ids.min()) <= self.max_id:
@@ -160,8 +167,7 @@ class Shard:
         if self.trained_on:
             self._codes.add_with_ids(vectors, ids)  # same quantizer: the same list as the floats
         self.max_id = max(self.max_id, int(ids.max()))
-        n = self.ntotal
-        if (not self.trained_on and n > exact_max) or (self.trained_on and n > RETRAIN_GROWTH * self.trained_on):
+        if retrain and self.needs_retrain(exact_max):
             all_ids, all_vecs = self.contents()
             self.build(all_ids, all_vecs, exact_max=exact_max, nlist=nlist)
 
