@@ -10,9 +10,14 @@ Data: the clustered 512-d float32 unit vectors of benchmarks/bench_index.py (`ma
 Per system: durable insert throughput, latency of one 32-query batch and of single queries
 (p50/p99, top 10), recall@10 against exact numpy search, and bytes on disk.
 
-- ours: every 30 vectors one `Store.add_fragment` (its own committed SQLite transaction, WAL +
-  synchronous=FULL) followed by `FaissIndex.sync(store)`, i.e. what an upload does; the index
-  switches exact -> IVF at 50,000 vectors (nprobe 16). Also the index-only add (no store).
+- ours: 30-vector fragments into the store, committed (SQLite WAL + synchronous=FULL) before the
+  call returns, each call followed by `FaissIndex.sync(store)` (the index catches up, so what was
+  inserted is searchable): with --batch 30 one `Store.add_fragment` per fragment (what one upload
+  does), with a larger --batch one `Store.add_fragments` of --batch/30 fragments per call (group
+  commit: one transaction and fsync for all of them). The index switches exact -> IVF at 50,000
+  vectors, trained in the background (the insert goes on against the exact shard meanwhile;
+  `ivf_ready_s` is when the IVF was swapped in; --inline-retrain trains inside the insert
+  instead); queries are timed at each --nprobe. Also the index-only add (no store).
 - chroma: `PersistentClient` in a temp dir, one collection with cosine HNSW space, `add` in
   batches of --batch vectors.
 - milvus: `MilvusClient` on a local .db file (Milvus Lite), FLAT/IP index (what our Milvus backend
@@ -87,30 +92,44 @@ def measure_queries(search: SearchFn, batches: list[np.ndarray], singles: np.nda
             "recall@10": recall(np.concatenate(found), np.concatenate(exact_batches))}
 
 
-def run_ours(vectors: np.ndarray, workdir: Path, nprobe: int) -> tuple[dict, SearchFn]:
+def run_ours(vectors: np.ndarray, workdir: Path, nprobe: int, batch: int,
+             inline_retrain: bool = False) -> tuple[dict, SearchFn]:
     from sgalign_client.fragment import Box, Fragment, Node
     from sgalign_server.index import FaissIndex
     from sgalign_server.store import Store
 
     path = workdir / "ours"
     store = Store.open(Store.sqlite_url(path))
-    index = FaissIndex(DIM, exact_max=50_000, nprobe=nprobe, model_version="bench-v1")
-    node_ids = []
+    index = FaissIndex(DIM, exact_max=50_000, nprobe=nprobe, model_version="bench-v1", threads=1,
+                       background_retrain=not inline_retrain)
+    per_call = max(1, batch // FRAGMENT_NODES)
+    node_ids: list[int] = []
+    pending: list = []
     t = time.perf_counter()
     for i, start in enumerate(range(0, len(vectors), FRAGMENT_NODES)):
         chunk = vectors[start:start + FRAGMENT_NODES]
         nodes = tuple(Node(id=f"n{j}", box=Box(center=[j, 0.0, 0.0], size=[1.0, 1.0, 1.0])) for j in range(len(chunk)))
         frag = Fragment(nodes=nodes, map_id="bench", session=f"robot{i % 4}", key=f"f{i}")
-        node_ids.extend(store.add_fragment(frag, chunk, "bench-v1", f"h{i}").node_ids)
-        index.sync(store)
-    seconds = time.perf_counter() - t
+        if per_call == 1:
+            node_ids.extend(store.add_fragment(frag, chunk, "bench-v1", f"h{i}").node_ids)
+            index.sync(store)
+            continue
+        pending.append((frag, chunk, f"h{i}"))
+        if len(pending) == per_call or start + FRAGMENT_NODES >= len(vectors):
+            for stored in store.add_fragments(pending, "bench-v1"):  # committed on return
+                node_ids.extend(stored.node_ids)
+            pending.clear()
+            index.sync(store)
+    seconds = time.perf_counter() - t  # durable and searchable (exact until the IVF is swapped in)
+    index.wait_for_retraining()
+    ready_s = time.perf_counter() - t
     ids = np.array(node_ids, dtype=np.int64)
     assert len(index) == len(vectors)
     position = np.full(int(ids.max()) + 1, -1, dtype=np.int64)
     position[ids] = np.arange(len(ids))
 
     t = time.perf_counter()
-    index_only = FaissIndex(DIM, exact_max=50_000, nprobe=nprobe, model_version="bench-v1")
+    index_only = FaissIndex(DIM, exact_max=50_000, nprobe=nprobe, model_version="bench-v1", background_retrain=False)
     index_only.add("bench", ids, vectors)
     index_only_s = time.perf_counter() - t
     del index_only
@@ -120,19 +139,23 @@ def run_ours(vectors: np.ndarray, workdir: Path, nprobe: int) -> tuple[dict, Sea
         return np.where(found >= 0, position[np.maximum(found, 0)], -1)
 
     result = {"insert_s": round(seconds, 2), "insert_vectors_per_s": round(len(vectors) / seconds),
+              "batch": per_call * FRAGMENT_NODES, "fragments_per_transaction": per_call,
+              "ivf_ready_s": round(ready_s, 2), "ivf_ready_vectors_per_s": round(len(vectors) / ready_s),
               "index_only_add_s": round(index_only_s, 2),
               "index_only_vectors_per_s": round(len(vectors) / index_only_s),
-              "index": f"{index.kind('bench')} nlist {index._shards['bench'].nlist} nprobe {nprobe}",
+              "index": f"{index.kind('bench')} nlist {index._shards['bench'].nlist}",
               "disk_bytes": dir_bytes(path)}
+    search.index = index  # type: ignore[attr-defined] - main() times it at each nprobe
     return result, search
 
 
-def run_chroma(vectors: np.ndarray, workdir: Path, batch: int) -> tuple[dict, SearchFn]:
+def run_chroma(vectors: np.ndarray, workdir: Path, batch: int, ef: int | None) -> tuple[dict, SearchFn]:
     import chromadb
 
     path = workdir / "chroma"
     client = chromadb.PersistentClient(path=str(path))
-    collection = client.create_collection("bench", metadata={"hnsw:space": "cosine"}, embedding_function=None)
+    metadata = {"hnsw:space": "cosine", **({"hnsw:search_ef": ef} if ef else {})}
+    collection = client.create_collection("bench", metadata=metadata, embedding_function=None)
     batch = min(batch, client.get_max_batch_size())
     t = time.perf_counter()
     for start in range(0, len(vectors), batch):
@@ -146,7 +169,7 @@ def run_chroma(vectors: np.ndarray, workdir: Path, batch: int) -> tuple[dict, Se
         return np.array([[int(i) for i in row] + [-1] * (K - len(row)) for row in res["ids"]], dtype=np.int64)
 
     result = {"insert_s": round(seconds, 2), "insert_vectors_per_s": round(len(vectors) / seconds),
-              "batch": batch, "index": "hnsw cosine (Chroma defaults)", "chromadb": chromadb.__version__}
+              "batch": batch, "index": f"hnsw cosine (search_ef {ef or 'default'})", "chromadb": chromadb.__version__}
     return result, search
 
 
@@ -187,8 +210,13 @@ def main() -> None:
     parser.add_argument("--batches", type=int, default=20, help="32-query batches per system")
     parser.add_argument("--singles", type=int, default=100, help="single queries per system")
     parser.add_argument("--batch", type=int, default=1000, help="insert batch of Chroma and Milvus")
-    parser.add_argument("--nprobe", type=int, default=16)
+    parser.add_argument("--nprobe", type=int, nargs="+", default=[16], help="our IVF nprobe(s) to time")
     parser.add_argument("--threads", type=int, default=1, help="FAISS OpenMP threads (the server runs 1)")
+    parser.add_argument("--inline-retrain", action="store_true",
+                        help="ours: train the IVF inside the insert (under the write lock) instead of in the background")
+    parser.add_argument("--chroma-ef", type=int, default=None, help="Chroma hnsw:search_ef (default: Chroma's)")
+    parser.add_argument("--milvus-batches", type=int, default=None, help="fewer 32-query batches for Milvus Lite")
+    parser.add_argument("--milvus-singles", type=int, default=None, help="fewer single queries for Milvus Lite")
     parser.add_argument("--json", type=Path, default=None)
     args = parser.parse_args()
     import faiss
@@ -199,21 +227,32 @@ def main() -> None:
     batches = [make_queries(objects, rng, BATCH_QUERIES) for _ in range(args.batches)]
     singles = make_queries(objects, rng, args.singles)
     exact = [exact_top_k(vectors, q) for q in batches]
-    runners = {"ours": lambda w: run_ours(vectors, w, args.nprobe),
-               "chroma": lambda w: run_chroma(vectors, w, args.batch),
+    runners = {"ours": lambda w: run_ours(vectors, w, args.nprobe[0], args.batch, args.inline_retrain),
+               "chroma": lambda w: run_chroma(vectors, w, args.batch, args.chroma_ef),
                "milvus": lambda w: run_milvus(vectors, w, args.batch)}
     results = {}
     for name in args.systems:
         with tempfile.TemporaryDirectory(prefix=f"sgalign-vs-{name}-") as tmp:
             res, search = runners[name](Path(tmp))
-            res.update(measure_queries(search, batches, singles, exact))
+            res["load_average_1m_after_insert"] = round(os.getloadavg()[0], 2)
             res.setdefault("disk_bytes", dir_bytes(Path(tmp)))
+            if name == "ours":
+                for nprobe in args.nprobe:
+                    search.index.nprobe = nprobe  # type: ignore[attr-defined]
+                    res[f"nprobe{nprobe}"] = measure_queries(search, batches, singles, exact)
+            elif name == "milvus" and (args.milvus_batches or args.milvus_singles):
+                nb = args.milvus_batches or len(batches)
+                res["queries_capped"] = {"batches": nb, "singles": args.milvus_singles or len(singles)}
+                res.update(measure_queries(search, batches[:nb], singles[:args.milvus_singles or len(singles)],
+                                           exact[:nb]))
+            else:
+                res.update(measure_queries(search, batches, singles, exact))
             res["load_average_1m"] = round(os.getloadavg()[0], 2)
             del search
         results[name] = res
         print(json.dumps({"system": name, "n": args.n, **res}), flush=True)
     meta = {"n": args.n, "dim": DIM, "machine": f"{platform.machine()}, {os.cpu_count()} cpus",
-            "python": platform.python_version(), "faiss_threads": args.threads}
+            "python": platform.python_version(), "faiss_threads": args.threads, "argv": sys.argv[1:]}
     if args.json:
         args.json.write_text(json.dumps({"meta": meta, "results": results}, indent=2))
 
