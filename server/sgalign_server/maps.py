@@ -16,6 +16,7 @@ import contextlib
 import dataclasses
 import hashlib
 import logging
+import os
 import threading
 from collections import OrderedDict
 from dataclasses import dataclass
@@ -81,8 +82,17 @@ def _centroids(fragment: Fragment) -> np.ndarray:
 class Maps:
     """The use cases over one store, one index and one encoder (shared by all request threads)."""
 
-    def __init__(self, store: Store, index, encoder: FragmentEncoder, config: MapsConfig = MapsConfig()):
+    def __init__(self, store: Store, index, encoder: FragmentEncoder, config: MapsConfig = MapsConfig(), *,
+                 upload_compute: int | None = None):
         self.store, self.index, self.encoder, self.config = store, index, encoder, config
+        # The CPU-bound stages of an upload (encoder, overlap summary, merge) run at most
+        # ``upload_compute`` at a time (default: one per CPU, or $SGALIGN_UPLOAD_COMPUTE). More only
+        # time-slice one GIL and OpenBLAS: with 16 uploads computing at once on 2 cores the merge
+        # (serial per map) stretched 2-50x and throughput fell to 0.05-1.8 fragments/s, against
+        # 2.2 with 2 at a time (docs/BENCHMARKS.md, Upload). Store commits are outside it, so the
+        # uploads waiting here still share transactions (group commit).
+        self.upload_compute = _upload_compute(upload_compute)
+        self._compute = threading.BoundedSemaphore(self.upload_compute)
         self._cache: OrderedDict[int, _Loaded] = OrderedDict()
         self._cache_lock = threading.Lock()
         # SQLite has one writer at a time and its busy handler polls with growing sleeps, so
@@ -108,7 +118,8 @@ class Maps:
             existing = self.store.find_by_key(fragment.map_id, fragment.key)
             if existing is not None:
                 return self._replay(existing, digest)
-        vectors = self._encode(fragment)
+        with self._compute:
+            vectors = self._encode(fragment)
         with contextlib.ExitStack() as pending:
             # The fragment is marked as this process's, awaiting its merge, from INSIDE its store
             # transaction: a change-log reader (the follower thread, or another upload's poll
@@ -124,10 +135,12 @@ class Maps:
             self.index.sync(self.store)
             self._remember(_Loaded(stored, fragment, vectors, _centroids(fragment),
                                    tuple(n.points for n in fragment.nodes)))
-            overlaps = self._summary(stored, fragment, vectors)
+            with self._compute:
+                overlaps = self._summary(stored, fragment, vectors)
             with map_lock(self.store, stored.map_id):  # across processes
                 self._follow_other_processes()
-                pose = self.merger.add(stored, fragment, vectors)
+                with self._compute:  # taken inside the map lock, never the other way round
+                    pose = self.merger.add(stored, fragment, vectors)
         log.info("stored fragment %s (%d nodes) in map %r", stored.fragment_id, len(stored.node_ids), stored.map_id)
         return UploadResult(stored, True, overlaps, pose)
 
@@ -136,8 +149,9 @@ class Maps:
             raise KeyConflict(existing)
         loaded = self._load(existing.fragment_id)
         self._follow_other_processes()
-        return UploadResult(existing, False, self._summary(existing, loaded.fragment, loaded.vectors),
-                            self.merger.pose(existing))
+        with self._compute:
+            overlaps = self._summary(existing, loaded.fragment, loaded.vectors)
+        return UploadResult(existing, False, overlaps, self.merger.pose(existing))
 
     def _merging(self, fragment_id: int):  # noqa: ANN202 - a context manager
         watcher = getattr(self, "merge_watcher", None)
@@ -383,6 +397,20 @@ class Maps:
         with self._cache_lock:
             for fid in fragment_ids:
                 self._cache.pop(int(fid), None)
+
+
+def _upload_compute(given: int | None) -> int:
+    if given is None:
+        text = os.environ.get("SGALIGN_UPLOAD_COMPUTE", "").strip()
+        if not text:
+            return max(1, os.cpu_count() or 1)
+        try:
+            given = int(text)
+        except ValueError:
+            raise ValueError(f"SGALIGN_UPLOAD_COMPUTE: an integer >= 1, got {text!r}") from None
+    if given < 1:
+        raise ValueError(f"upload_compute (SGALIGN_UPLOAD_COMPUTE): must be >= 1, got {given}")
+    return given
 
 
 def parse_fragment_id(value: str | int, field_path: str) -> int:

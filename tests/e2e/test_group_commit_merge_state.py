@@ -49,3 +49,25 @@ def test_own_committed_uploads_do_not_drop_the_merge_state(tmp_path, baseline_en
         assert dropped == []
         assert maps.merger._entry("lab") is entry  # never rebuilt
         assert len(entry.stored) == 7 and not maps.merge_watcher.pending
+
+
+def test_upload_compute_setting(tmp_path, baseline_encoder, monkeypatch) -> None:  # noqa: ANN001
+    """The CPU-bound upload stages run at most SGALIGN_UPLOAD_COMPUTE at once (default: the CPUs)."""
+    import os
+
+    import pytest
+
+    from sgalign_server.maps import Maps
+
+    monkeypatch.setenv("SGALIGN_UPLOAD_COMPUTE", "3")
+    with running_server(sqlite_settings(tmp_path / "a"), baseline_encoder) as r:
+        assert r.server.maps.upload_compute == 3
+    monkeypatch.delenv("SGALIGN_UPLOAD_COMPUTE")
+    with running_server(sqlite_settings(tmp_path / "b"), baseline_encoder) as r:
+        maps = r.server.maps
+        assert maps.upload_compute == max(1, os.cpu_count() or 1)
+        with pytest.raises(ValueError, match="must be >= 1"):
+            Maps(maps.store, maps.index, maps.encoder, upload_compute=0)
+        monkeypatch.setenv("SGALIGN_UPLOAD_COMPUTE", "many")
+        with pytest.raises(ValueError, match="SGALIGN_UPLOAD_COMPUTE: an integer"):
+            Maps(maps.store, maps.index, maps.encoder)
