@@ -148,10 +148,15 @@ class Maps:
         if existing.content_hash != digest:
             raise KeyConflict(existing)
         loaded = self._load(existing.fragment_id)
-        self._follow_other_processes()
         with self._compute:
             overlaps = self._summary(existing, loaded.fragment, loaded.vectors)
-        return UploadResult(existing, False, overlaps, self.merger.pose(existing))
+        # The original may be committed but not merged yet (a concurrent upload of the same key
+        # between its commit and its merge): merging is idempotent, so merge it here if need be.
+        with map_lock(self.store, existing.map_id):
+            self._follow_other_processes()
+            with self._compute:
+                pose = self.merger.add(existing, loaded.fragment, loaded.vectors)
+        return UploadResult(existing, False, overlaps, pose)
 
     def _merging(self, fragment_id: int):  # noqa: ANN202 - a context manager
         watcher = getattr(self, "merge_watcher", None)

@@ -71,3 +71,40 @@ def test_upload_compute_setting(tmp_path, baseline_encoder, monkeypatch) -> None
         monkeypatch.setenv("SGALIGN_UPLOAD_COMPUTE", "many")
         with pytest.raises(ValueError, match="SGALIGN_UPLOAD_COMPUTE: an integer"):
             Maps(maps.store, maps.index, maps.encoder)
+
+
+def test_retry_while_the_original_is_committed_but_not_merged(tmp_path, baseline_encoder) -> None:  # noqa: ANN001
+    """A retry of an upload (same key and content) that arrives between the original's commit and
+    its merge gets the original, with its pose, and the fragment is merged once."""
+    room = make_room(71, n=10, points=16)
+    with running_server(sqlite_settings(tmp_path / "data", workers=4), baseline_encoder) as r:
+        maps = r.server.maps
+        r.client.upload(make_fragment(room, range(0, 7), session="first", key="first", seed=1))
+        fragment = make_fragment(room, range(2, 9), session="second", key="retried", seed=2)
+        summary, entered, release = maps._summary, threading.Event(), threading.Event()
+
+        def held_summary(stored, *args, **kwargs):  # noqa: ANN001, ANN002, ANN003, ANN202
+            if stored.key == "retried" and not entered.is_set():
+                entered.set()  # the original: committed, not merged yet
+                assert release.wait(timeout=30)
+            return summary(stored, *args, **kwargs)
+
+        maps._summary = held_summary
+        replies: dict[str, object] = {}
+
+        def original() -> None:
+            with MapClient(r.target, timeout=60) as client:
+                replies["original"] = client.upload(fragment)
+
+        t = threading.Thread(target=original)
+        t.start()
+        assert entered.wait(timeout=30)
+        retry = r.client.upload(fragment)  # the retry, while the original waits before its merge
+        release.set()
+        t.join(timeout=60)
+        first = replies["original"]
+        assert first.created and not retry.created
+        assert retry.fragment.fragment_id == first.fragment.fragment_id
+        assert retry.pose.fragment_id == first.pose.fragment_id == first.fragment.fragment_id
+        assert list(retry.pose.transform.matrix) == list(first.pose.transform.matrix)
+        assert len(maps.merger._entry("lab").stored) == 2
