@@ -321,7 +321,7 @@ def score_pairs(pairs: Sequence[ScenePair], encoder: FragmentEncoder, *, thresho
     """Every figure of the benchmark for ``pairs`` encoded by ``encoder`` (a JSON-ready dict)."""
     frags = [f for p in pairs for f in (p.source, p.reference)]
     embs, encode_s = _encode_all(encoder, frags)
-    sg_ranks, pgm, scores, labels, reg_errors, per_pair, verdicts = [], [], [], [], [], [], []
+    sg_ranks, pgm, scores, labels, reg_errors, per_pair, verdicts, checks = [], [], [], [], [], [], [], []
     t_reg = 0.0
     for k, p in enumerate(pairs):
         es, er = embs[2 * k], embs[2 * k + 1]
@@ -346,6 +346,7 @@ def score_pairs(pairs: Sequence[ScenePair], encoder: FragmentEncoder, *, thresho
         t_reg += time.perf_counter() - t0
         verdict = bool(check.overlaps) and a >= threshold  # what ScoreOverlap answers
         verdicts.append(verdict)
+        checks.append(bool(check.overlaps))
         row["verified_overlap"] = verdict
         if p.overlap and p.T_ref_from_src is not None and len(anchors):
             src_pos, _ = node_positions(p.source)
@@ -362,6 +363,7 @@ def score_pairs(pairs: Sequence[ScenePair], encoder: FragmentEncoder, *, thresho
     reg = M.summarise_registration(reg_errors)
     # verdicts are 0/1 scores: at threshold 0.5 the metrics count them as they are
     vov = M.overlap_metrics([float(v) for v in verdicts], labels, 0.5)
+    vbest = M.best_threshold(scores, labels, gate=checks)  # the service's verdict at its best threshold here
     n_frag = max(len(frags), 1)
     return {
         "pairs": len(pairs),
@@ -376,7 +378,8 @@ def score_pairs(pairs: Sequence[ScenePair], encoder: FragmentEncoder, *, thresho
                     "auc": ov.auc, "positives": ov.n_positive, "negatives": ov.n_negative,
                     # what the best threshold on THIS data would give (for calibration on validation only)
                     "best_threshold_here": best.threshold, "best_f1_here": best.f1},
-        "overlap_verified": {"precision": vov.precision, "recall": vov.recall, "f1": vov.f1},
+        "overlap_verified": {"threshold": threshold, "precision": vov.precision, "recall": vov.recall, "f1": vov.f1,
+                             "best_threshold_here": vbest.threshold, "best_f1_here": vbest.f1},
         "registration": None if reg is None else {
             "success_rate": reg.success_rate, "median_rre_deg": reg.median_rre_deg,
             "median_rte_m": reg.median_rte_m, "median_rmse_m": reg.median_rmse_m, "pairs": reg.n,

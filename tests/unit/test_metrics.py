@@ -148,3 +148,14 @@ def test_best_threshold_maximises_f1_between_samples():
     assert best_threshold([0.2, 0.9], [False, True]).threshold == pytest.approx(0.55)
     with pytest.raises(ValueError):
         best_threshold([], [])
+
+
+def test_best_threshold_with_a_gate_scores_the_combined_verdict():
+    from sgalign_server.matching.metrics import best_threshold
+
+    scores = [0.9, 0.8, 0.6, 0.45]
+    labels = [True, True, False, True]
+    gate = [True, True, False, True]  # verification rejects the 0.6 look-alike
+    best = best_threshold(scores, labels, gate)
+    assert best.f1 == 1.0 and best.threshold <= 0.45  # accepting down to 0.45 loses nothing
+    assert math.isclose(best_threshold(scores, labels).f1, 6 / 7)  # the score alone: P 3/4, R 1

@@ -1,8 +1,8 @@
 """``sgalign-server calibrate``: choose a model's overlap threshold on held-out validation scans.
 
-The threshold on the alignment score that maximises the overlap check's F1 on validation pairs
-of the ScanNet layouts (scene numbers ending in 7; never the test split) is written into the
-checkpoint's meta (the weights and the model version are unchanged) and into the summary JSON
+The threshold on the alignment score that maximises the F1 of the server's overlap verdict
+(alignment score >= threshold AND geometric verification) on validation pairs of the ScanNet
+layouts (scene numbers ending in 7; never the test split) is written into the checkpoint's meta (the weights and the model version are unchanged) and into the summary JSON
 beside it. The server and ``evaluate`` use it by default.
 """
 
@@ -36,12 +36,16 @@ def run(args: argparse.Namespace) -> int:
     opts = EvalOptions(dataset="scannet-layouts", data=args.data, n_pairs=args.pairs, seed=args.seed,
                        model=str(args.model), threshold=0.5, split="validation")
     result = run_evaluation(opts)
-    ov = result["overlap"]
-    threshold = round(float(ov["best_threshold_here"]), 4)
+    ov, vo = result["overlap"], result["overlap_verified"]
+    # The server's verdict is "alignment score >= threshold AND geometric verification": the
+    # threshold is the one that maximises that verdict's F1 (the score-only optimum is reported too).
+    threshold = round(float(vo["best_threshold_here"]), 4)
     calibration = {"dataset": "scannet-layouts", "split": "validation", "pairs": args.pairs, "seed": args.seed,
-                   "f1": round(float(ov["best_f1_here"]), 4), "auc": ov["auc"], "command": command}
-    print(f"overlap threshold {threshold} (validation F1 {calibration['f1']:.4f}, AUC {ov['auc']:.4f}; "
-          f"at 0.5: F1 {ov['f1']:.4f})")
+                   "verified_f1": round(float(vo["best_f1_here"]), 4), "auc": ov["auc"],
+                   "score_only_threshold": round(float(ov["best_threshold_here"]), 4),
+                   "score_only_f1": round(float(ov["best_f1_here"]), 4), "command": command}
+    print(f"overlap threshold {threshold} (validation: verified F1 {calibration['verified_f1']:.4f}; score only: best "
+          f"F1 {calibration['score_only_f1']:.4f} at {calibration['score_only_threshold']}; AUC {ov['auc']:.4f})")
     if args.dry_run:
         return 0
     update_meta(args.model, {"overlap_threshold": threshold, "calibration": calibration})

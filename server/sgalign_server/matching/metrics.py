@@ -254,23 +254,32 @@ def summarise_registration(errors: Sequence[RegistrationError | None]) -> Regist
     )
 
 
-def best_threshold(scores: Sequence[float], labels: Sequence[bool]) -> OverlapMetrics:
+def best_threshold(scores: Sequence[float], labels: Sequence[bool], gate: Sequence[bool] | None = None) -> OverlapMetrics:
     """The overlap check at the threshold with the highest F1 on these scores (for calibration).
 
     Candidates are the gaps between consecutive distinct scores: the threshold returned lies midway
     between the lowest score it accepts and the next lower score, so it does not sit on a sample.
-    Ties in F1 go to the higher threshold (fewer false overlaps)."""
+    Ties in F1 go to the higher threshold (fewer false overlaps). With ``gate`` (bool per pair,
+    e.g. a geometric verification), a pair is predicted to overlap when its score reaches the
+    threshold AND its gate is set; precision, recall and F1 are those of that verdict (the AUC
+    stays the score's)."""
     s = np.asarray(scores, dtype=np.float64).reshape(-1)
     y = np.asarray(labels, dtype=bool).reshape(-1)
-    if s.shape != y.shape:
-        raise ValueError(f"{len(s)} scores for {len(y)} labels")
+    g = np.ones_like(y) if gate is None else np.asarray(gate, dtype=bool).reshape(-1)
+    if s.shape != y.shape or g.shape != y.shape:
+        raise ValueError(f"{len(s)} scores, {len(y)} labels and {len(g)} gates")
     if s.size == 0:
         raise ValueError("best_threshold: no scores")
+    auc = roc_auc(s, y)
     values = np.unique(s)  # ascending
     best: OverlapMetrics | None = None
     for k, v in enumerate(values):
-        lower = values[k - 1] if k else v - 0.01
-        m = overlap_metrics(s, y, float((v + lower) / 2))
-        if best is None or m.f1 >= best.f1:
-            best = m
+        t = float((v + (values[k - 1] if k else v - 0.01)) / 2)
+        pred = (s >= t) & g
+        tp, fp, fn = int(np.sum(pred & y)), int(np.sum(pred & ~y)), int(np.sum(~pred & y))
+        precision = tp / (tp + fp) if tp + fp else 0.0
+        recall = tp / (tp + fn) if tp + fn else 0.0
+        f1 = 2 * precision * recall / (precision + recall) if precision + recall else 0.0
+        if best is None or f1 >= best.f1:
+            best = OverlapMetrics(t, precision, recall, f1, auc, int(y.sum()), int((~y).sum()))
     return best  # type: ignore[return-value]
