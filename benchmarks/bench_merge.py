@@ -2,7 +2,9 @@
 
 Measures, per fragment, the upload-to-merged time of the merge layer (candidate scoring against
 the whole map, pair verification, poses): :meth:`MapState.add` plus the clusters being brought up
-to date; and at the end the full unified graph with fused geometry. Rooms are generated here (no
+to date; and at the end the full unified graph with fused geometry. Wall-clock latencies and the
+process's CPU time per upload are both reported (on a shared machine the wall clock includes time
+spent waiting for a core). Rooms are generated here (no
 real data): 50 rooms of 45 objects, each cut into 4 overlapping windows of 30 objects seen from
 their own random frame; baseline encoder.
 
@@ -64,12 +66,13 @@ def main() -> None:
     enc = BaselineEncoder()
     vectors = [enc.encode(f) for _, f in frags]
     state = MapState()
-    lat = []
+    lat, cpu = [], []
     for (name, frag), vec in zip(frags, vectors):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         state.add(name, frag, vec, order_key=name)
         state.clusters()
         lat.append(time.perf_counter() - t0)
+        cpu.append(time.process_time() - c0)
     t0 = time.perf_counter()
     graph = state.unified_graph()
     fuse_s = time.perf_counter() - t0
@@ -78,6 +81,8 @@ def main() -> None:
         "fragments": len(frags), "nodes": sum(len(f.nodes) for _, f in frags), "fused_nodes": len(graph.nodes),
         "links": len(state.links), "p50_ms": float(np.median(ms)), "p99_ms": float(np.percentile(ms, 99)),
         "p50_last50_ms": float(np.median(ms[-50:])), "unified_graph_s": fuse_s,
+        # CPU time of this process per upload: what the merge costs, whatever else the machine runs
+        "cpu_p50_ms": float(np.median(1000 * np.asarray(cpu))), "cpu_p99_ms": float(np.percentile(1000 * np.asarray(cpu), 99)),
         "components": len(state.poses().anchors),
     }
     print(json.dumps(result, indent=1))

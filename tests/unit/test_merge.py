@@ -174,3 +174,37 @@ def test_geometric_association_recovers_the_pairs_embedding_matches_miss_on_real
     (p_on, r_on), (p_off, r_off) = totals["on"], totals["off"]
     assert r_on >= r_off + 0.1, totals
     assert p_on >= 0.95, totals
+
+
+def test_incremental_poses_and_candidates_equal_a_full_solve_after_every_upload():
+    """The map re-solves only the components an upload touches and scores candidates against one
+    stacked matrix: both must give exactly what solving / scoring everything from scratch gives."""
+    from sgalign_server.matching.global_map import _Entry, node_geometry
+    from sgalign_server.matching.metrics import alignment_score
+    from sgalign_server.matching.poses import solve_poses
+
+    scans = generate_scenes(3, 5)
+    frags = [f for i, s in enumerate(scans) for f in cut_scenario(s, 3, np.random.default_rng(i)).fragments]
+    order = np.random.default_rng(1).permutation(len(frags))
+    enc = BaselineEncoder()
+    state = MapState()
+    for step, k in enumerate(order):
+        f = frags[k]
+        vec = enc.encode(f)
+        entry_scores = sorted((-max(alignment_score(vec, state._entries[n].vectors),
+                                    alignment_score(state._entries[n].vectors, vec)), state._entries[n].order_key, n)
+                              for n in state.fragments)
+        expected = [n for s, _, n in entry_scores if -s >= state.config.candidate_score][: state.config.max_candidates]
+        probe = _Entry(f, np.asarray(vec, dtype=np.float32), node_geometry(f), f"k{k}")
+        assert state._candidates(probe) == expected
+        state.add(f"k{k}", f, vec, order_key=f"k{k}")
+        if step == 5:
+            state.remove([state.fragments[1]])
+        inc = state.poses()
+        full = solve_poses(state.fragments, state._pose_links(state._links.values()), state.config.poses)
+        assert inc.components == full.components and inc.anchors == full.anchors
+        assert inc.rejected == full.rejected and set(inc.optimised) == set(full.optimised)
+        assert inc.links_used == full.links_used
+        for name in state.fragments:
+            np.testing.assert_array_equal(inc.poses[name], full.poses[name])
+    assert len(state.links) >= 3  # the rooms were linked up: the comparison covered real components

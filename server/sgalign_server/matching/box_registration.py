@@ -103,36 +103,40 @@ def face_residuals(R: np.ndarray, t: np.ndarray, src: NodeGeometry, ref: NodeGeo
     Matches without a box on either side use the centre distance (certainty 1).
     """
     s, r = matches[:, 0], matches[:, 1]
-    yaw_h = np.arctan2(R[:, 1, 0], R[:, 0, 0])  # (H,)
-    mapped = np.einsum("hij,mj->hmi", R, src.centres[s]) + t[:, None, :]  # (H, M, 3)
-    delta = mapped - ref.centres[r][None]  # (H, M, 3) in the reference frame
+    # Per component on (H, M) arrays (no (H, M, 3, 3) temporaries): this is the inner loop of
+    # every hypothesis score.
+    ch, sh = R[:, 0, 0][:, None], R[:, 1, 0][:, None]  # (H, 1) cos / sin of each hypothesis' yaw
+    p, q = src.centres[s], ref.centres[r]
+    dx = ch * p[:, 0] - sh * p[:, 1] + t[:, 0:1] - q[:, 0]  # (H, M): mapped minus reference centre
+    dy = sh * p[:, 0] + ch * p[:, 1] + t[:, 1:2] - q[:, 1]
+    dz = np.broadcast_to(p[:, 2] + t[:, 2:3] - q[:, 2], dx.shape)
     cr, sr = np.cos(ref.yaw[r]), np.sin(ref.yaw[r])  # (M,)
-    local = np.stack([cr * delta[..., 0] + sr * delta[..., 1], -sr * delta[..., 0] + cr * delta[..., 1],
-                      delta[..., 2]], axis=-1)  # (H, M, 3): in the reference box's axes
-    phi = yaw_h[:, None] + src.yaw[s][None] - ref.yaw[r][None]  # (H, M) source box in reference box axes
+    local = (cr * dx + sr * dy, -sr * dx + cr * dy, dz)  # in the reference box's axes
+    phi = np.arctan2(sh, ch) + (src.yaw[s] - ref.yaw[r])  # (H, M) source box in reference box axes
     c, si = np.abs(np.cos(phi)), np.abs(np.sin(phi))
-    hs = src.half[s]
-    half_mapped = np.stack([c * hs[:, 0] + si * hs[:, 1], si * hs[:, 0] + c * hs[:, 1],
-                            np.broadcast_to(hs[:, 2], c.shape)], axis=-1)  # (H, M, 3)
-    hr = ref.half[r][None]  # (1, M, 3)
-    lo_gap = local - half_mapped + hr  # low faces' disagreement
-    hi_gap = local + half_mapped - hr  # high faces'
-    options = np.stack([local, lo_gap, hi_gap], axis=-1)  # (H, M, 3, 3)
-    pick = np.argmin(np.abs(options), axis=-1)[..., None]
-    offset = np.take_along_axis(options, pick, axis=-1)[..., 0]  # (H, M, 3)
-    boxed = (src.has_box[s] & ref.has_box[r])[None, :, None]
-    offset = np.where(boxed, offset, local)
-    if long_slack and LONG_SHARE > 0:  # long axes: a slack of LONG_SHARE * (extent - LONG_MIN) on the horizontal axes
-        ext = 2.0 * np.maximum(half_mapped[..., :2], hr[..., :2])  # (H, M, 2)
-        slack = np.where(boxed, LONG_SHARE * np.maximum(ext - LONG_MIN, 0.0), 0.0)
-        xy = offset[..., :2]
-        scored = np.concatenate([np.sign(xy) * np.maximum(np.abs(xy) - slack, 0.0), offset[..., 2:]], axis=-1)
-    else:
-        scored = offset
-    certainty = np.where(boxed[..., 0], np.exp(-np.abs(half_mapped - hr).sum(axis=-1) / CROP_SCALE), 1.0)
-    if long_slack and LONG_SHARE > 0:
-        certainty = certainty * np.exp(-slack.sum(axis=-1) / CROP_SCALE)
-    return np.linalg.norm(scored, axis=-1), scored, certainty
+    hs, hr = src.half[s], ref.half[r]
+    half_mapped = (c * hs[:, 0] + si * hs[:, 1], si * hs[:, 0] + c * hs[:, 1], np.broadcast_to(hs[:, 2], c.shape))
+    boxed = src.has_box[s] & ref.has_box[r]  # (M,)
+    offset, scored, size_gap, slack_sum = [], [], 0.0, 0.0
+    for k in range(3):
+        lk, hm = local[k], half_mapped[k]
+        lo_gap = lk - hm + hr[:, k]  # low faces' disagreement
+        hi_gap = lk + hm - hr[:, k]  # high faces'
+        # the smallest of the three in absolute value (ties: centre, then low, then high face)
+        a_c, a_lo, a_hi = np.abs(lk), np.abs(lo_gap), np.abs(hi_gap)
+        off = np.where(a_lo < a_c, lo_gap, lk)
+        off = np.where(a_hi < np.minimum(a_c, a_lo), hi_gap, off)
+        off = np.where(boxed, off, lk)
+        offset.append(off)
+        size_gap = size_gap + np.abs(hm - hr[:, k])
+        if k < 2 and long_slack and LONG_SHARE > 0:  # long axes: a slack of LONG_SHARE * (extent - LONG_MIN)
+            slack = np.where(boxed, LONG_SHARE * np.maximum(2.0 * np.maximum(hm, hr[:, k]) - LONG_MIN, 0.0), 0.0)
+            slack_sum = slack_sum + slack
+            off = np.sign(off) * np.maximum(np.abs(off) - slack, 0.0)
+        scored.append(off)
+    certainty = np.where(boxed, np.exp(-(size_gap + slack_sum) / CROP_SCALE), 1.0)
+    scored_arr = np.stack(scored, axis=-1)  # (H, M, 3)
+    return np.sqrt(scored[0] ** 2 + scored[1] ** 2 + scored[2] ** 2), scored_arr, certainty
 
 
 def box_overlap(T: np.ndarray, src: NodeGeometry, ref: NodeGeometry, pairs: np.ndarray) -> np.ndarray:
@@ -217,6 +221,16 @@ def _score(res: np.ndarray, certainty: np.ndarray, matches: np.ndarray, weights:
     return np.minimum(*totals)
 
 
+def _best_hypothesis(R: np.ndarray, t: np.ndarray, src: NodeGeometry, ref: NodeGeometry, mt: np.ndarray,
+                     w: np.ndarray, thr: float) -> int:
+    """Index of the hypothesis with the highest :func:`_score` (ties: the first)."""
+    scores = np.zeros(0)
+    for lo in range(0, len(R), 2000):  # bounded memory: (chunk, M, 3) arrays per step
+        res, _, cert = face_residuals(R[lo:lo + 2000], t[lo:lo + 2000], src, ref, mt)
+        scores = np.concatenate([scores, _score(res, cert, mt, w, thr)])
+    return int(np.argmax(scores))
+
+
 def register_boxes(src: NodeGeometry, ref: NodeGeometry, matches: np.ndarray | Sequence[Sequence[int]],
                    weights: np.ndarray | None = None,
                    config: RegistrationConfig = RegistrationConfig()) -> Registration | None:
@@ -246,11 +260,7 @@ def register_boxes(src: NodeGeometry, ref: NodeGeometry, matches: np.ndarray | S
     R, t = np.concatenate([R1, R2]), np.concatenate([t1, t2])
     if not len(R):
         return None
-    scores = np.zeros(0)
-    for lo in range(0, len(R), 2000):  # bounded memory: (chunk, M, 3, 3) per step
-        res, _, cert = face_residuals(R[lo:lo + 2000], t[lo:lo + 2000], src, ref, mt)
-        scores = np.concatenate([scores, _score(res, cert, mt, w, thr)])
-    best = int(np.argmax(scores))  # ties: the first hypothesis
+    best = _best_hypothesis(R, t, src, ref, mt, w, thr)
     T = np.eye(4)
     T[:3, :3], T[:3, 3] = R[best], t[best]
     T, inl = _refit(T, src, ref, mt, w, thr, config)

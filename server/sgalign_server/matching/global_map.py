@@ -25,8 +25,7 @@ from sgalign_server.matching.box_registration import NodeGeometry, node_geometry
 from sgalign_server.matching.merge import NodeLink, NodeRef, UnifiedGraph, build_unified_graph, cluster_nodes
 from sgalign_server.matching.metrics import alignment_score
 from sgalign_server.matching.poses import MapPoses, PoseConfig, PoseLink, solve_poses
-from sgalign_server.matching.similarity import cosine_similarity
-from sgalign_server.matching.similarity import Match
+from sgalign_server.matching.similarity import Match, cosine_similarity, l2_normalise
 from sgalign_server.matching.verify import (
     AssociationConfig, Verification, VerifyConfig, geometric_assignment, verify_pair,
 )
@@ -91,6 +90,8 @@ class MapState:
         self._entries: dict[str, _Entry] = {}  # insertion order = upload order
         self._links: dict[tuple[str, str], PairLink] = {}
         self._poses: MapPoses | None = None
+        self._touched: set[str] = set()  # fragments added since self._poses was solved
+        self._norm: tuple[np.ndarray, np.ndarray, list[str]] | None = None  # candidate scoring cache
         self._assoc: dict[tuple[str, str], tuple[np.ndarray, tuple[Match, ...]]] = {}  # (a, b) -> (T, matches)
 
     # -- writes -------------------------------------------------------------------------------
@@ -108,7 +109,7 @@ class MapState:
                 self._links[(link.source, link.reference)] = link
                 new_links.append(link)
         self._entries[name] = entry
-        self._poses = None
+        self._touched.add(name)  # only its component (and those its links join) need new poses
         placed = self.poses()
         return Placement(name, np.asarray(placed.poses[name]), placed.components[name],
                          placed.in_map_frame(name), tuple(new_links))
@@ -120,7 +121,7 @@ class MapState:
             self._entries.pop(n, None)
         self._links = {k: v for k, v in self._links.items() if not (set(k) & gone)}
         self._assoc = {k: v for k, v in self._assoc.items() if not (set(k) & gone)}
-        self._poses = None
+        self._poses, self._touched, self._norm = None, set(), None
 
     # -- reads --------------------------------------------------------------------------------
     @property
@@ -135,14 +136,31 @@ class MapState:
         return self._entries[name].fragment
 
     def poses(self) -> MapPoses:
-        """Every fragment's pose, recomputed (with the pose-graph optimisation) after a change."""
-        if self._poses is None:
-            pose_links = []
-            for lk in self.links:
-                reg = lk.verification.registration
-                pose_links.append(PoseLink(lk.source, lk.reference, np.asarray(reg.T), max(lk.verification.evidence, 1e-3)))
-            self._poses = solve_poses(self.fragments, pose_links, self.config.poses)
+        """Every fragment's pose, kept up to date with the pose-graph optimisation.
+
+        After an upload only the components it touches are solved again: the new fragment's and
+        those of the fragments it was linked to (components are independent problems, so this
+        equals solving the whole map); a deletion solves everything again."""
+        if self._poses is not None and not self._touched:
+            return self._poses
+        prev, touched = self._poses, self._touched
+        if prev is None:
+            self._poses = solve_poses(self.fragments, self._pose_links(self._links.values()), self.config.poses)
+        else:
+            comps = {prev.components[f] for lk in self._links.values() for f in (lk.source, lk.reference)
+                     if (lk.source in touched or lk.reference in touched) and f in prev.components}
+            affected = set(touched) | {f for f, c in prev.components.items() if c in comps}
+            names = [f for f in self.fragments if f in affected]
+            links = [lk for lk in self._links.values() if lk.source in affected and lk.reference in affected]
+            part = solve_poses(names, self._pose_links(links), self.config.poses)
+            self._poses = _combine(self.fragments, prev, part, affected, len(self._links))
+        self._touched = set()
         return self._poses
+
+    @staticmethod
+    def _pose_links(links) -> list[PoseLink]:
+        return [PoseLink(lk.source, lk.reference, np.asarray(lk.verification.registration.T),
+                         max(lk.verification.evidence, 1e-3)) for lk in sorted(links, key=lambda lk: (lk.source, lk.reference))]
 
     def node_links(self) -> list[NodeLink]:
         """The node matches of the map: for every verified link the poses accept, the geometric
@@ -206,14 +224,50 @@ class MapState:
 
     # -- internals ----------------------------------------------------------------------------
     def _candidates(self, entry: _Entry) -> list[str]:
-        scored = []
-        for name, other in self._entries.items():
-            if not len(entry.vectors) or not len(other.vectors):
-                continue
-            s = max(alignment_score(entry.vectors, other.vectors), alignment_score(other.vectors, entry.vectors))
-            if s >= self.config.candidate_score:
-                scored.append((-s, other.order_key, name))
-        return [name for _, _, name in sorted(scored)[: self.config.max_candidates]]
+        """The stored fragments to verify ``entry`` against: symmetric alignment score (the larger
+        of the two directions, :func:`~sgalign_server.matching.metrics.alignment_score`) at least
+        ``candidate_score``, best first, at most ``max_candidates``. All stored fragments are scored
+        at once against one matrix of the map's normalised node embeddings."""
+        x = l2_normalise(entry.vectors) if len(entry.vectors) else entry.vectors
+        stored = [(name, e) for name, e in self._entries.items() if len(e.vectors)]
+        if not len(x) or not stored:
+            return []
+        A, best_self, offsets = self._stored_matrix(stored)
+        S = x @ A.T  # (Nx, Ntot)
+        xx = x @ x.T
+        np.fill_diagonal(xx, -np.inf)
+        best_x = xx.max(axis=1) if len(x) > 1 else np.full(len(x), -np.inf)
+        starts = offsets[:-1]
+        counts = np.diff(offsets)
+        to_y = np.maximum.reduceat(S, starts, axis=1)  # (Nx, F): each x node's best node of each fragment
+        hits_xy = (to_y > best_x[:, None]).sum(axis=0)  # (F,)
+        hits_yx = np.add.reduceat((S.max(axis=0) > best_self).astype(np.int64), starts)  # (F,)
+        score = np.maximum(np.minimum(1.0, hits_xy / counts), np.minimum(1.0, hits_yx / len(x)))
+        scored = sorted((-float(sc), e.order_key, name) for (name, e), sc in zip(stored, score)
+                        if sc >= self.config.candidate_score)
+        return [name for _, _, name in scored[: self.config.max_candidates]]
+
+    def _stored_matrix(self, stored: list[tuple[str, _Entry]]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(float32 (Ntot, D) normalised node embeddings of ``stored`` stacked, float32 (Ntot,) each
+        node's best similarity to another node of its own fragment (-inf alone), int64 (F + 1,)
+        offsets); extended in place as fragments arrive, rebuilt after a removal."""
+        names = [n for n, _ in stored]
+        cache = self._norm
+        if cache is None or cache[2] != names[:len(cache[2])]:
+            cache = (np.zeros((0, stored[0][1].vectors.shape[1]), dtype=np.float32), np.zeros(0, dtype=np.float32), [])
+        A, best, have = cache
+        parts, bests = [A], [best]
+        for name, e in stored[len(have):]:
+            y = l2_normalise(e.vectors)
+            yy = y @ y.T
+            np.fill_diagonal(yy, -np.inf)
+            parts.append(y)
+            bests.append(yy.max(axis=1) if len(y) > 1 else np.full(len(y), -np.inf, dtype=np.float32))
+        if len(parts) > 1:
+            A, best = np.concatenate(parts), np.concatenate(bests).astype(np.float32)
+        self._norm = (A, best, names)
+        offsets = np.concatenate([[0], np.cumsum([len(e.vectors) for _, e in stored])]).astype(np.int64)
+        return A, best, offsets
 
     def _verify(self, name: str, entry: _Entry, other_name: str) -> PairLink | None:
         other = self._entries[other_name]
@@ -222,6 +276,24 @@ class MapState:
         v = verify_pair(ea.fragment, eb.fragment, sim, self.config.verify, src_embeddings=ea.vectors,
                         ref_embeddings=eb.vectors, src_geometry=ea.geometry, ref_geometry=eb.geometry)
         return PairLink(a, b, v) if v.overlaps else None
+
+
+def _combine(fragments: list[str], prev: MapPoses, part: MapPoses, affected: set[str], n_links: int) -> MapPoses:
+    """The map's poses from ``prev`` for the untouched components and ``part`` (solved over the
+    ``affected`` fragments only); components renumbered by their anchors' upload order. Every
+    link of the map names two of its fragments, so the links used are all but the rejected ones."""
+    poses = {f: (part.poses[f] if f in affected else prev.poses[f]) for f in fragments}
+    anchor_of = {}
+    for f in fragments:
+        anchor_of[f] = part.anchors[part.components[f]] if f in affected else prev.anchors[prev.components[f]]
+    position = {f: i for i, f in enumerate(fragments)}
+    anchors = tuple(sorted(set(anchor_of.values()), key=position.__getitem__))
+    number = {a: i for i, a in enumerate(anchors)}
+    components = {f: number[anchor_of[f]] for f in fragments}
+    optimised = sorted({number[prev.anchors[c]] for c in prev.optimised if prev.anchors[c] not in affected}
+                       | {number[part.anchors[c]] for c in part.optimised})
+    rejected = frozenset({r for r in prev.rejected if not (set(r) & affected)} | part.rejected)
+    return MapPoses(poses, components, anchors, n_links - len(rejected), tuple(optimised), rejected)
 
 
 def relative_pose(poses: MapPoses, a: str, b: str) -> np.ndarray | None:

@@ -103,11 +103,29 @@ def cluster_nodes(sizes: Mapping[str, int], links: Sequence[NodeLink]) -> list[t
     """Clusters of every node of the fragments ``sizes`` (name -> node count), each a sorted tuple
     of :class:`NodeRef`, at most one per fragment; the list is sorted by each cluster's first member.
 
-    Links naming unknown fragments or indices, or joining a fragment to itself, are ignored."""
-    parent: dict[NodeRef, NodeRef] = {}
-    frags: dict[NodeRef, set[str]] = {}
+    Links naming unknown fragments or indices, or joining a fragment to itself, are ignored.
+    Nodes are numbered in :class:`NodeRef` order (fragment name, index), so the integer union-find
+    below applies the links in exactly the order (similarity, then the smaller and the larger node)
+    that decides which of two conflicting links wins."""
+    names = sorted(sizes)
+    fid = {name: k for k, name in enumerate(names)}
+    offsets = np.concatenate([[0], np.cumsum([int(sizes[n]) for n in names])]).astype(np.int64)
+    total = int(offsets[-1])
+    rows = []
+    for lk in links:
+        fa, fb = fid.get(lk.a.fragment), fid.get(lk.b.fragment)
+        if fa is None or fb is None or fa == fb:
+            continue
+        if not (0 <= lk.a.index < sizes[lk.a.fragment] and 0 <= lk.b.index < sizes[lk.b.fragment]):
+            continue
+        a, b = int(offsets[fa]) + lk.a.index, int(offsets[fb]) + lk.b.index
+        rows.append((-lk.similarity, min(a, b), max(a, b)))
+    rows.sort()
+    frag_of = np.repeat(np.arange(len(names)), np.diff(offsets)).tolist()
+    parent = list(range(total))
+    frags: dict[int, set[int]] = {}
 
-    def find(x: NodeRef) -> NodeRef:
+    def find(x: int) -> int:
         root = x
         while parent[root] != root:
             root = parent[root]
@@ -115,22 +133,23 @@ def cluster_nodes(sizes: Mapping[str, int], links: Sequence[NodeLink]) -> list[t
             parent[x], x = root, parent[x]
         return root
 
-    for name in sorted(sizes):
-        for i in range(sizes[name]):
-            r = NodeRef(name, i)
-            parent[r], frags[r] = r, {name}
-    valid = [lk for lk in links if lk.a in parent and lk.b in parent and lk.a.fragment != lk.b.fragment]
-    for lk in sorted(valid, key=lambda lk: (-lk.similarity, min(lk.a, lk.b), max(lk.a, lk.b))):
-        ra, rb = find(lk.a), find(lk.b)
-        if ra == rb or frags[ra] & frags[rb]:
-            continue  # already together, or would put two nodes of one fragment in one cluster
+    for _, a, b in rows:
+        ra, rb = find(a), find(b)
+        if ra == rb:
+            continue
+        sa = frags.get(ra) or {frag_of[ra]}
+        sb = frags.get(rb) or {frag_of[rb]}
+        if sa & sb:
+            continue  # would put two nodes of one fragment in one cluster
         keep, gone = (ra, rb) if ra < rb else (rb, ra)
         parent[gone] = keep
-        frags[keep] |= frags.pop(gone)
-    groups: dict[NodeRef, list[NodeRef]] = {}
-    for r in parent:
-        groups.setdefault(find(r), []).append(r)
-    return sorted((tuple(sorted(g)) for g in groups.values()), key=lambda g: g[0])
+        frags[keep] = sa | sb
+        frags.pop(gone, None)
+    groups: dict[int, list[int]] = {}
+    for x in range(total):
+        groups.setdefault(find(x), []).append(x)  # ascending within each group, groups by first member
+    refs = [NodeRef(names[frag_of[x]], x - int(offsets[frag_of[x]])) for x in range(total)]
+    return [tuple(refs[x] for x in g) for g in groups.values()]
 
 
 def voxel_downsample(points: np.ndarray, colors: np.ndarray | None, voxel: float) -> tuple[np.ndarray, np.ndarray | None]:
