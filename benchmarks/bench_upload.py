@@ -9,6 +9,16 @@ Every upload carries a unique key and is acknowledged only after it is committed
     .venv/bin/python benchmarks/bench_upload.py [--clients 1 4 16] [--uploads 200] [--model baseline]
 
 Prints one table row per level and, with --json FILE, writes the figures.
+
+``--stages N`` also times the stages of N sequential uploads in process (no gRPC): protobuf ->
+Fragment decoding, content hash, key lookup, encoder, store transaction, index catch-up, overlap
+summary (with its registrations), merge; then N more uploads from ``--stage-threads`` threads, to
+show how many uploads the store's group commit puts in one transaction (``--no-server``: only this).
+
+``--bulk N`` also measures durable bulk insert of N random 512-d unit vectors through
+``Store.add_fragments`` (30-vector box-only fragments, ``--bulk-batch`` vectors per transaction, a
+fresh SQLite file with synchronous=FULL, or ``--bulk-db URL``), each batch followed by
+``FaissIndex.sync`` as the server does: vectors/s, store part and index part.
 """
 
 from __future__ import annotations
@@ -100,6 +110,134 @@ def run_level(target: str, fragments: list[Fragment], clients: int, tag: str) ->
             "p99_ms": round(float(np.percentile(lat, 99)), 2) if len(lat) else None}
 
 
+class _Stages:
+    """Wall time per named stage: wraps callables of live objects (benchmark instrumentation only)."""
+
+    def __init__(self) -> None:
+        self.seconds: dict[str, list[float]] = {}
+
+    def wrap(self, obj: object, attr: str, name: str) -> None:
+        fn = getattr(obj, attr)
+        record = self.seconds.setdefault(name, [])
+
+        def timed(*a, **k):  # noqa: ANN002, ANN003, ANN202
+            t = time.perf_counter()
+            try:
+                return fn(*a, **k)
+            finally:
+                record.append(time.perf_counter() - t)
+
+        setattr(obj, attr, timed)
+
+
+def stage_breakdown(fragments: list[Fragment], model: str, uploads: int, threads: int, warmup: int) -> dict:
+    """In process (no gRPC): per-stage time of ``uploads`` sequential uploads into a map already
+    holding ``warmup`` fragments, then ``uploads`` more from ``threads`` threads (group commit)."""
+    import sgalign_server.maps as maps_module
+    from sgalign.v1 import fragment_pb2
+    from sgalign_client.convert import fragment_to_proto
+    from sgalign_server.service import translate
+    from sgalign_server.service.app import create_server
+    from sgalign_server.service.settings import Settings
+
+    need = warmup + 2 * uploads
+    if len(fragments) < need:
+        raise SystemExit(f"--stages needs {need} fragments; raise --uploads")
+    with tempfile.TemporaryDirectory(prefix="sgalign-stages-") as tmp:
+        settings = Settings(data_dir=Path(tmp) / "data", port=0, model=model, workers=max(threads, 1))
+        server, _port = create_server(settings)
+        maps = server.maps
+        try:
+            for i, f in enumerate(fragments[:warmup]):
+                maps.upload(f.replace(key=f"warm-{i}"))
+            st = _Stages()
+            st.wrap(maps_module, "content_hash", "content hash")
+            st.wrap(maps.store, "find_by_key", "key lookup")
+            st.wrap(maps, "_encode", "encode")
+            st.wrap(maps.store, "add_fragment", "store transaction")
+            st.wrap(maps.index, "sync", "index catch-up")
+            st.wrap(maps, "_summary", "overlap summary")
+            st.wrap(maps, "_verify", "  of it: registrations")
+            st.wrap(maps.index, "search", "  of it: index searches")
+            st.wrap(maps.store, "node_refs", "  of it: node lookups")
+            st.wrap(maps.merger, "add", "merge (MapMerger.add)")
+            decode, total = [], []
+            batch = fragments[warmup:warmup + uploads]
+            for i, f in enumerate(batch):
+                data = fragment_to_proto(f.replace(key=f"seq-{i}")).SerializeToString()
+                t = time.perf_counter()
+                frag = translate.decode_fragment(fragment_pb2.Fragment.FromString(data), settings.limits)
+                decode.append(time.perf_counter() - t)
+                t = time.perf_counter()
+                maps.upload(frag)
+                total.append(time.perf_counter() - t)
+            stages = {"protobuf -> Fragment": decode, **st.seconds}
+            per_upload = {k: round(1000 * sum(v) / uploads, 2) for k, v in stages.items()}
+            group = getattr(maps.store, "_group", None)
+            before = (group.commits, group.items) if group is not None else (0, 0)
+            for v in st.seconds.values():
+                v.clear()
+            rest = fragments[warmup + uploads:warmup + 2 * uploads]
+            gate = threading.Barrier(threads)
+
+            def worker(c: int) -> None:
+                gate.wait()
+                for i, f in enumerate(rest[c::threads]):
+                    maps.upload(f.replace(key=f"par-{c}-{i}"))
+
+            pool = [threading.Thread(target=worker, args=(c,)) for c in range(threads)]
+            t = time.perf_counter()
+            for w in pool:
+                w.start()
+            for w in pool:
+                w.join()
+            wall = time.perf_counter() - t
+            commits, items = ((group.commits - before[0], group.items - before[1]) if group is not None else (0, 0))
+            threaded = {k: round(1000 * sum(v) / len(rest), 2) for k, v in st.seconds.items()}
+        finally:
+            maps.store.close()
+    return {"uploads": uploads, "map_fragments_before": warmup, "median_upload_ms": round(1000 * float(np.median(total)), 2),
+            "mean_upload_ms": round(1000 * float(np.mean(total)), 2), "per_upload_ms": per_upload,
+            "threads": threads, "threaded_fragments_per_s": round(len(rest) / wall, 2),
+            "threaded_stage_wall_ms": threaded,
+            "group_commit": {"uploads": items, "transactions": commits,
+                             "uploads_per_transaction": round(items / commits, 2) if commits else None}}
+
+
+def bulk_insert(n: int, batch: int, db: str = "", dim: int = 512, seed: int = 0) -> dict:
+    """Durable insert of ``n`` vectors via Store.add_fragments, ``batch`` vectors per transaction."""
+    from sgalign_client.fragment import Box, Node
+    from sgalign_server.index import FaissIndex
+    from sgalign_server.store import Store
+
+    rng = np.random.default_rng(seed)
+    vectors = rng.normal(size=(n, dim)).astype(np.float32)
+    vectors /= np.linalg.norm(vectors, axis=1, keepdims=True)
+    nodes = tuple(Node(id=f"n{j}", box=Box(center=[j, 0.0, 0.0], size=[1.0, 1.0, 1.0])) for j in range(30))
+    items = [(Fragment(nodes=nodes[:len(vectors[s:s + 30])], map_id="bulk", session=f"robot{i % 4}", key=f"f{i}"),
+              vectors[s:s + 30], f"h{i}") for i, s in enumerate(range(0, n, 30))]
+    per = max(1, batch // 30)
+    with tempfile.TemporaryDirectory(prefix="sgalign-bulk-") as tmp:
+        store = Store.open(db or Store.sqlite_url(Path(tmp)))
+        index = FaissIndex(dim, exact_max=50_000, nprobe=16, model_version="bench-v1")
+        store_s = index_s = 0.0
+        t0 = time.perf_counter()
+        for b in range(0, len(items), per):
+            t = time.perf_counter()
+            store.add_fragments(items[b:b + per], "bench-v1")
+            store_s += time.perf_counter() - t
+            t = time.perf_counter()
+            index.sync(store)
+            index_s += time.perf_counter() - t
+        wall = time.perf_counter() - t0
+        assert len(index) == n and store.last_seq() == len(items)
+        store.close()
+    return {"vectors": n, "dim": dim, "vectors_per_transaction": per * 30, "transactions": -(-len(items) // per),
+            "seconds": round(wall, 2), "vectors_per_s": round(n / wall), "store_s": round(store_s, 2),
+            "store_vectors_per_s": round(n / store_s), "index_s": round(index_s, 2),
+            "db": "postgresql" if db.startswith("postgresql") else "sqlite"}
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--clients", type=int, nargs="+", default=[1, 4, 16])
@@ -108,14 +246,21 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--model", default="baseline", help="'baseline', a checkpoint path, or '' for the shipped model")
     ap.add_argument("--workers", type=int, default=16, help="server request threads (default %(default)s)")
     ap.add_argument("--json", type=Path, default=None, help="also write the results here")
+    ap.add_argument("--stages", type=int, default=0, metavar="N",
+                    help="also time the stages of N in-process uploads (default: off)")
+    ap.add_argument("--stage-threads", type=int, default=16, help="threads of the in-process group-commit run")
+    ap.add_argument("--no-server", action="store_true", help="skip the server runs (only --stages / --bulk)")
+    ap.add_argument("--bulk", type=int, default=0, metavar="N", help="also time durable bulk insert of N vectors")
+    ap.add_argument("--bulk-batch", type=int, default=990, help="vectors per add_fragments transaction")
+    ap.add_argument("--bulk-db", default="", help="database URL for --bulk (default: a fresh SQLite file)")
     args = ap.parse_args(argv)
 
-    fragments = make_fragments(args.uploads + args.warmup)
+    fragments = make_fragments(max(args.uploads + args.warmup, args.warmup + 2 * args.stages))
     size = len(__import__("sgalign_client.convert", fromlist=["_"]).fragment_to_proto(fragments[0]).SerializeToString())
     print(f"{len(fragments)} fragments of 30 nodes (P+S+T+R), {size / 1024:.0f} KiB each; model {args.model!r}; "
           f"{os.cpu_count()} CPUs", flush=True)
     results = []
-    for clients in args.clients:
+    for clients in ([] if args.no_server else args.clients):
         with tempfile.TemporaryDirectory(prefix="sgalign-bench-") as tmp:
             proc, target = start_server(Path(tmp) / "data", args.model, args.workers)
             try:
@@ -128,8 +273,25 @@ def main(argv: list[str] | None = None) -> int:
         print(f"clients {clients:>3}: {r['fragments_per_s']:>7.1f} fragments/s ({r['nodes_per_s']:.0f} nodes/s), "
               f"latency p50 {r['p50_ms']} ms p99 {r['p99_ms']} ms, {r['uploads']} uploads in {r['seconds']} s, "
               f"{r['errors']} errors", flush=True)
+    out: dict = {"model": args.model, "results": results}
+    if args.stages:
+        out["stages"] = stages = stage_breakdown(fragments, args.model, args.stages, args.stage_threads, args.warmup)
+        print(f"stages of {args.stages} sequential in-process uploads into a map of {args.warmup}+ fragments "
+              f"(median upload {stages['median_upload_ms']} ms, mean {stages['mean_upload_ms']} ms); "
+              f"then the wall time of each stage with {args.stage_threads} threads:", flush=True)
+        for name, ms in stages["per_upload_ms"].items():
+            print(f"  {name:<26} {ms:>9.2f} ms/upload {stages['threaded_stage_wall_ms'].get(name, float('nan')):>9.2f}")
+        g = stages["group_commit"]
+        print(f"then {args.stages} uploads from {args.stage_threads} threads in process: "
+              f"{stages['threaded_fragments_per_s']} fragments/s, {g['uploads']} uploads in {g['transactions']} "
+              f"store transactions ({g['uploads_per_transaction']} per transaction)", flush=True)
+    if args.bulk:
+        out["bulk"] = b = bulk_insert(args.bulk, args.bulk_batch, args.bulk_db)
+        print(f"bulk insert ({b['db']}): {b['vectors']} vectors of {b['dim']} in {b['transactions']} transactions of "
+              f"{b['vectors_per_transaction']}: {b['seconds']} s, {b['vectors_per_s']:,} vectors/s durable "
+              f"(store {b['store_s']} s = {b['store_vectors_per_s']:,}/s, index sync {b['index_s']} s)", flush=True)
     if args.json is not None:
-        args.json.write_text(json.dumps({"model": args.model, "results": results}, indent=1) + "\n")
+        args.json.write_text(json.dumps(out, indent=1) + "\n")
     return 0
 
 
