@@ -176,7 +176,7 @@ def test_geometric_association_recovers_the_pairs_embedding_matches_miss_on_real
     assert p_on >= 0.95, totals
 
 
-def test_incremental_poses_and_candidates_equal_a_full_solve_after_every_upload():
+def test_incremental_poses_candidates_and_clusters_equal_a_full_solve_after_every_upload():
     """The map re-solves only the components an upload touches and scores candidates against one
     stacked matrix: both must give exactly what solving / scoring everything from scratch gives."""
     from sgalign_server.matching.global_map import _Entry, node_geometry
@@ -207,4 +207,7 @@ def test_incremental_poses_and_candidates_equal_a_full_solve_after_every_upload(
         assert inc.links_used == full.links_used
         for name in state.fragments:
             np.testing.assert_array_equal(inc.poses[name], full.poses[name])
+        # clusters solved per component and kept for untouched ones == one global clustering
+        assert state.clusters() == cluster_nodes({n: len(state.fragment(n).nodes) for n in state.fragments},
+                                                 state.node_links())
     assert len(state.links) >= 3  # the rooms were linked up: the comparison covered real components

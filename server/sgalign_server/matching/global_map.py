@@ -93,6 +93,7 @@ class MapState:
         self._touched: set[str] = set()  # fragments added since self._poses was solved
         self._norm: tuple[np.ndarray, np.ndarray, list[str]] | None = None  # candidate scoring cache
         self._assoc: dict[tuple[str, str], tuple[np.ndarray, tuple[Match, ...]]] = {}  # (a, b) -> (T, matches)
+        self._cluster_cache: dict[str, tuple[tuple, list]] = {}  # component anchor -> (signature, clusters)
 
     # -- writes -------------------------------------------------------------------------------
     def add(self, name: str, fragment: Fragment, vectors: np.ndarray, order_key: str | None = None) -> Placement:
@@ -121,7 +122,7 @@ class MapState:
             self._entries.pop(n, None)
         self._links = {k: v for k, v in self._links.items() if not (set(k) & gone)}
         self._assoc = {k: v for k, v in self._assoc.items() if not (set(k) & gone)}
-        self._poses, self._touched, self._norm = None, set(), None
+        self._poses, self._touched, self._norm, self._cluster_cache = None, set(), None, {}
 
     # -- reads --------------------------------------------------------------------------------
     @property
@@ -170,27 +171,34 @@ class MapState:
         the relative pose the pose graph gives them (a link refused by the loop check, or two
         fragments that were never verified against each other)."""
         placed = self.poses()
+        return [lk for members in self._components(placed) for lk in self._component_links(members, placed)]
+
+    def _components(self, placed: MapPoses) -> list[list[str]]:
+        by_comp: dict[int, list[str]] = {}
+        for name in self.fragments:
+            by_comp.setdefault(placed.components[name], []).append(name)
+        return [by_comp[c] for c in sorted(by_comp)]
+
+    def _component_links(self, members: list[str], placed: MapPoses) -> list[NodeLink]:
+        """:meth:`node_links` of one component (kept links never leave a component)."""
+        inside = set(members)
         out = []
         done: set[tuple[str, str]] = set()
-        for lk in self.links:
-            if (lk.source, lk.reference) in placed.rejected:
+        for key in sorted(k for k in self._links if k[0] in inside and k[1] in inside):
+            if key in placed.rejected:
                 continue
-            done.add((lk.source, lk.reference))
-            T = np.asarray(lk.verification.registration.T)
-            out += self._associated(lk.source, lk.reference, T, lk.verification.verified)
-        if self.config.associate_posed_pairs:
-            by_comp: dict[int, list[str]] = {}
-            for name in self.fragments:
-                by_comp.setdefault(placed.components[name], []).append(name)
-            for members in by_comp.values():
-                ordered = sorted(members, key=lambda n: (self._entries[n].order_key, n))
-                for i, a in enumerate(ordered):
-                    for b in ordered[i + 1:]:
-                        if (a, b) in done:
-                            continue
-                        T = np.linalg.solve(np.asarray(placed.poses[b]), np.asarray(placed.poses[a]))
-                        if self._extents_meet(a, b, T):
-                            out += self._associated(a, b, T, ())
+            done.add(key)
+            v = self._links[key].verification
+            out += self._associated(key[0], key[1], np.asarray(v.registration.T), v.verified)
+        if self.config.associate_posed_pairs and len(members) > 1:
+            ordered = sorted(members, key=lambda n: (self._entries[n].order_key, n))
+            for i, a in enumerate(ordered):
+                for b in ordered[i + 1:]:
+                    if (a, b) in done:
+                        continue
+                    T = np.linalg.solve(np.asarray(placed.poses[b]), np.asarray(placed.poses[a]))
+                    if self._extents_meet(a, b, T):
+                        out += self._associated(a, b, T, ())
         return out
 
     def _extents_meet(self, a: str, b: str, T: np.ndarray) -> bool:
@@ -214,7 +222,27 @@ class MapState:
         return [NodeLink(NodeRef(a, m.source), NodeRef(b, m.reference), m.similarity) for m in matches]
 
     def clusters(self) -> list[tuple[NodeRef, ...]]:
-        return cluster_nodes({k: len(e.fragment.nodes) for k, e in self._entries.items()}, self.node_links())
+        """:func:`~sgalign_server.matching.merge.cluster_nodes` over :meth:`node_links`, solved per
+        component (node links never cross components, so this is the same partition) and kept for
+        the components an upload left as they were (same fragments, links, refusals and poses)."""
+        placed = self.poses()
+        out: list[tuple[NodeRef, ...]] = []
+        cache: dict[str, tuple[tuple, list[tuple[NodeRef, ...]]]] = {}
+        for members in self._components(placed):
+            inside = set(members)
+            sig = (tuple(members), tuple(sorted(k for k in self._links if k[0] in inside)),
+                   tuple(sorted(r for r in placed.rejected if r[0] in inside)),
+                   b"".join(np.asarray(placed.poses[m], dtype=np.float64).tobytes() for m in members))
+            hit = self._cluster_cache.get(members[0])
+            if hit is not None and hit[0] == sig:
+                groups = hit[1]
+            else:
+                groups = cluster_nodes({m: len(self._entries[m].fragment.nodes) for m in members},
+                                       self._component_links(members, placed))
+            cache[members[0]] = (sig, groups)
+            out += groups
+        self._cluster_cache = cache
+        return sorted(out, key=lambda g: g[0])
 
     def unified_graph(self, fuse_geometry: bool = True) -> UnifiedGraph:
         placed = self.poses()
