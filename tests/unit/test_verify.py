@@ -119,7 +119,7 @@ def test_verify_pair_registers_sub_scans_and_refuses_different_rooms():
 
 
 def test_geometric_assignment_pairs_overlapping_crops_and_leaves_look_alikes_apart():
-    """After registration: a table cut in half (low similarity) is found by its overlap, of two
+    """After registration: a table cut in half (lower similarity) is found by its overlap, of two
     look-alike chairs the one on top is taken, and a lamp overlapping a shelf is not merged into it."""
     from sgalign_server.matching.verify import AssociationConfig, geometric_assignment
 
@@ -134,7 +134,7 @@ def test_geometric_assignment_pairs_overlapping_crops_and_leaves_look_alikes_apa
     ref_local = Fragment(nodes=(Node("c", box=chair1, label="chair"), Node("t", box=cut(table, 0.5), label="table"),
                                 Node("l", box=lamp, label="lamp")))
     ref = transform_fragment(T, ref_local)
-    sim = np.array([[0.2, 0.45, 0.1],  # the half table looks unlike the whole one
+    sim = np.array([[0.2, 0.75, 0.1],  # the half table looks less like the whole one than the chairs
                     [0.9, 0.1, 0.1],
                     [0.95, 0.1, 0.1],  # the other chair looks even more alike
                     [0.1, 0.1, 0.7]])  # shelf vs lamp: alike-ish, labels differ
@@ -143,7 +143,7 @@ def test_geometric_assignment_pairs_overlapping_crops_and_leaves_look_alikes_apa
     assert [(m.source, m.reference) for m in got] == [(0, 1), (1, 0)]
     # a similarity floor: below it even a perfect overlap is refused
     strict = geometric_assignment(T, node_geometry(src), node_geometry(ref), sim, [n.label for n in src.nodes],
-                                  [n.label for n in ref.nodes], AssociationConfig(min_similarity=0.5))
+                                  [n.label for n in ref.nodes], AssociationConfig(min_similarity=0.8))
     assert [(m.source, m.reference) for m in strict] == [(1, 0)]
     # under a wrong transform nothing overlaps: nothing is associated
     wrong = yaw_transform(1.2, (3.5, -1.0, 0.0))

@@ -98,7 +98,7 @@ class AssociationConfig:
 
     min_overlap: float = 0.3  # box intersection over the smaller box a pair of boxed nodes needs
     max_distance: float = 0.2  # metres between centres for nodes without a box on either side
-    min_similarity: float = 0.3  # embedding similarity every associated pair needs
+    min_similarity: float = 0.7  # embedding similarity every associated pair needs (overlapping look-alikes)
     label_free_similarity: float = 0.8  # ... and this much when the labels differ or are missing
 
 
