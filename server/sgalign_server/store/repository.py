@@ -292,7 +292,9 @@ class Store:
                     conn, _NODES, node_rows, returning=("id", "fragment_id", "position"))}
                 all_node_ids = np.array([got[(r["fragment_id"], r["position"])] for r in node_rows], dtype=np.int64)
             elif node_rows:  # SQLite: a plain executemany (RETURNING in order went row by row), ids read back
-                conn.execute(insert(_NODES), node_rows)
+                cols = list(node_rows[0])  # straight to the driver: SQLAlchemy's per-row parameter processing cost 15%
+                conn.exec_driver_sql(f"INSERT INTO {_NODES.name} ({', '.join(cols)}) VALUES ({', '.join('?' * len(cols))})",
+                                     [tuple(r[c] for c in cols) for r in node_rows])
                 got = {}
                 for chunk in _chunks(frag_ids):
                     got.update(((int(f), int(p)), int(n)) for n, f, p in conn.execute(
