@@ -12,7 +12,7 @@ from sgalign_server.data.derive import attach_real_text
 from sgalign_server.data.pairs_dir import load_pairs_dir, write_pairs_dir
 from sgalign_server.data.predicted import make_predicted_pairs, match_boxes_iou, write_perturbed_layouts
 from sgalign_server.data.protocol import make_pairs
-from tests.conftest import data_path
+from shared_data import data_path
 
 
 @pytest.fixture(scope="module")

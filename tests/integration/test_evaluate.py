@@ -48,9 +48,12 @@ def test_evaluate_synthetic_writes_json(tmp_path, capsys):
         assert 0.0 <= result[key] <= 1.0
     assert result["hits@1"] <= result["hits@3"] <= result["hits@5"]
     assert set(result["overlap"]) >= {"threshold", "precision", "recall", "f1", "auc"}
-    assert set(result["overlap_verified"]) == {"precision", "recall", "f1"}
+    assert set(result["overlap_verified"]) == {"threshold", "precision", "recall", "f1", "best_threshold_here",
+                                               "best_f1_here"}
     assert sum(row["verified_overlap"] for row in result["per_pair"]) <= len(result["per_pair"])
-    assert result["overlap"]["threshold"] == 0.5
+    # no --threshold: the shipped model's calibrated one, for both verdicts
+    calibrated = shipped.meta["overlap_threshold"]
+    assert result["overlap"]["threshold"] == result["overlap_verified"]["threshold"] == calibrated
     reg = result["registration"]
     assert reg is not None and 0.0 <= reg["success_rate"] <= 1.0
     assert result["encode_ms_per_fragment"] > 0
