@@ -30,8 +30,23 @@ def test_flags_override_environment_over_defaults(tmp_path: Path) -> None:
     assert (flags.port, flags.workers, flags.db_url, flags.max_message_bytes) == (0, 2, "sqlite:////x.db", 1000)
 
 
+def test_faiss_idle_threads_reach_the_index(tmp_path: Path) -> None:
+    from sgalign_server.matching.baseline import BaselineEncoder
+    from sgalign_server.service.app import create_server
+
+    assert _settings([], {}).faiss_idle_threads == 1
+    assert _settings([], {"SGALIGN_FAISS_IDLE_THREADS": "2"}).faiss_idle_threads == 2
+    settings = _settings(["--faiss-idle-threads", "2", "--data-dir", str(tmp_path), "--port", "0"], {})
+    server, _ = create_server(settings, encoder=BaselineEncoder())
+    try:
+        assert (server.maps.index.threads, server.maps.index.idle_threads) == (1, 2)
+    finally:
+        server.stop(0)
+
+
 @pytest.mark.parametrize("env, message", [({"SGALIGN_PORT": "http"}, "--port"), ({"SGALIGN_PORT": "70000"}, "--port"),
-                                          ({"SGALIGN_WORKERS": "0"}, "--workers")])
+                                          ({"SGALIGN_WORKERS": "0"}, "--workers"),
+                                          ({"SGALIGN_FAISS_IDLE_THREADS": "0"}, "--faiss-idle-threads")])
 def test_bad_values_are_named(env: dict[str, str], message: str) -> None:
     with pytest.raises(ValueError, match=message):
         _settings([], env)

@@ -34,6 +34,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help=f"vector index backend (env {ENV['index']}; default faiss)")
     p.add_argument("--milvus-uri", default=None,
                    help=f"Milvus server URI or Milvus Lite file (env {ENV['milvus_uri']}; default <data-dir>/milvus.db)")
+    p.add_argument("--faiss-idle-threads", type=int, default=None,
+                   help=f"FAISS threads for a search that runs alone; concurrent searches use one each "
+                        f"(env {ENV['faiss_idle_threads']}; default 1)")
     p.add_argument("--json-logs", action="store_true", help="every log line as JSON (request lines are JSON anyway)")
     p.set_defaults(func=run)
 

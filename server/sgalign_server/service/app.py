@@ -138,7 +138,8 @@ def create_server(settings: Settings, encoder: FragmentEncoder | None = None,
             index = MilvusIndex.open(store, settings.milvus_uri or str(settings.data_dir / "milvus.db"),
                                      encoder.dim, encoder.version)
         else:
-            index = FaissIndex.open(store, settings.snapshot_path, encoder.dim, encoder.version)
+            index = FaissIndex.open(store, settings.snapshot_path, encoder.dim, encoder.version,
+                                    threads=settings.faiss_threads, idle_threads=settings.faiss_idle_threads)
     except BaseException:
         store.close()
         raise

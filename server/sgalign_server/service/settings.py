@@ -24,6 +24,7 @@ ENV = {
     "follow_interval_ms": "SGALIGN_FOLLOW_INTERVAL_MS",
     "index": "SGALIGN_INDEX",
     "milvus_uri": "SGALIGN_MILVUS_URI",
+    "faiss_idle_threads": "SGALIGN_FAISS_IDLE_THREADS",
 }
 
 
@@ -50,6 +51,9 @@ class Settings:
         faiss_threads: OpenMP threads per FAISS search. 1 by default: requests already run in
             parallel, and on a small shared machine OpenMP's spinning threads made one 30-query
             search over 1,200 vectors 40x slower (30 ms instead of 0.7 ms, 2 cores).
+        faiss_idle_threads: OpenMP threads for a search that runs while no other search is in
+            flight (a 30-node query against 1M vectors: 33 ms on one thread, 19 ms on two when the
+            machine is quiet; docs/BENCHMARKS.md "Index"). 1 by default.
         follow_interval_s: how often the index follower polls the store for other replicas'
             writes (index/follower.py); 0 = no follower.
         index_backend: "faiss" (in process, the default) or "milvus" (index/milvus_index.py).
@@ -70,6 +74,7 @@ class Settings:
     grace_s: float = 10.0
     index_snapshot: str = ""
     faiss_threads: int = 1
+    faiss_idle_threads: int = 1  # OpenMP threads for a FAISS search that runs alone (e.g. 2 on a quiet 2-core host)
     follow_interval_s: float = 0.15
     index_backend: str = "faiss"
     milvus_uri: str = ""
@@ -120,6 +125,12 @@ class Settings:
         index_backend = str(pick("index", cls.index_backend))
         if index_backend not in ("faiss", "milvus"):
             raise ValueError(f"--index: 'faiss' or 'milvus', got {index_backend!r}")
+        try:
+            idle_threads = int(pick("faiss_idle_threads", cls.faiss_idle_threads))
+        except ValueError as e:
+            raise ValueError(f"--faiss-idle-threads must be an integer: {e}") from None
+        if idle_threads < 1:
+            raise ValueError(f"--faiss-idle-threads: must be >= 1, got {idle_threads}")
         limits, request_limits, sizes = limits_from_args(args, environ)
         max_message = sizes.get("max_message_bytes", cls.max_message_bytes)
         return cls(
@@ -129,6 +140,7 @@ class Settings:
             port=port, workers=workers, model=pick("model", ""), max_message_bytes=int(max_message),
             overlap_threshold=getattr(args, "overlap_threshold", None),
             follow_interval_s=follow_ms / 1000, index_backend=index_backend, milvus_uri=pick("milvus_uri", ""),
+            faiss_idle_threads=idle_threads,
         )
 
 
