@@ -6,27 +6,11 @@ from __future__ import annotations
 import json
 import shutil
 
-import numpy as np
-
 from sgalign_server.cli import main
 from sgalign_server.evaluate import model_threshold
 from sgalign_server.model.encoder import load_encoder, shipped_weights_path
 
-
-def _validation_layouts(folder, n_scans=4, n_objects=20, seed=0):
-    """Made-up ScanNet-style layouts whose scene numbers end in 7 (the validation split)."""
-    rng = np.random.default_rng(seed)
-    labels = ["chair", "table", "lamp", "bed", "shelf", "sofa", "desk", "cabinet"]
-    folder.mkdir(parents=True)
-    for s in range(n_scans):
-        objects = []
-        for i in range(n_objects):
-            size = rng.uniform(0.2, 1.5, 3)
-            centre = np.array([*rng.uniform(-3, 3, 2), size[2] / 2])
-            objects.append({"id": i, "label": labels[int(rng.integers(len(labels)))], "bbox_center": centre.tolist(),
-                            "bbox_size": size.tolist(), "rgb": rng.integers(0, 255, 3).tolist()})
-        scene = f"scene{9907 + 10 * s:04d}_00"
-        (folder / f"{scene}.json").write_text(json.dumps({"scene": scene, "objects": objects}))
+from layout_files import write_layouts
 
 
 def test_calibrate_writes_the_threshold_and_keeps_the_version(tmp_path, capsys):
@@ -34,7 +18,7 @@ def test_calibrate_writes_the_threshold_and_keeps_the_version(tmp_path, capsys):
     shutil.copy(shipped_weights_path(), weights)
     before = load_encoder(weights)
     layouts = tmp_path / "layouts"
-    _validation_layouts(layouts)
+    write_layouts(layouts, n_scans=4, n_objects=20, first_scene=9907, scene_step=10)  # validation scans
     assert main(["calibrate", "--model", str(weights), "--pairs", "3", "--data", str(layouts)]) == 0
     after = load_encoder(weights)
     assert after.version == before.version

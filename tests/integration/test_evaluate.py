@@ -10,24 +10,10 @@ import pytest
 
 from sgalign_server.cli import main
 
+from layout_files import write_layouts
+
 KEYS = {"dataset", "pairs", "modalities", "mrr", "hits@1", "hits@3", "hits@5", "pgm_mrr", "pgm_hits@1", "overlap",
         "registration", "encode_ms_per_fragment", "model", "seed", "command"}
-
-
-def write_layouts(folder: Path, n_scans: int = 3, n_objects: int = 24, seed: int = 0) -> None:
-    """Small ScanNet-style layout JSONs (made up here, never real data): a room of random boxes."""
-    rng = np.random.default_rng(seed)
-    labels = ["chair", "table", "lamp", "bed", "shelf", "sofa", "desk", "cabinet"]
-    folder.mkdir(parents=True, exist_ok=True)
-    for s in range(n_scans):
-        objects = []
-        for i in range(n_objects):
-            size = rng.uniform(0.2, 1.5, 3)
-            centre = np.array([*rng.uniform(-3, 3, 2), size[2] / 2])
-            objects.append({"id": i, "label": labels[int(rng.integers(len(labels)))], "bbox_center": centre.tolist(),
-                            "bbox_size": size.tolist(), "rgb": rng.integers(0, 255, 3).tolist()})
-        scene = f"scene{9990 + s:04d}_00"
-        (folder / f"{scene}.json").write_text(json.dumps({"scene": scene, "objects": objects}))
 
 
 def test_evaluate_synthetic_writes_json(tmp_path, capsys):

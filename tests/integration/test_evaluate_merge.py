@@ -3,13 +3,10 @@
 from __future__ import annotations
 
 import json
-import sys
-from pathlib import Path
 
 from sgalign_server.cli import main
 
-sys.path.insert(0, str(Path(__file__).parent))
-from test_evaluate import write_layouts  # noqa: E402  (the layouts fixture writer of the match task's tests)
+from layout_files import write_layouts
 
 KEYS = {"merge_precision", "merge_recall", "posed_share", "median_pose_rotation_deg", "median_pose_translation_m",
         "mixed_map", "scenarios", "fragments", "command"}
