@@ -28,3 +28,11 @@ class FragmentEncoder(Protocol):
     def encode_many(self, fragments: Sequence[Fragment]) -> list[np.ndarray]:
         """Several fragments at once (batching text across them where it helps)."""
         ...
+
+
+def calibrated_threshold(encoder: FragmentEncoder) -> float | None:
+    """The overlap threshold calibrated for ``encoder`` (``sgalign-server calibrate`` writes it into
+    the checkpoint's meta), or None when it carries none."""
+    meta = getattr(encoder, "meta", None) or {}
+    value = getattr(encoder, "overlap_threshold", None) or meta.get("overlap_threshold")
+    return float(value) if value is not None else None

@@ -34,7 +34,7 @@ import numpy as np
 from sgalign_client.fragment import MODALITIES, Fragment
 from sgalign_client.modalities import parse_modalities
 from sgalign_server.data.pairs import ScenePair
-from sgalign_server.encoding import FragmentEncoder
+from sgalign_server.encoding import FragmentEncoder, calibrated_threshold
 from sgalign_server.matching import metrics as M
 from sgalign_server.matching.baseline import BaselineEncoder, node_positions
 from sgalign_server.matching.registration import RegistrationConfig
@@ -302,9 +302,9 @@ def load_matcher(model: str | None) -> FragmentEncoder:
 
 
 def model_threshold(encoder: FragmentEncoder) -> float:
-    """The overlap threshold calibrated for ``encoder`` (checkpoint meta), or the paper's 0.5."""
-    value = (getattr(encoder, "meta", None) or {}).get("overlap_threshold")
-    return float(value) if value is not None else DEFAULT_THRESHOLD
+    """The overlap threshold calibrated for ``encoder``, or the paper's 0.5."""
+    value = calibrated_threshold(encoder)
+    return value if value is not None else DEFAULT_THRESHOLD
 
 
 # -- scoring -------------------------------------------------------------------------------------

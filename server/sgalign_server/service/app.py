@@ -17,7 +17,7 @@ from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection
 
 from sgalign.v1 import map_service_pb2, map_service_pb2_grpc
-from sgalign_server.encoding import FragmentEncoder
+from sgalign_server.encoding import FragmentEncoder, calibrated_threshold
 from sgalign_server.maps import Maps, MapsConfig
 from sgalign_server.service.servicer import MapServicer, ServiceLimits
 from sgalign_server.service.settings import Settings
@@ -54,9 +54,8 @@ def load_model(spec: str) -> FragmentEncoder:
 def overlap_threshold_of(encoder: FragmentEncoder, configured: float | None) -> float:
     if configured is not None:
         return float(configured)
-    meta = getattr(encoder, "meta", None) or {}
-    value = getattr(encoder, "overlap_threshold", None) or meta.get("overlap_threshold")
-    return float(value) if value is not None else DEFAULT_OVERLAP_THRESHOLD
+    value = calibrated_threshold(encoder)
+    return value if value is not None else DEFAULT_OVERLAP_THRESHOLD
 
 
 def check_model_versions(store, encoder: FragmentEncoder) -> None:  # noqa: ANN001 - a store.Store
