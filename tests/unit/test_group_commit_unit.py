@@ -52,6 +52,23 @@ def _run(group: GroupCommit, items: list[int], results: dict, errors: dict) -> l
     return threads
 
 
+def _behind_a_held_commit(group: GroupCommit, ledger: Ledger, items: list[int], while_held=None) -> tuple[dict, dict]:  # noqa: ANN001
+    """Submit item 0, hold its commit, queue ``items`` behind it, then release; (results, errors)
+    once every caller returned. ``while_held(results)`` runs while the first commit is held."""
+    results: dict = {}
+    errors: dict = {}
+    first = _run(group, [0], results, errors)
+    assert ledger.entered.wait(timeout=20)
+    rest = _run(group, items, results, errors)
+    _wait_for(lambda: len(group._queue) == len(items))
+    if while_held is not None:
+        while_held(results)
+    ledger.release.set()
+    for t in first + rest:
+        t.join(timeout=20)
+    return results, errors
+
+
 def test_a_single_caller_commits_alone():
     ledger = Ledger()
     group = GroupCommit(ledger)
@@ -62,16 +79,11 @@ def test_a_single_caller_commits_alone():
 def test_callers_queued_during_a_commit_share_the_next_one():
     ledger = Ledger(hold_first=True)
     group = GroupCommit(ledger)
-    results: dict = {}
-    errors: dict = {}
-    first = _run(group, [0], results, errors)
-    assert ledger.entered.wait(timeout=20)
-    rest = _run(group, list(range(1, 11)), results, errors)
-    _wait_for(lambda: len(group._queue) == 10)
-    assert results == {}  # nobody is answered before the commit holding their item returns
-    ledger.release.set()
-    for t in first + rest:
-        t.join(timeout=20)
+
+    def nobody_answered_yet(results: dict) -> None:
+        assert results == {}  # nobody is answered before the commit holding their item returns
+
+    results, errors = _behind_a_held_commit(group, ledger, list(range(1, 11)), nobody_answered_yet)
     assert not errors and results == {i: i * 10 for i in range(11)}
     assert ledger.batches[0] == [0] and sorted(ledger.batches[1]) == list(range(1, 11)) and len(ledger.batches) == 2
 
@@ -79,15 +91,7 @@ def test_callers_queued_during_a_commit_share_the_next_one():
 def test_max_batch_splits_and_every_item_is_committed_once():
     ledger = Ledger(hold_first=True)
     group = GroupCommit(ledger, max_batch=4)
-    results: dict = {}
-    errors: dict = {}
-    first = _run(group, [0], results, errors)
-    assert ledger.entered.wait(timeout=20)
-    rest = _run(group, list(range(1, 11)), results, errors)
-    _wait_for(lambda: len(group._queue) == 10)
-    ledger.release.set()
-    for t in first + rest:
-        t.join(timeout=20)
+    results, errors = _behind_a_held_commit(group, ledger, list(range(1, 11)))
     assert results == {i: i * 10 for i in range(11)} and not errors
     assert all(len(b) <= 4 for b in ledger.batches)
     assert sorted(x for b in ledger.batches for x in b) == list(range(11))
@@ -96,15 +100,7 @@ def test_max_batch_splits_and_every_item_is_committed_once():
 def test_a_failed_batch_is_retried_item_by_item():
     ledger = Ledger(hold_first=True)
     group = GroupCommit(ledger)
-    results: dict = {}
-    errors: dict = {}
-    first = _run(group, [0], results, errors)
-    assert ledger.entered.wait(timeout=20)
-    rest = _run(group, [1, -2, 3], results, errors)
-    _wait_for(lambda: len(group._queue) == 3)
-    ledger.release.set()
-    for t in first + rest:
-        t.join(timeout=20)
+    results, errors = _behind_a_held_commit(group, ledger, [1, -2, 3])
     assert results == {0: 0, 1: 10, 3: 30}
     assert list(errors) == [-2] and isinstance(errors[-2], ValueError)
     assert [b for b in ledger.batches if len(b) > 1] == []  # the spoilt batch committed nothing
