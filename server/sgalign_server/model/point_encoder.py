@@ -77,23 +77,9 @@ def farthest_point_sample(points: np.ndarray, k: int, presample: int = 8192) -> 
 
 
 def sample_mesh_surface(vertices: np.ndarray, faces: np.ndarray, k: int) -> np.ndarray:
-    """k points float32 (k, 3) drawn uniformly by area on a triangle mesh (seeded, deterministic)."""
-    v = vertices.astype(np.float64)
-    if faces.shape[0] == 0:
-        return v[np.resize(np.arange(v.shape[0]), k)].astype(np.float32)
-    tri = v[faces]  # (F, 3, 3)
-    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
-    total = area.sum()
-    rng = np.random.default_rng(faces.shape[0])
-    if not np.isfinite(total) or total <= 0:
-        return v[np.resize(np.arange(v.shape[0]), k)].astype(np.float32)
-    f = rng.choice(faces.shape[0], size=k, p=area / total)
-    u, w = rng.random(k), rng.random(k)
-    flip = u + w > 1
-    u[flip], w[flip] = 1 - u[flip], 1 - w[flip]
-    t = tri[f]
-    out = t[:, 0] + u[:, None] * (t[:, 1] - t[:, 0]) + w[:, None] * (t[:, 2] - t[:, 0])
-    return out.astype(np.float32)
+    """k points float32 (k, 3) drawn uniformly by area on a triangle mesh (seeded by the face
+    count, deterministic); see :func:`sample_mesh_surfaces`."""
+    return sample_mesh_surfaces([(vertices, faces)], k)[0]
 
 
 def sample_mesh_surfaces(meshes: list[tuple[np.ndarray, np.ndarray]], k: int) -> np.ndarray:
@@ -142,22 +128,10 @@ def sample_mesh_surfaces(meshes: list[tuple[np.ndarray, np.ndarray]], k: int) ->
 
 
 def canonicalize(points: np.ndarray, yaw_canonical: bool = True) -> tuple[np.ndarray, float]:
-    """Centre, PCA-yaw align and unit-sphere scale an object; returns (float32 (K, 3), log radius)."""
-    p = points.astype(np.float64) - points.astype(np.float64).mean(axis=0)
-    if yaw_canonical and p.shape[0] >= 2:
-        xy = p[:, :2]
-        cov = xy.T @ xy / p.shape[0]
-        evals, evecs = np.linalg.eigh(cov)
-        axis = evecs[:, 1]  # principal horizontal direction
-        proj = xy @ axis
-        if (proj ** 3).sum() < 0:
-            axis = -axis
-        c, s = axis[0], axis[1]
-        rot = np.array([[c, s], [-s, c]])  # turns `axis` onto +x
-        p = np.concatenate([xy @ rot.T, p[:, 2:3]], axis=1)
-    r = float(np.sqrt((p ** 2).sum(axis=1).max())) if p.shape[0] else 0.0
-    scale = r if r > 1e-9 else 1.0
-    return (p / scale).astype(np.float32), math.log(max(r, 1e-4))
+    """Centre, PCA-yaw align (principal horizontal axis on +x, sign by the third moment) and
+    unit-sphere scale one object; returns (float32 (K, 3), log radius). See :func:`canonicalize_batch`."""
+    xyz, log_r = canonicalize_batch(np.asarray(points)[None], yaw_canonical)
+    return xyz[0], float(log_r[0])
 
 
 def canonicalize_batch(points: np.ndarray, yaw_canonical: bool = True) -> tuple[np.ndarray, np.ndarray]:
@@ -201,13 +175,8 @@ def point_features(points: np.ndarray, colors: np.ndarray | None, k: int, presam
     ``idx`` (k,) are precomputed sample indices (e.g. from :func:`farthest_point_sample_batch`)."""
     if idx is None:
         idx = farthest_point_sample(points, k, presample)
-    xyz, log_r = canonicalize(points[idx], yaw_canonical)
-    feat = np.zeros((k, POINT_CHANNELS), dtype=np.float32)
-    feat[:, :3] = xyz
-    if colors is not None:
-        feat[:, 3:6] = colors[idx].astype(np.float32) / 255.0
-        feat[:, 6] = 1.0
-    return feat, log_r
+    feat, log_r = point_features_batch(points[idx][None], None if colors is None else colors[idx][None], yaw_canonical)
+    return feat[0], float(log_r[0])
 
 
 class PointNet(nn.Module):
