@@ -56,13 +56,16 @@ class PairLink:
 @dataclass(frozen=True)
 class Placement:
     """What an upload learns: its pose ``T_frame_from_fragment`` float64 (4, 4) in the frame of
-    component ``component`` (0 = the map frame), and the fragments it was verified against."""
+    component ``component`` (0 = the map frame), the links it made (``links``: the verifications
+    that overlap) and every verification it was given (``checked``: refused ones too, so a caller
+    can report them without registering the pair again)."""
 
     fragment: str
     pose: np.ndarray
     component: int
     in_map_frame: bool
     links: tuple[PairLink, ...]
+    checked: tuple[PairLink, ...] = ()
 
 
 @dataclass
@@ -103,17 +106,18 @@ class MapState:
         geometry = node_geometry(fragment)
         entry = _Entry(fragment, np.asarray(vectors, dtype=np.float32), geometry, order_key or name,
                        tuple(n.label for n in fragment.nodes), _outline(fragment, geometry))
-        new_links = []
+        new_links, checked = [], []
         for other in self._candidates(entry):
             link = self._verify(name, entry, other)
-            if link is not None:
+            checked.append(link)
+            if link.verification.overlaps:
                 self._links[(link.source, link.reference)] = link
                 new_links.append(link)
         self._entries[name] = entry
         self._touched.add(name)  # only its component (and those its links join) need new poses
         placed = self.poses()
         return Placement(name, np.asarray(placed.poses[name]), placed.components[name],
-                         placed.in_map_frame(name), tuple(new_links))
+                         placed.in_map_frame(name), tuple(new_links), tuple(checked))
 
     def remove(self, names: list[str] | tuple[str, ...]) -> None:
         """Drop fragments and their links (clusters and poses are rebuilt from what is left)."""
@@ -297,13 +301,13 @@ class MapState:
         offsets = np.concatenate([[0], np.cumsum([len(e.vectors) for _, e in stored])]).astype(np.int64)
         return A, best, offsets
 
-    def _verify(self, name: str, entry: _Entry, other_name: str) -> PairLink | None:
+    def _verify(self, name: str, entry: _Entry, other_name: str) -> PairLink:
         other = self._entries[other_name]
         (a, ea), (b, eb) = sorted([(name, entry), (other_name, other)], key=lambda x: (x[1].order_key, x[0]))
         sim = cosine_similarity(ea.vectors, eb.vectors)
         v = verify_pair(ea.fragment, eb.fragment, sim, self.config.verify, src_embeddings=ea.vectors,
                         ref_embeddings=eb.vectors, src_geometry=ea.geometry, ref_geometry=eb.geometry)
-        return PairLink(a, b, v) if v.overlaps else None
+        return PairLink(a, b, v)
 
 
 def _combine(fragments: list[str], prev: MapPoses, part: MapPoses, affected: set[str], n_links: int) -> MapPoses:
