@@ -25,7 +25,10 @@ import numpy as np
 
 from sgalign_client.fragment import Fragment
 from sgalign_server.map_values import ClusterMember, FragmentPose, FusedEdge, FusedNode, GraphPage
-from sgalign_server.matching.global_map import MapState, MergeConfig
+from sgalign_server.matching.global_map import MapState, MergeConfig, PairLink
+from sgalign_server.matching.registration import Registration
+from sgalign_server.matching.similarity import Match
+from sgalign_server.matching.verify import Verification
 
 if TYPE_CHECKING:
     from sgalign_server.store.repository import StoredFragment
@@ -34,6 +37,38 @@ if TYPE_CHECKING:
 Loader = Callable[[int], "tuple[StoredFragment, Fragment, np.ndarray]"]
 #: Lists a map's stored fragments.
 Lister = Callable[[str], "Sequence[StoredFragment]"]
+
+
+@dataclass(frozen=True)
+class Merged:
+    """What :meth:`MapMerger.add` tells an upload: its pose, and the verifications the merge made
+    of it against stored fragments (fragment id -> :class:`Verification` with the uploaded fragment
+    as the source), so the upload's overlap summary need not register those pairs again. Empty
+    when the fragment was merged before (a replayed upload)."""
+
+    pose: FragmentPose
+    checked: dict[int, Verification]
+
+
+def oriented(link: PairLink, source: str) -> Verification:
+    """``link``'s verification with ``source`` as its source fragment: a link is verified in one
+    direction (from the smaller order key); the other direction swaps the matches and inverts the
+    transform (residuals, rmse and confidence are the same pairs' distances)."""
+    v = link.verification
+    if link.source == source:
+        return v
+    if link.reference != source:
+        raise ValueError(f"fragment {source!r} is not part of link {link.source!r} -> {link.reference!r}")
+
+    def swap(matches: tuple[Match, ...]) -> tuple[Match, ...]:
+        return tuple(Match(m.reference, m.source, m.similarity, m.rank) for m in matches)
+
+    reg = v.registration
+    if reg is not None:
+        reg = Registration(np.linalg.inv(np.asarray(reg.T, dtype=np.float64)), reg.inliers, reg.rmse, reg.residuals,
+                           reg.confidence)
+    verified = tuple(sorted(swap(v.verified), key=lambda m: m.source))  # sorted by source, as verify_pair's
+    return Verification(swap(v.candidates), verified, reg, v.alignment_score, v.evidence, v.overlaps)
 
 
 @dataclass
@@ -74,19 +109,23 @@ class MapMerger:
         return entry
 
     @staticmethod
-    def _add_locked(entry: _MapEntry, stored: "StoredFragment", fragment: Fragment, vectors: np.ndarray) -> None:
+    def _add_locked(entry: _MapEntry, stored: "StoredFragment", fragment: Fragment,
+                    vectors: np.ndarray) -> dict[int, Verification]:
         name = str(stored.fragment_id)
-        if name not in entry.stored:
-            entry.state.add(name, fragment, vectors, order_key=stored.content_hash)
-            entry.stored[name] = stored
+        if name in entry.stored:
+            return {}
+        placement = entry.state.add(name, fragment, vectors, order_key=stored.content_hash)
+        entry.stored[name] = stored
+        return {int(lk.reference if lk.source == name else lk.source): oriented(lk, name) for lk in placement.checked}
 
     # -- writes -------------------------------------------------------------------------------
-    def add(self, stored: "StoredFragment", fragment: Fragment, vectors: np.ndarray) -> FragmentPose:
-        """Merge a committed fragment into its map; its pose in the map (or its component's) frame."""
+    def add(self, stored: "StoredFragment", fragment: Fragment, vectors: np.ndarray) -> Merged:
+        """Merge a committed fragment into its map: its pose in the map (or its component's) frame
+        and the verifications made on the way."""
         entry = self._entry(stored.map_id)
         with entry.lock:
-            self._add_locked(entry, stored, fragment, vectors)
-            return self._pose_locked(entry, str(stored.fragment_id))
+            checked = self._add_locked(entry, stored, fragment, vectors)
+            return Merged(self._pose_locked(entry, str(stored.fragment_id)), checked)
 
     def remove(self, fragment_ids: Sequence[int]) -> None:
         """Drop deleted fragments from whichever loaded map holds them (clusters rebuild on read)."""

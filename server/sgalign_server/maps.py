@@ -135,28 +135,28 @@ class Maps:
             self.index.sync(self.store)
             self._remember(_Loaded(stored, fragment, vectors, _centroids(fragment),
                                    tuple(n.points for n in fragment.nodes)))
-            with self._compute:
-                overlaps = self._summary(stored, fragment, vectors)
             with map_lock(self.store, stored.map_id):  # across processes
                 self._follow_other_processes()
                 with self._compute:  # taken inside the map lock, never the other way round
-                    pose = self.merger.add(stored, fragment, vectors)
+                    merged = self.merger.add(stored, fragment, vectors)
+        with self._compute:  # the merge's verifications of this fragment are reused, not redone
+            overlaps = self._summary(stored, fragment, vectors, merged.checked)
         log.info("stored fragment %s (%d nodes) in map %r", stored.fragment_id, len(stored.node_ids), stored.map_id)
-        return UploadResult(stored, True, overlaps, pose)
+        return UploadResult(stored, True, overlaps, merged.pose)
 
     def _replay(self, existing: StoredFragment, digest: str) -> UploadResult:
         if existing.content_hash != digest:
             raise KeyConflict(existing)
         loaded = self._load(existing.fragment_id)
-        with self._compute:
-            overlaps = self._summary(existing, loaded.fragment, loaded.vectors)
         # The original may be committed but not merged yet (a concurrent upload of the same key
         # between its commit and its merge): merging is idempotent, so merge it here if need be.
         with map_lock(self.store, existing.map_id):
             self._follow_other_processes()
             with self._compute:
-                pose = self.merger.add(existing, loaded.fragment, loaded.vectors)
-        return UploadResult(existing, False, overlaps, pose)
+                merged = self.merger.add(existing, loaded.fragment, loaded.vectors)
+        with self._compute:
+            overlaps = self._summary(existing, loaded.fragment, loaded.vectors, merged.checked)
+        return UploadResult(existing, False, overlaps, merged.pose)
 
     def _merging(self, fragment_id: int):  # noqa: ANN202 - a context manager
         watcher = getattr(self, "merge_watcher", None)
@@ -168,9 +168,13 @@ class Maps:
         if watcher is not None:
             watcher.poll()
 
-    def _summary(self, stored: StoredFragment, fragment: Fragment, vectors: np.ndarray) -> tuple[OverlapScore, ...]:
+    def _summary(self, stored: StoredFragment, fragment: Fragment, vectors: np.ndarray,
+                 checked: dict[int, Verification]) -> tuple[OverlapScore, ...]:
+        """The upload's overlap summary: :meth:`_score` against its map, reusing the merge's
+        verifications (``checked``, other fragment id -> verification from this fragment)."""
         scores = self._score(fragment, vectors, Scope(map_id=stored.map_id), stored.fragment_id,
-                             self.config.summary_size, icp=self.config.summary_icp)
+                             self.config.summary_size, icp=self.config.summary_icp, known=checked,
+                             register_below=False)
         return tuple(scores)
 
     def delete_fragment(self, fragment_id: str) -> int:
@@ -318,7 +322,12 @@ class Maps:
                                  allowed_ids=allowed_ids)
 
     def _score(self, fragment: Fragment, vectors: np.ndarray, scope: Scope, exclude: int | None, limit: int,
-               icp: bool = True) -> list[OverlapScore]:
+               icp: bool = True, known: dict[int, Verification] | None = None,
+               register_below: bool = True) -> list[OverlapScore]:
+        """Stored fragments in ``scope`` ranked by alignment score, each with its verification:
+        taken from ``known`` (fragment id -> verification) where given, else registered here;
+        without ``register_below`` not for those scoring below the overlap threshold (their
+        verdict is no overlap whatever the geometry says; they are listed without a transform)."""
         map_ids, allowed = self._resolve(scope)
         if not len(vectors):
             return []
@@ -342,9 +351,13 @@ class Maps:
         scored.sort(key=lambda x: (-x[0], -len(x[1]), x[2].stored.fragment_id))
         out = []
         for score, mutual, ref in scored[:limit]:  # registration (the costly part) only for those returned
-            check = self._verify(fragment, vectors, ref, icp)
-            out.append(OverlapScore(ref.stored, score, len(mutual), score >= self.config.overlap_threshold
-                                    and check.overlaps, check.registration))
+            above = score >= self.config.overlap_threshold
+            check = (known or {}).get(ref.stored.fragment_id)
+            if check is None and not (above or register_below):
+                out.append(OverlapScore(ref.stored, score, len(mutual), False, None))
+                continue
+            check = check or self._verify(fragment, vectors, ref, icp)
+            out.append(OverlapScore(ref.stored, score, len(mutual), above and check.overlaps, check.registration))
         return out
 
     @staticmethod

@@ -65,6 +65,11 @@ def test_upload_summary_finds_the_overlapping_fragment(server) -> None:
     assert best.HasField("registration") and best.registration.inliers >= 10
     assert best.registration.rmse < 0.05  # the rooms' frames differ by a rigid transform only
     assert 0 < b.overlap_threshold < 1
+    # the summary reuses the merge's verification of the pair, oriented from the upload to the
+    # stored fragment (the merge verifies each pair in one direction): AlignFragments agrees
+    aligned = server.client.align(b.fragment.fragment_id, a.fragment.fragment_id)
+    np.testing.assert_allclose(np.reshape(best.registration.transform.matrix, (4, 4)),
+                               np.reshape(aligned.registration.transform.matrix, (4, 4)), atol=0.05)
 
 
 def test_streamed_upload_of_a_fragment_over_the_unary_limit(tmp_path, baseline_encoder) -> None:
