@@ -5,7 +5,10 @@ The fragment of the issue's speed goal: 30 object nodes of a generated room, eac
 a caption, three referrals (30 captions, 90 referrals in all) and the room's structure edges.
 Each modality set keeps only its modalities. Times are medians over ``runs`` calls of
 ``encoder.encode`` (featurization + network, everything a server upload pays) after warm-up, with
-torch on ``threads`` threads; "cold" clears the text encoder's string cache before every call.
+torch on ``threads`` threads; a "cold" text cache is cleared before every call. Sets with M are
+timed with the encoder's mesh cache (M PointNet features keyed by the mesh's bytes) cleared
+before every call ("mesh cold": every mesh sampled and encoded, the figure to compare) and, as a
+separate row, with it holding the fragment's meshes ("mesh warm": the same meshes uploaded again).
 Memory per node: the bytes a stored node occupies (its row's arrays and strings plus the
 float32 embedding) and the bytes of its network inputs.
 """
@@ -27,13 +30,21 @@ MODALITY_SETS: tuple[str, ...] = ("P", "P+M", "P+M+S", "P+M+S+T", "P+M+S+T+R", "
 @dataclass(frozen=True)
 class EncodeTiming:
     modalities: str
-    cache: str  # "warm" or "cold"
+    cache: str  # the caches involved: "warm"/"cold" (text), "mesh warm"/"mesh cold", both, or "-"
     median_ms: float
     p90_ms: float
     featurize_ms: float  # median of the numpy part (sampling, canonicalisation, text lookup)
     network_ms: float  # median of the torch forward
     stored_bytes_per_node: float
     input_bytes_per_node: float
+    text_cache: str = "-"  # "warm", "cold" or "-" (no T/R)
+    mesh_cache: str = "-"  # "warm", "cold" or "-" (no M, or an encoder without a mesh cache)
+
+
+def cache_label(text: str, mesh: str) -> str:
+    """The row's cache column: "warm", "cold", "mesh cold", "warm, mesh cold", ... or "-"."""
+    parts = ([text] if text != "-" else []) + ([f"mesh {mesh}"] if mesh != "-" else [])
+    return ", ".join(parts) or "-"
 
 
 def benchmark_fragment(n_nodes: int = 30, points: int = 512, seed: int = 0) -> Fragment:
@@ -88,36 +99,43 @@ def input_bytes(ft) -> float:  # noqa: ANN001 - FragmentTensors
 
 
 def run_benchmark(encoder, modality_sets=MODALITY_SETS, runs: int = 20, warmup: int = 3, threads: int = 2,
-                  points: int = 512, cold: bool = True, progress=None) -> list[EncodeTiming]:  # noqa: ANN001
+                  points: int = 512, cold: bool = True, mesh_warm: bool = True, progress=None) -> list[EncodeTiming]:  # noqa: ANN001
+    """One row per modality set and cache state: text warm (and cold when ``cold``), and for sets
+    with M, mesh cache cold (and warm when ``mesh_warm``). Times ``encoder.featurize`` and
+    ``encoder.forward`` (an :class:`~sgalign_server.model.encoder.SGAlignerEncoder`)."""
     import torch
-
-    from sgalign_server.model.features import featurize_many
 
     torch.set_num_threads(threads)
     base = benchmark_fragment(points=points)
+    mesh_cache = getattr(encoder, "mesh_cache", None)
     out: list[EncodeTiming] = []
     for mods in modality_sets:
         frag = restrict(base, mods)
-        caches = ["warm"] + (["cold"] if cold and ("T" in mods or "R" in mods) else [])
-        for cache in caches:
-            total, feat, net = [], [], []
-            for r in range(warmup + runs):
-                if cache == "cold":
-                    encoder.text.clear()
-                gc.collect()
-                t0 = time.perf_counter()
-                ft = featurize_many([frag], encoder.config, encoder.text)[0]
-                t1 = time.perf_counter()
-                with torch.no_grad():
-                    encoder.model(ft)
-                t2 = time.perf_counter()
-                if r >= warmup:
-                    total.append(t2 - t0), feat.append(t1 - t0), net.append(t2 - t1)
-            total.sort()
-            row = EncodeTiming(mods, cache, 1000 * statistics.median(total), 1000 * total[int(0.9 * (len(total) - 1))],
-                               1000 * statistics.median(feat), 1000 * statistics.median(net),
-                               stored_bytes(frag, encoder.dim), input_bytes(ft))
-            out.append(row)
-            if progress is not None:
-                progress(row)
+        has_text = "T" in mods or "R" in mods
+        texts = ["warm"] + (["cold"] if cold and has_text else []) if has_text else ["-"]
+        meshes = (["cold"] + (["warm"] if mesh_warm else [])) if "M" in mods and mesh_cache is not None else ["-"]
+        for text_state in texts:
+            for mesh_state in meshes:
+                total, feat, net = [], [], []
+                for r in range(warmup + runs):
+                    if text_state == "cold":
+                        encoder.text.clear()
+                    if mesh_state == "cold":
+                        mesh_cache.clear()
+                    gc.collect()
+                    t0 = time.perf_counter()
+                    ft = encoder.featurize([frag])[0]
+                    t1 = time.perf_counter()
+                    encoder.forward(ft)
+                    t2 = time.perf_counter()
+                    if r >= warmup:
+                        total.append(t2 - t0), feat.append(t1 - t0), net.append(t2 - t1)
+                total.sort()
+                row = EncodeTiming(mods, cache_label(text_state, mesh_state), 1000 * statistics.median(total),
+                                   1000 * total[int(0.9 * (len(total) - 1))], 1000 * statistics.median(feat),
+                                   1000 * statistics.median(net), stored_bytes(frag, encoder.dim), input_bytes(ft),
+                                   text_state, mesh_state)
+                out.append(row)
+                if progress is not None:
+                    progress(row)
     return out

@@ -20,3 +20,28 @@ def test_restrict_keeps_only_the_named_modalities():
     assert f.modalities == frozenset({"P", "M", "S"})
     t = restrict(benchmark_fragment(), "T")
     assert t.modalities == frozenset({"T"}) and not t.edges
+
+
+def test_rows_time_the_mesh_cache_cold_and_warm_separately():
+    import torch
+
+    from sgalign_server.bench_encode import cache_label, run_benchmark
+    from sgalign_server.model.checkpoint import build_model
+    from sgalign_server.model.config import ModelConfig
+    from sgalign_server.model.encoder import SGAlignerEncoder
+    from sgalign_server.model.text_encoder import TextEncoder
+
+    cfg = ModelConfig(dim=32, head_hidden=32, fusion_hidden=32, point_widths=(16, 32), p_points=64, m_points=128,
+                      gat_hidden=16)
+    torch.manual_seed(0)
+    enc = SGAlignerEncoder(build_model(cfg), cfg, version="t", text=TextEncoder())
+    before = torch.get_num_threads()
+    try:
+        rows = run_benchmark(enc, ("P+M", "S"), runs=2, warmup=1, threads=1, points=64)
+    finally:
+        torch.set_num_threads(before)
+    assert [(r.modalities, r.cache) for r in rows] == [("P+M", "mesh cold"), ("P+M", "mesh warm"), ("S", "-")]
+    cold, warm = rows[0], rows[1]
+    assert warm.input_bytes_per_node < cold.input_bytes_per_node  # warm: no mesh samples fed
+    assert len(enc.mesh_cache) == 30
+    assert cache_label("cold", "warm") == "cold, mesh warm" and cache_label("warm", "-") == "warm"

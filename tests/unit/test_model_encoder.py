@@ -137,3 +137,52 @@ def test_cuda_asked_but_absent_is_an_error(encoder):
         pytest.skip("CUDA present")
     with pytest.raises(RuntimeError, match="CUDA"):
         SGAlignerEncoder(encoder.model, SMALL, version="x", device="cuda", text=encoder.text)
+
+
+# -- mesh feature cache ---------------------------------------------------------------------------
+def test_mesh_cache_returns_the_same_embedding_and_skips_the_meshes_it_holds(text):
+    torch.manual_seed(0)
+    model = build_model(SMALL)
+    cached = SGAlignerEncoder(model, SMALL, version="c", text=text)
+    plain = SGAlignerEncoder(model, SMALL, version="c", text=text, mesh_cache_size=0)
+    assert plain.mesh_cache is None and len(cached.mesh_cache) == 0
+    f = make_fragment()
+    ref = plain.encode(f)
+    first = cached.encode(f)  # all misses: sampled and encoded, then stored
+    assert len(cached.mesh_cache) == 8 and cached.mesh_cache.misses == 8
+    assert np.allclose(first, ref, atol=1e-6)
+    ft = cached.featurize([f])[0]
+    assert ft.m_todo.numel() == 0 and ft.m_points.shape[0] == 0  # every mesh known: nothing sampled
+    again = cached.forward(ft)
+    assert np.array_equal(again, first) and cached.mesh_cache.hits == 8
+    # a fragment mixing known and new meshes: only the new ones go through the PointNet
+    moved = f.nodes[0].mesh.vertices + np.float32(0.25)
+    g = Fragment(nodes=(f.nodes[0].replace(mesh=Mesh(moved, f.nodes[0].mesh.faces)),) + f.nodes[1:], edges=f.edges)
+    ft = cached.featurize([g])[0]
+    assert ft.m_todo.tolist() == [0] and ft.m_points.shape[0] == 1
+    assert np.allclose(cached.forward(ft), plain.encode(g), atol=1e-6)
+    assert len(cached.mesh_cache) == 9
+
+
+def test_mesh_cache_key_follows_the_bytes_and_the_lru_bound():
+    from sgalign_server.model.features import MeshFeatureCache, mesh_key
+
+    v = np.arange(12, dtype=np.float32).reshape(4, 3)
+    f = np.array([[0, 1, 2], [0, 2, 3]], np.int32)
+    k = mesh_key(Mesh(v, f), 128, True)
+    assert k == mesh_key(Mesh(v.copy(), f.copy()), 128, True)
+    assert k != mesh_key(Mesh(v + np.float32(1e-3), f), 128, True)
+    assert k != mesh_key(Mesh(v, f[:, ::-1].copy()), 128, True)
+    assert k != mesh_key(Mesh(v, f), 256, True) and k != mesh_key(Mesh(v, f), 128, False)
+    cache = MeshFeatureCache(size=2)
+    for i in range(3):
+        cache.put(bytes([i]), np.full(4, i, np.float32))
+    assert cache.get(bytes([0])) is None and cache.get(bytes([2]))[0] == 2 and len(cache) == 2
+    assert not cache.get(bytes([1])).flags.writeable
+
+
+def test_baseline_encoder_has_no_mesh_cache(text):
+    cfg = dataclasses.replace(SMALL, architecture="sgaligner", yaw_canonical=False)
+    enc = SGAlignerEncoder(build_model(cfg), cfg, version="b", text=text)
+    assert enc.mesh_cache is None
+    assert enc.featurize([make_fragment()])[0].m_pooled is None

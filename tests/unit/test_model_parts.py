@@ -203,3 +203,67 @@ def test_pointnet_inference_path_equals_the_training_path():
     with torch.no_grad():
         fast = net(x, lr)  # bias after the max, ReLU in place
     assert torch.allclose(with_grad, fast, atol=1e-6)
+
+
+def _reference_mesh_sample(vertices, faces, k):
+    """The original one-mesh sampler (Generator.choice by area, folded barycentric draws)."""
+    v = vertices.astype(np.float64)
+    if faces.shape[0] == 0:
+        return v[np.resize(np.arange(v.shape[0]), k)].astype(np.float32)
+    tri = v[faces]
+    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    total = area.sum()
+    rng = np.random.default_rng(faces.shape[0])
+    if not np.isfinite(total) or total <= 0:
+        return v[np.resize(np.arange(v.shape[0]), k)].astype(np.float32)
+    f = rng.choice(faces.shape[0], size=k, p=area / total)
+    u, w = rng.random(k), rng.random(k)
+    flip = u + w > 1
+    u[flip], w[flip] = 1 - u[flip], 1 - w[flip]
+    t = tri[f]
+    return (t[:, 0] + u[:, None] * (t[:, 1] - t[:, 0]) + w[:, None] * (t[:, 2] - t[:, 0])).astype(np.float32)
+
+
+def test_mesh_sampling_is_bit_identical_to_the_original_sampler():
+    from sgalign_server.model.point_encoder import sample_mesh_surfaces
+
+    rng = np.random.default_rng(5)
+    meshes = []
+    for nf in (1, 2, 12, 12, 40, 700, 9000):  # two meshes share a face count, hence their draws
+        v = (rng.normal(size=(nf + 2, 3)) * rng.uniform(0.1, 5) + rng.normal(size=3) * 20).astype(np.float32)
+        f = rng.integers(0, nf + 2, (nf, 3)).astype(np.int32)
+        meshes.append((v, f))
+    meshes.append((np.zeros((3, 3), np.float32), np.array([[0, 1, 2]], np.int32)))  # zero area
+    meshes.append((rng.normal(size=(5, 3)).astype(np.float32), np.zeros((0, 3), np.int32)))  # no faces
+    for k in (1, 5, 2048, 20_000):  # 20k points span several pieces of the per-point arithmetic
+        batch = sample_mesh_surfaces(meshes, k)
+        for (v, f), b in zip(meshes, batch):
+            assert np.array_equal(_reference_mesh_sample(v, f, k), b)
+
+
+def test_canonical_centre_is_the_numpy_mean_bit_for_bit():
+    from sgalign_server.model.point_encoder import canonicalize_batch
+
+    rng = np.random.default_rng(7)
+    for b, k in ((1, 1), (3, 7), (5, 512), (2, 2048), (1, 5000)):
+        pts = (rng.normal(size=(b, k, 3)) * 3 + rng.normal(size=3) * 40).astype(np.float32)
+        p = pts.astype(np.float64)
+        mean = p.mean(axis=1, keepdims=True)
+        xyz, log_r = canonicalize_batch(pts, yaw_canonical=False)
+        c = p - mean
+        r = np.sqrt(np.einsum("bki,bki->bk", c, c).max(axis=1))  # the rest as canonicalize_batch does it
+        assert np.array_equal(xyz, (c / np.where(r > 1e-9, r, 1.0)[:, None, None]).astype(np.float32))
+        assert np.array_equal(log_r, np.log(np.maximum(r, 1e-4)))
+
+
+@pytest.mark.parametrize("chunk_points", [1, 300, 700, 10**6])
+def test_pointnet_inference_groups_give_the_training_path_result(chunk_points):
+    torch.manual_seed(0)
+    net = PointNet((32, 64)).eval()
+    x, lr = torch.randn(7, 300, 7), torch.randn(7)
+    with_grad = net.mlp(x).amax(dim=1)
+    with torch.inference_mode():
+        grouped = net._pooled_inference(x, chunk_points=chunk_points)  # 1, 1, 2 or all 7 objects a group
+        one_group = net._pooled_inference(x, chunk_points=10**6)
+    assert torch.allclose(with_grad, grouped, atol=1e-6)
+    assert torch.allclose(grouped, one_group, atol=1e-6)

@@ -11,7 +11,7 @@ import torch
 
 from sgalign_client.fragment import Fragment
 from sgalign_server.model.checkpoint import load_checkpoint
-from sgalign_server.model.features import featurize_many
+from sgalign_server.model.features import FragmentTensors, MeshFeatureCache, featurize_many
 from sgalign_server.model.text_encoder import TextEncoder
 
 SHIPPED_WEIGHTS = "sgaligner_pp.pt"
@@ -35,10 +35,12 @@ class SGAlignerEncoder:
     Args:
         model: SGAligner++ or the SGAligner baseline (eval mode). config: its ModelConfig.
         version: the checkpoint content hash. text: the frozen text encoder (created if None).
+        mesh_cache_size: meshes whose M PointNet features are kept, keyed by the mesh's bytes
+            (:class:`MeshFeatureCache`; 0 turns it off; SGAligner++ only, the baseline has no M).
     """
 
     def __init__(self, model: torch.nn.Module, config, version: str, device: str | torch.device = "cpu",
-                 text: TextEncoder | None = None, meta: dict | None = None):
+                 text: TextEncoder | None = None, meta: dict | None = None, mesh_cache_size: int = 4096):
         self.device = resolve_device(device)
         self.model = model.to(self.device).eval()
         self.config = config
@@ -48,18 +50,33 @@ class SGAlignerEncoder:
         self.meta = dict(meta or {})
         self.p_points: int | None = None  # P points per object; None = the config's (evaluate --points)
         self.text = text or TextEncoder(device=str(self.device), cache_size=config.text_cache_size)
+        uses_m = hasattr(self.model, "point_m") and "M" in config.modalities
+        self.mesh_cache = MeshFeatureCache(mesh_cache_size) if uses_m and mesh_cache_size > 0 else None
 
-    @torch.no_grad()
+    def featurize(self, fragments: Sequence[Fragment]) -> list[FragmentTensors]:
+        """The network inputs of each fragment (all strings in one text call; cached meshes not sampled)."""
+        return featurize_many(list(fragments), self.config, self.text, p_points=self.p_points,
+                              mesh_cache=self.mesh_cache)
+
+    @torch.inference_mode()
+    def forward(self, ft: FragmentTensors) -> np.ndarray:
+        """float32 (N, D) joint embeddings of one featurized fragment; the M features computed here
+        go into the mesh cache."""
+        if ft.n == 0:
+            return np.zeros((0, self.dim), dtype=np.float32)
+        ft = ft.to(self.device)
+        if ft.m_pooled is not None and ft.m_todo is not None and ft.m_todo.numel():
+            new = self.model.point_m(ft.m_points, ft.m_logr)  # (Nm', W + 1)
+            ft.m_pooled = ft.m_pooled.index_put((ft.m_todo,), new)
+            rows = new.float().cpu().numpy()
+            for r, v in zip(ft.m_todo.tolist(), rows):
+                self.mesh_cache.put(ft.m_keys[r], v)  # type: ignore[union-attr]
+            ft.m_todo = ft.m_todo[:0]
+        res = self.model(ft)
+        return res["joint"].float().cpu().numpy().astype(np.float32)
+
     def encode_many(self, fragments: Sequence[Fragment]) -> list[np.ndarray]:
-        fts = featurize_many(list(fragments), self.config, self.text, p_points=self.p_points)
-        out = []
-        for ft in fts:
-            if ft.n == 0:
-                out.append(np.zeros((0, self.dim), dtype=np.float32))
-                continue
-            res = self.model(ft.to(self.device))
-            out.append(res["joint"].float().cpu().numpy().astype(np.float32))
-        return out
+        return [self.forward(ft) for ft in self.featurize(fragments)]
 
     def encode(self, fragment: Fragment) -> np.ndarray:
         return self.encode_many([fragment])[0]

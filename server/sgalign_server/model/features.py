@@ -7,14 +7,17 @@ encoder here, all strings of all given fragments in one batched call.
 
 from __future__ import annotations
 
+import hashlib
+import threading
 import zlib
+from collections import OrderedDict
 from dataclasses import dataclass
 from typing import Sequence
 
 import numpy as np
 import torch
 
-from sgalign_client.fragment import Fragment
+from sgalign_client.fragment import Fragment, Mesh
 from sgalign_server.model.config import MODALITY_ORDER, ModelConfig
 from sgalign_server.model.point_encoder import (POINT_CHANNELS, farthest_point_sample_batch, point_features_batch,
                                                 sample_mesh_surfaces)
@@ -47,9 +50,69 @@ class FragmentTensors:
     s_centroid: torch.Tensor  # (Ns, 3) box centre minus the fragment's mean (SGAligner baseline only)
     rel_count: torch.Tensor  # (N, 2B) relation-type counts out/in (baseline)
     attr_count: torch.Tensor  # (N, 64) hashed caption-word counts (the baseline's attribute vector)
+    # With a mesh cache (see :class:`MeshFeatureCache`): the M PointNet's pooled features already
+    # known, and which rows of m_index still need the PointNet (m_points / m_logr hold those only).
+    m_pooled: torch.Tensor | None = None  # (Nm, W + 1) pooled M features; rows in m_todo not yet filled
+    m_todo: torch.Tensor | None = None  # int64 (Nm',) rows of m_index whose inputs are m_points
+    m_keys: tuple[bytes, ...] | None = None  # (Nm,) content keys of the meshes (mesh_key)
 
     def to(self, device: torch.device | str) -> "FragmentTensors":
         return FragmentTensors(**{k: (v.to(device) if isinstance(v, torch.Tensor) else v) for k, v in self.__dict__.items()})
+
+
+def mesh_key(mesh: Mesh, k: int, yaw_canonical: bool) -> bytes:
+    """A content key of a mesh's M input: the same vertex and face bytes (and the same sample
+    count and canonicalisation) give the same samples, hence the same PointNet features."""
+    h = hashlib.blake2b(digest_size=16)
+    for a in (mesh.vertices, mesh.faces):
+        a = np.ascontiguousarray(a)
+        h.update(f"{a.dtype.str}{a.shape};".encode())
+        h.update(memoryview(a).cast("B"))
+    h.update(f"k={int(k)};yaw={bool(yaw_canonical)}".encode())
+    return h.digest()
+
+
+class MeshFeatureCache:
+    """LRU cache of the M PointNet's pooled features (float32 (W + 1,)) keyed by :func:`mesh_key`.
+
+    CAD meshes repeat across objects and uploads; a hit skips the surface sampling, the
+    canonicalisation and the PointNet of that mesh. It belongs to one encoder (one set of
+    weights): the values are that network's features. Thread-safe."""
+
+    def __init__(self, size: int = 4096):
+        self.size = int(size)
+        self._data: OrderedDict[bytes, np.ndarray] = OrderedDict()
+        self._lock = threading.Lock()
+        self.hits = 0
+        self.misses = 0
+
+    def get(self, key: bytes) -> np.ndarray | None:
+        with self._lock:
+            v = self._data.get(key)
+            if v is None:
+                self.misses += 1
+                return None
+            self._data.move_to_end(key)
+            self.hits += 1
+            return v
+
+    def put(self, key: bytes, value: np.ndarray) -> None:
+        if self.size <= 0:
+            return
+        v = np.array(value, dtype=np.float32)  # an owned copy
+        v.setflags(write=False)
+        with self._lock:
+            self._data[key] = v
+            self._data.move_to_end(key)
+            while len(self._data) > self.size:
+                self._data.popitem(last=False)
+
+    def clear(self) -> None:
+        with self._lock:
+            self._data.clear()
+
+    def __len__(self) -> int:
+        return len(self._data)
 
 
 def _words(text: str) -> list[str]:
@@ -67,8 +130,12 @@ def fragment_strings(fragment: Fragment) -> list[str]:
 
 
 def featurize(fragment: Fragment, cfg: ModelConfig, text_vectors: dict[str, np.ndarray],
-              p_points: int | None = None, m_points: int | None = None) -> FragmentTensors:
-    """The tensors of one fragment; ``text_vectors`` maps every string of it to its embedding."""
+              p_points: int | None = None, m_points: int | None = None,
+              mesh_cache: MeshFeatureCache | None = None) -> FragmentTensors:
+    """The tensors of one fragment; ``text_vectors`` maps every string of it to its embedding.
+
+    With ``mesh_cache`` the meshes it holds are not sampled: their pooled M features go to
+    ``m_pooled`` and only the others (rows ``m_todo``) get ``m_points``."""
     nodes = fragment.nodes
     n = len(nodes)
     kp, km = p_points or cfg.p_points, m_points or cfg.m_points
@@ -86,8 +153,17 @@ def featurize(fragment: Fragment, cfg: ModelConfig, text_vectors: dict[str, np.n
                     p_pts[r, :, 3:6] = nodes[i].colors[idx].astype(np.float32) / 255.0
                     p_pts[r, :, 6] = 1.0
     m_idx = [i for i, node in enumerate(nodes) if node.mesh is not None]
-    if m_idx:
-        surfaces = sample_mesh_surfaces([(nodes[i].mesh.vertices, nodes[i].mesh.faces) for i in m_idx], km)
+    m_keys, m_pooled, m_todo = None, None, list(range(len(m_idx)))
+    if m_idx and mesh_cache is not None:
+        m_keys = tuple(mesh_key(nodes[i].mesh, km, cfg.yaw_canonical) for i in m_idx)
+        known = [mesh_cache.get(key) for key in m_keys]
+        m_pooled = np.zeros((len(m_idx), cfg.point_widths[-1] + 1), dtype=np.float32)  # PointNet.out_dim
+        for r, v in enumerate(known):
+            if v is not None:
+                m_pooled[r] = v
+        m_todo = [r for r, v in enumerate(known) if v is None]
+    if m_todo:
+        surfaces = sample_mesh_surfaces([(nodes[m_idx[r]].mesh.vertices, nodes[m_idx[r]].mesh.faces) for r in m_todo], km)
         m_pts, m_lr = point_features_batch(surfaces, None, cfg.yaw_canonical)
     for i, node in enumerate(nodes):
         if node.caption is not None:
@@ -119,20 +195,23 @@ def featurize(fragment: Fragment, cfg: ModelConfig, text_vectors: dict[str, np.n
         n=n, mask=t(mask, torch.bool),
         p_index=t(p_idx, torch.int64), p_points=t(p_pts if len(p_idx) else np.zeros((0, kp, pc))),
         p_logr=t(p_lr), m_index=t(m_idx, torch.int64),
-        m_points=t(m_pts if len(m_idx) else np.zeros((0, km, pc))), m_logr=t(m_lr),
+        m_points=t(m_pts if len(m_todo) else np.zeros((0, km, pc))), m_logr=t(m_lr),
         s_index=t(s_index, torch.int64), s_feat=t(s_feat), edge_index=t(edge_index, torch.int64), edge_attr=t(edge_attr),
         t_index=t(t_idx, torch.int64), t_emb=t(np.stack(t_emb) if t_emb else np.zeros((0, TEXT_DIM))),
         r_index=t(r_idx, torch.int64), r_emb=t(np.stack(r_emb) if r_emb else np.zeros((0, TEXT_DIM))),
         s_centroid=t(s_centroid), rel_count=t(rel), attr_count=t(attr),
+        m_pooled=None if m_pooled is None else t(m_pooled),
+        m_todo=None if m_pooled is None else t(m_todo, torch.int64), m_keys=m_keys,
     )
 
 
 def featurize_many(fragments: Sequence[Fragment], cfg: ModelConfig, text: TextEncoder | None,
-                   p_points: int | None = None, m_points: int | None = None) -> list[FragmentTensors]:
+                   p_points: int | None = None, m_points: int | None = None,
+                   mesh_cache: MeshFeatureCache | None = None) -> list[FragmentTensors]:
     """Featurize several fragments, embedding all their strings in one batched text call."""
     strings = sorted({s for f in fragments for s in fragment_strings(f)})
     if strings and text is None:
         raise ValueError("fragments carry captions or referrals but no text encoder was given")
     vecs = text.embed(strings) if strings else np.zeros((0, TEXT_DIM), np.float32)
     table = dict(zip(strings, vecs))
-    return [featurize(f, cfg, table, p_points, m_points) for f in fragments]
+    return [featurize(f, cfg, table, p_points, m_points, mesh_cache) for f in fragments]

@@ -40,6 +40,15 @@ class SGAlignerPP(nn.Module):
         })
         self.fusion = MaskedAttentionFusion(len(MODALITY_ORDER), d, cfg.fusion_hidden)
 
+    def mesh_features(self, ft: FragmentTensors) -> torch.Tensor:
+        """(Nm, W + 1) the M PointNet's pooled features: those a mesh cache supplied
+        (``ft.m_pooled``) and the PointNet's for the rest (rows ``ft.m_todo``, inputs ``m_points``)."""
+        if ft.m_pooled is None:
+            return self.point_m(ft.m_points, ft.m_logr)
+        if ft.m_todo is None or ft.m_todo.numel() == 0:
+            return ft.m_pooled
+        return ft.m_pooled.index_put((ft.m_todo,), self.point_m(ft.m_points, ft.m_logr))
+
     def unimodal(self, ft: FragmentTensors, mask: torch.Tensor) -> torch.Tensor:
         """(N, 5, D): each modality's embedding, computed only where ``mask`` has it."""
         phis = ft.mask.new_zeros((ft.n, len(MODALITY_ORDER), self.cfg.dim), dtype=torch.float32)
@@ -49,7 +58,7 @@ class SGAlignerPP(nn.Module):
         if wanted[0] and mask[:, 0].any():
             phis[ft.p_index, 0] = self.heads["P"](self.point_p(ft.p_points, ft.p_logr))
         if wanted[1] and mask[:, 1].any():
-            phis[ft.m_index, 1] = self.heads["M"](self.point_m(ft.m_points, ft.m_logr))
+            phis[ft.m_index, 1] = self.heads["M"](self.mesh_features(ft))
         if wanted[2] and mask[:, 2].any():
             phis[ft.s_index, 2] = self.heads["S"](self.structure(ft.s_feat, ft.edge_index, ft.edge_attr))
         if wanted[3] and mask[:, 3].any():

@@ -12,6 +12,8 @@ point count and the geometry only) so a rigidly moved copy yields the same sampl
 from __future__ import annotations
 
 import math
+import threading
+from collections import OrderedDict
 
 import numpy as np
 import torch
@@ -19,6 +21,8 @@ from torch import nn
 
 #: Channels of one point fed to the PointNet: canonical xyz, rgb in [0, 1], a colour flag.
 POINT_CHANNELS = 7
+#: Points per group in the PointNet's inference path (16k points x 64 channels = 4 MB of float32).
+INFERENCE_CHUNK_POINTS = 16384
 
 
 def _presample(n: int, presample: int) -> np.ndarray:
@@ -82,12 +86,48 @@ def sample_mesh_surface(vertices: np.ndarray, faces: np.ndarray, k: int) -> np.n
     return sample_mesh_surfaces([(vertices, faces)], k)[0]
 
 
+#: Per face count, the draws of a mesh's generator (see :func:`_mesh_draws`); bounded LRU.
+_DRAWS: "OrderedDict[tuple[int, int], tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]]" = OrderedDict()
+_DRAWS_SIZE = 64  # entries of 4 x k float64 (64 kB each at k = 2,048)
+_DRAWS_LOCK = threading.Lock()
+_SAMPLE_CHUNK = 8192  # points per piece of the per-point sampling arithmetic (200 kB of float64 each)
+
+
+def _mesh_draws(n_faces: int, k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The draws of a mesh with ``n_faces`` faces: the face-choice uniforms sorted, their order,
+    and the barycentric (u, w) already folded into the triangle. They depend on (n_faces, k) only
+    (the generator is seeded by the face count), so meshes with equal face counts share them."""
+    key = (int(n_faces), int(k))
+    with _DRAWS_LOCK:
+        d = _DRAWS.get(key)
+        if d is not None:
+            _DRAWS.move_to_end(key)
+            return d
+    rng = np.random.default_rng(key[0])
+    x, u, w = rng.random(k), rng.random(k), rng.random(k)  # the order Generator.choice + two random() consume
+    flip = u + w > 1
+    u, w = np.where(flip, 1 - u, u), np.where(flip, 1 - w, w)
+    order = np.argsort(x, kind="stable")
+    d = (x[order], order, u, w)
+    for a in d:
+        a.setflags(write=False)
+    with _DRAWS_LOCK:
+        _DRAWS[key] = d
+        while len(_DRAWS) > _DRAWS_SIZE:
+            _DRAWS.popitem(last=False)
+    return d
+
+
 def sample_mesh_surfaces(meshes: list[tuple[np.ndarray, np.ndarray]], k: int) -> np.ndarray:
     """:func:`sample_mesh_surface` of several (vertices, faces) meshes at once: float32 (B, k, 3).
 
-    The same draws and the same float64 arithmetic as the one-mesh function (each mesh's generator
-    is seeded by its face count and consumed in the same order), so the samples are identical; the
-    per-face and per-point work is done for all meshes together."""
+    The same draws and the same float64 arithmetic as the original one-mesh sampler
+    (``Generator.choice(F, k, p=area / total)``, then ``u, w = random(k), random(k)`` folded into
+    the triangle, point = a + u (b - a) + w (c - a)), so the samples are identical bit for bit; the
+    per-point work is done for all meshes together. The face of each draw x is the number of
+    entries of the area CDF <= x (what ``choice`` computes with ``searchsorted(side="right")``);
+    it is counted from the other side, one search of each CDF entry among the sorted draws, which
+    is exact and costs O(F log k + k) instead of O(k log F) with unpredictable branches."""
     out = np.empty((len(meshes), k, 3), dtype=np.float32)
     with_faces = [b for b, (_, faces) in enumerate(meshes) if faces.shape[0] > 0]
     for b in sorted(set(range(len(meshes))) - set(with_faces)):
@@ -99,10 +139,11 @@ def sample_mesh_surfaces(meshes: list[tuple[np.ndarray, np.ndarray]], k: int) ->
     f_off = np.cumsum([0] + [meshes[b][1].shape[0] for b in with_faces])
     verts = np.concatenate([meshes[b][0] for b in with_faces]).astype(np.float64)
     faces = np.concatenate([meshes[b][1].astype(np.int64) + v_off[r] for r, b in enumerate(with_faces)])
-    corner = verts[faces[:, 0]]
-    e1, e2 = verts[faces[:, 1]] - corner, verts[faces[:, 2]] - corner
-    area = 0.5 * np.linalg.norm(np.cross(e1, e2), axis=1)
-    picks, us, ws, rows = [], [], [], []
+    tri = verts[faces]  # (F, 3, 3)
+    tri[:, 1] -= tri[:, 0]  # edge vectors b - a, c - a
+    tri[:, 2] -= tri[:, 0]
+    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1], tri[:, 2]), axis=1)
+    counts, orders, us, ws, rows = [], [], [], [], []
     for r, b in enumerate(with_faces):
         a = area[f_off[r]:f_off[r + 1]]
         total = a.sum()
@@ -110,20 +151,32 @@ def sample_mesh_surfaces(meshes: list[tuple[np.ndarray, np.ndarray]], k: int) ->
             v = meshes[b][0].astype(np.float64)
             out[b] = v[np.resize(np.arange(v.shape[0]), k)]
             continue
-        rng = np.random.default_rng(int(f_off[r + 1] - f_off[r]))
+        xs, order, u, w = _mesh_draws(f_off[r + 1] - f_off[r], k)
         cdf = (a / total).cumsum()  # what Generator.choice(p=...) does, so the draws are identical
         cdf /= cdf[-1]
-        picks.append(cdf.searchsorted(rng.random(k), side="right") + f_off[r])
-        us.append(rng.random(k)), ws.append(rng.random(k)), rows.append(b)
+        # c[j] = #{i: xs[i] < cdf[j]}; the sorted draw i lies at or past cdf[j] iff i >= c[j]
+        c = xs.searchsorted(cdf, side="left") + len(rows) * (k + 1)
+        counts.append(c), orders.append(order), us.append(u), ws.append(w), rows.append(b)
     if rows:
-        f = np.stack(picks)  # (B', k) rows of the concatenated faces
-        u, w = np.stack(us), np.stack(ws)
-        flip = u + w > 1
-        u, w = np.where(flip, 1 - u, u), np.where(flip, 1 - w, w)
-        pts = corner[f]
-        pts += u[..., None] * e1[f]
-        pts += w[..., None] * e2[f]
-        out[rows] = pts
+        n = len(rows)
+        per_sorted = np.bincount(np.concatenate(counts), minlength=n * (k + 1)).reshape(n, k + 1)
+        per_sorted = per_sorted.cumsum(axis=1)[:, :k]  # (n, k) face of the i-th smallest draw
+        f = np.empty((n, k), dtype=np.int64)
+        np.put_along_axis(f, np.stack(orders), per_sorted, axis=1)
+        f += f_off[[with_faces.index(b) for b in rows]][:, None]  # rows of the concatenated faces
+        corner, e1, e2 = (np.ascontiguousarray(tri[:, i]) for i in range(3))  # (F, 3) each
+        f, u, w = f.ravel(), np.stack(us).reshape(-1, 1), np.stack(ws).reshape(-1, 1)
+        pts_out = np.empty((n * k, 3), dtype=np.float32)
+        for s in range(0, n * k, _SAMPLE_CHUNK):  # cache-sized pieces: a + u (b - a) + w (c - a)
+            fs = f[s:s + _SAMPLE_CHUNK]
+            pts = np.take(e1, fs, axis=0)
+            pts *= u[s:s + _SAMPLE_CHUNK]
+            pts += np.take(corner, fs, axis=0)
+            g = np.take(e2, fs, axis=0)
+            g *= w[s:s + _SAMPLE_CHUNK]
+            pts += g
+            pts_out[s:s + _SAMPLE_CHUNK] = pts
+        out[rows] = pts_out.reshape(n, k, 3)
     return out
 
 
@@ -137,7 +190,10 @@ def canonicalize(points: np.ndarray, yaw_canonical: bool = True) -> tuple[np.nda
 def canonicalize_batch(points: np.ndarray, yaw_canonical: bool = True) -> tuple[np.ndarray, np.ndarray]:
     """:func:`canonicalize` of B objects of K points each, float (B, K, 3) -> (float32 (B, K, 3), (B,) log radius)."""
     p = points.astype(np.float64)
-    p -= p.mean(axis=1, keepdims=True)
+    if p.shape[1]:
+        # the mean over points, summed in the same order as p.mean(axis=1) (a test checks it is
+        # bit-identical) but without numpy's slow strided reduction
+        p -= (np.einsum("bki->bi", p) / p.shape[1])[:, None, :]
     if yaw_canonical and p.shape[1] >= 2:
         x, y = p[..., 0], p[..., 1]
         xy = p[..., :2]
@@ -213,14 +269,25 @@ class PointNet(nn.Module):
             pooled = self._pooled_inference(points)
         return torch.cat([pooled, log_radius[:, None]], dim=1)  # (B, W + 1)
 
-    def _pooled_inference(self, points: torch.Tensor) -> torch.Tensor:
+    def _pooled_inference(self, points: torch.Tensor, chunk_points: int | None = None) -> torch.Tensor:
         """The same max-pooled features with less memory traffic (inference only): ReLU in place,
         and the last layer's bias added after the max (max_k(x_k + b) = max_k(x_k) + b exactly,
         rounding included, since adding b is monotonic), so the largest activation tensor is
-        written once by a plain matrix product."""
+        written once by a plain matrix product. Objects go through in groups of about
+        ``chunk_points`` points (default :data:`INFERENCE_CHUNK_POINTS`): every per-point tensor
+        of a group stays in the CPU cache and the allocator reuses its blocks instead of mapping
+        fresh pages for a (B*K, W) tensor on every call (3x faster for 30 meshes of 2,048 points).
+        Each object's rows are computed by the same operations whatever the group, so the result
+        does not depend on the grouping (a test checks it against the training path)."""
         layers = list(self.mlp)
-        h = points
-        for layer in layers[:-1]:
-            h = torch.relu_(h) if isinstance(layer, nn.ReLU) else layer(h)
         last: nn.Linear = layers[-1]  # type: ignore[assignment]
-        return torch.matmul(h, last.weight.t()).amax(dim=1) + last.bias
+        b, k = points.shape[0], points.shape[1]
+        step = max(1, (chunk_points or INFERENCE_CHUNK_POINTS) // max(k, 1))
+        wt = last.weight.t()
+        out = points.new_empty((b, last.out_features))
+        for s in range(0, b, step):
+            h = points[s:s + step]
+            for layer in layers[:-1]:
+                h = torch.relu_(h) if isinstance(layer, nn.ReLU) else layer(h)
+            torch.amax(torch.matmul(h, wt), dim=1, out=out[s:s + step])
+        return out + last.bias
