@@ -303,3 +303,33 @@ def test_writes_during_a_background_retrain_are_replayed_into_the_new_shard():
     sims, found = index.search(moved[:3], 1, map_ids=["m"])
     np.testing.assert_array_equal(found[:, 0], ids[200:203])
     np.testing.assert_allclose(sims[:, 0], 1.0, atol=1e-5)
+
+
+def test_ivf_probes_from_the_hnsw_graph_match_the_flat_quantizer():
+    """An unrestricted IVF search takes its probes from an HNSW graph over the centroids: the
+    same results as probing with the exact (flat) quantizer, at the nprobe asked for per call
+    (not the index's own nprobe attribute, which stays at FAISS's default of 1)."""
+    import faiss
+
+    from sgalign_server.index.shard import Shard
+
+    rng = np.random.default_rng(12)
+    vecs = clustered(rng, 6_000)
+    ids = np.arange(6_000, dtype=np.int64) * 2
+    shard = Shard(D)
+    shard.build(ids, vecs, exact_max=1_000, nlist=None)
+    assert shard.kind == "ivf" and shard._codes.nprobe == 1
+    q = clustered(np.random.default_rng(13), 60)
+    for nprobe in (1, 4, 16):
+        sims, got = shard.search(q, 10, nprobe, None)
+        _, cands = shard._codes.search(q, 40, params=faiss.SearchParametersIVF(nprobe=nprobe))
+        want_sims, want = shard._rerank(q, cands, 10)
+        assert np.mean(got == want) >= 0.98, nprobe  # (here all the same lists: identical results)
+        found = got >= 0
+        np.testing.assert_allclose(sims[found], np.einsum("qd,qd->q", q[np.nonzero(found)[0]], vecs[got[found] // 2]),
+                                   atol=1e-5)
+    _, wide = shard.search(q, 10, 16, None)
+    _, narrow = shard.search(q, 10, 1, None)
+    _, exact = brute_force(q, ids, vecs, 10)
+    recall = [np.mean([len(set(g) & set(w)) / 10 for g, w in zip(r, exact)]) for r in (narrow, wide)]
+    assert recall[1] >= 0.95 and recall[1] > recall[0] + 0.1, recall  # the per-call nprobe is used

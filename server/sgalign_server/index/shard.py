@@ -5,7 +5,13 @@ on the map's own stored vectors, with a hash-table direct map so removing a few 
 not a scan of the whole index. IVF rather than HNSW: HNSW cannot remove ids (a delete would mean
 a rebuild or tombstones that slowly rot recall), while IVF removes in place and trains in seconds.
 
-An IVF shard searches in two steps. Scanning the probed lists of float32 vectors is bound by
+An IVF shard searches in three steps. Which lists: the float IVF's coarse quantizer scans every
+centroid (at 1M vectors 30 x 4,000 x 512 multiply-adds, ~9 ms of a 30-query call on one thread), so
+the probes of an unrestricted search are taken from an HNSW graph over the same centroids instead
+(``IndexHNSWFlat``, ~1 ms, 99.9 % the same lists; docs/BENCHMARKS.md "Index"). The graph only picks
+probes: every vector's list is still its exact nearest centroid (adds assign with the flat
+quantizer), and the graph is rebuilt from the centroids whenever the shard is trained or loaded
+(a fraction of a second). Scanning the probed lists of float32 vectors is bound by
 memory traffic (2 KiB per vector at D = 512), so the lists are mirrored as 8-bit scalar-quantised
 codes (``IndexIVFScalarQuantizer``, 512 B per vector, the same coarse quantizer and the same list
 of every vector): the scan runs over the codes for ``RERANK_FACTOR`` x k candidates per query, and
@@ -37,6 +43,11 @@ RETRAIN_GROWTH = 4.0
 RERANK_FACTOR = 4
 #: ... and at least this many more than k (small k: near-ties among the codes).
 RERANK_EXTRA = 30
+#: HNSW graph over the centroids (probe selection): links per node, construction breadth, and
+#: search breadth (at least this, and at least 2 x nprobe).
+HNSW_LINKS = 32
+HNSW_EF_CONSTRUCTION = 80
+HNSW_EF_SEARCH = 48
 #: The 8-bit codes' range per dimension: the stored vectors' min..max widened by this share of it
 #: on either side (later vectors beyond it are clipped, which only blurs their candidate score).
 SQ_MARGIN = 0.05
@@ -56,6 +67,9 @@ def _codes_index(ivf: faiss.IndexIVF, lo: np.ndarray, hi: np.ndarray) -> faiss.I
                                           faiss.METRIC_INNER_PRODUCT, False)
     codes.sq.train(bounds)  # min/max range statistic over two rows = exactly these bounds
     codes.is_trained = True
+    # Split the queries over the threads inside search_preassigned too (the default mode splits
+    # them only in search(), so a preassigned search would run on one thread).
+    codes.parallel_mode = 3
     return codes
 
 
@@ -81,6 +95,7 @@ class Shard:
     #: vectors it was trained on); kept in snapshots so a loaded shard encodes exactly as before.
     codes_range: np.ndarray | None = None
     _codes: faiss.IndexIVFScalarQuantizer | None = field(default=None, repr=False)  # IVF only
+    _probes: faiss.IndexHNSWFlat | None = field(default=None, repr=False)  # IVF only: over the centroids
 
     def __post_init__(self) -> None:
         if self.index is None:
@@ -108,6 +123,10 @@ class Shard:
             codes.invlists.add_entries(lst, len(ids), faiss.swig_ptr(ids), faiss.swig_ptr(packed))
         codes.ntotal = ivf.ntotal
         self._codes = codes
+        probes = faiss.IndexHNSWFlat(self.dim, HNSW_LINKS, faiss.METRIC_INNER_PRODUCT)
+        probes.hnsw.efConstruction = HNSW_EF_CONSTRUCTION
+        probes.add(ivf.quantizer.reconstruct_n(0, ivf.nlist))
+        self._probes = probes
 
     @property
     def kind(self) -> str:
@@ -178,7 +197,7 @@ class Shard:
             index = faiss.IndexIDMap2(faiss.IndexFlatIP(self.dim))
             if n:
                 index.add_with_ids(vectors, ids)
-            self.index, self.trained_on, self._codes, self.codes_range = index, 0, None, None
+            self.index, self.trained_on, self._codes, self._probes, self.codes_range = index, 0, None, None, None
         else:
             lists = nlist or default_nlist(n)
             index = faiss.index_factory(self.dim, f"IVF{lists},Flat", faiss.METRIC_INNER_PRODUCT)
@@ -208,13 +227,33 @@ class Shard:
                 # allowed set thus scans every list: exact over the allowed ids).
                 share = min(1.0, len(allowed) / max(1, self.ntotal))
                 probe = math.ceil(nprobe / share)
-            params = faiss.SearchParametersIVF(nprobe=min(probe, self.nlist), sel=sel)
+            probe = min(probe, self.nlist)
             wide = min(self.ntotal, max(RERANK_FACTOR * k, k + RERANK_EXTRA))
-            _, candidates = self._codes.search(queries, wide, params=params)
+            if sel is not None:  # many lists (proportionally more probes): the flat quantizer
+                _, candidates = self._codes.search(queries, wide, params=faiss.SearchParametersIVF(nprobe=probe, sel=sel))
+            else:
+                candidates = self._scan(queries, wide, probe)
             return self._rerank(queries, candidates, k)
         params = faiss.SearchParameters(sel=sel) if sel is not None else None
         sims, ids = self.index.search(queries, k, params=params)
         return sims, ids
+
+    def _scan(self, queries: np.ndarray, wide: int, nprobe: int) -> np.ndarray:
+        """Candidate ids int64 (Q, wide) from the codes of the ``nprobe`` lists the HNSW graph
+        picks per query (parameters per call: concurrent searches share the indexes)."""
+        hnsw = faiss.SearchParametersHNSW()
+        hnsw.efSearch = max(HNSW_EF_SEARCH, 2 * nprobe)
+        queries = np.ascontiguousarray(queries, dtype=np.float32)
+        dist, lists = self._probes.search(queries, nprobe, params=hnsw)
+        n = len(queries)
+        out_d = np.empty((n, wide), dtype=np.float32)
+        out_i = np.empty((n, wide), dtype=np.int64)
+        params = faiss.SearchParametersIVF(nprobe=nprobe)
+        # the C++ call: the Python wrapper takes no parameters, and the index's own nprobe is
+        # state shared by concurrent searches
+        self._codes.search_preassigned_c(n, faiss.swig_ptr(queries), wide, faiss.swig_ptr(lists), faiss.swig_ptr(dist),
+                                         faiss.swig_ptr(out_d), faiss.swig_ptr(out_i), False, params)
+        return out_i
 
     def _rerank(self, queries: np.ndarray, candidates: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
         """The top ``k`` of ``candidates`` int64 (Q, m) (-1 = none) by exact inner product."""
