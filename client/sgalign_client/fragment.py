@@ -137,16 +137,24 @@ class Box:
 
     def _validate(self, path: str) -> None:
         for name in ("center", "size"):
-            arr = np.asarray(getattr(self, name), dtype=np.float64).reshape(-1)
-            if arr.shape != (3,):
-                raise ValidationError(f"{path}.{name}", f"must have 3 values, got {arr.size}")
-            if not np.isfinite(arr).all():
+            arr = getattr(self, name)
+            # Checked before (a read-only float64 (3,) array of its own, as set below): the node and
+            # the fragment that hold the box check it again, so keep that cheap (3 Python floats).
+            kept = (isinstance(arr, np.ndarray) and arr.dtype == np.float64 and arr.shape == (3,)
+                    and arr.flags.owndata and not arr.flags.writeable)
+            if not kept:
+                arr = np.asarray(arr, dtype=np.float64).reshape(-1)
+                if arr.shape != (3,):
+                    raise ValidationError(f"{path}.{name}", f"must have 3 values, got {arr.size}")
+            values = arr.tolist()
+            if not all(map(math.isfinite, values)):
                 raise ValidationError(f"{path}.{name}", "contains NaN or Inf")
-            if name == "size" and (arr < 0).any():
+            if name == "size" and min(values) < 0:
                 raise ValidationError(f"{path}.size", "must not be negative")
-            arr = arr.copy()
-            arr.setflags(write=False)
-            object.__setattr__(self, name, arr)
+            if not kept:
+                arr = arr.copy()
+                arr.setflags(write=False)
+                object.__setattr__(self, name, arr)
         yaw = float(self.yaw)
         if not math.isfinite(yaw):
             raise ValidationError(f"{path}.yaw", "must be finite")
@@ -272,7 +280,8 @@ class Node:
         if self.label is not None:
             _check_str(self.label, f"{path}.label", limits)
         set_("attributes", _check_attrs(self.attributes, f"{path}.attributes", limits))
-        if not self.modalities:
+        if (self.points is None and self.mesh is None and self.box is None and self.caption is None
+                and not self.referrals):  # no modality (see `modalities`)
             raise ValidationError(path, "has no modality (needs a point cloud, mesh, caption, referrals or box)")
 
     @property

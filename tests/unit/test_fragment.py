@@ -54,6 +54,21 @@ def test_box_validation():
         Box([0, 0, 0], [-1, 1, 1])
     with pytest.raises(ValidationError, match="center: must have 3 values"):
         Box([0, 0], [1, 1, 1])
+    centre = np.array([1.0, 2.0, 3.0])
+    box = Box(centre, [1, 1, 1])
+    centre[0] = np.nan  # the box holds a read-only copy
+    assert box.center[0] == 1.0 and not box.center.flags.writeable
+    with pytest.raises(ValueError):
+        box.center[0] = 5.0
+    # an array that already looks checked (read-only float64 of its own) is still checked
+    frozen = np.array([np.inf, 0.0, 0.0])
+    frozen.setflags(write=False)
+    with pytest.raises(ValidationError, match=r"center: contains NaN or Inf"):
+        Box(frozen, [1, 1, 1])
+    with pytest.raises(ValidationError, match=r'nodes\["n"\].box.size: must not be negative'):
+        bad = Box([0, 0, 0], [1, 1, 1])
+        object.__setattr__(bad, "size", np.array([1.0, -1.0, 1.0]))  # forced past the constructor
+        Node(id="n", box=bad)
 
 
 def test_fragment_validation():
