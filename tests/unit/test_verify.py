@@ -149,3 +149,37 @@ def test_geometric_assignment_pairs_overlapping_crops_and_leaves_look_alikes_apa
     wrong = yaw_transform(1.2, (3.5, -1.0, 0.0))
     assert geometric_assignment(wrong, node_geometry(src), node_geometry(ref), sim, [n.label for n in src.nodes],
                                 [n.label for n in ref.nodes]) == []
+
+
+def test_best_hypothesis_is_the_argmax_of_scoring_every_hypothesis_and_bounds_hold():
+    """The branch and bound (score bounds, sparse exact scores, identical hypotheses scored once)
+    picks the hypothesis that scoring all of them densely picks, on sub-scan pairs of generated
+    rooms with their wrong candidates, every hypothesis listed twice."""
+    from sgalign_server.matching import box_registration as B
+    from sgalign_server.matching.registration import _yaw_hypotheses
+    from sgalign_server.matching.similarity import top_k_matches
+
+    enc = BaselineEncoder()
+    rng = np.random.default_rng(1)
+    checked = 0
+    for scan in generate_scenes(6, 2):
+        pair = make_subscan_pair(scan, rng)
+        if pair is None:
+            continue
+        src, ref = node_geometry(pair.source), node_geometry(pair.reference)
+        sim = cosine_similarity(enc.encode(pair.source), enc.encode(pair.reference))
+        mt = np.array([[m.source, m.reference] for m in top_k_matches(sim, 3)
+                       if src.placed[m.source] and ref.placed[m.reference]])
+        w = np.maximum(sim[mt[:, 0], mt[:, 1]].astype(np.float64), 1e-3)
+        R, t = _yaw_hypotheses(src.centres[mt[:, 0]], ref.centres[mt[:, 1]], B._pair_sets(mt, rng), 0.2)
+        R, t = np.concatenate([R, R]), np.concatenate([t, t])  # every hypothesis twice
+        res, _, cert = face_residuals(R, t, src, ref, mt)
+        dense = B._score(res, cert, mt, w, 0.2)
+        terms = B._MatchTerms(src, ref, mt)
+        bound, near = B._score_bounds(R, t, terms, mt, w, 0.2, B._node_groups(mt))
+        assert (bound * (1 + 1e-4) + 1e-6 >= dense).all()  # an upper bound of every score
+        assert near[res < 0.2].all()  # and every entry that can gain is left to the exact score
+        best = B._best_hypothesis(R, t, src, ref, mt, w, 0.2)
+        assert best == int(np.argmax(dense)) and best < len(R) // 2  # the first of two equal ones
+        checked += 1
+    assert checked >= 4

@@ -19,9 +19,9 @@ inliers with the face-corrected targets, then optionally refined by ICP on the i
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from dataclasses import dataclass
-from itertools import combinations
 from typing import Sequence
 
 import numpy as np
@@ -71,9 +71,9 @@ class NodeGeometry:
     has_box: np.ndarray
     points: tuple[np.ndarray | None, ...]
 
-    @property
+    @functools.cached_property
     def placed(self) -> np.ndarray:
-        """bool (N,): the node has a position."""
+        """bool (N,): the node has a position (computed once per geometry)."""
         return np.isfinite(self.centres).all(axis=1)
 
 
@@ -102,40 +102,77 @@ def face_residuals(R: np.ndarray, t: np.ndarray, src: NodeGeometry, ref: NodeGeo
     of boxes whose sizes differ a lot (walls, floors cropped on both sides) proves little).
     Matches without a box on either side use the centre distance (certainty 1).
     """
-    s, r = matches[:, 0], matches[:, 1]
-    # Per component on (H, M) arrays (no (H, M, 3, 3) temporaries): this is the inner loop of
-    # every hypothesis score.
-    ch, sh = R[:, 0, 0][:, None], R[:, 1, 0][:, None]  # (H, 1) cos / sin of each hypothesis' yaw
-    p, q = src.centres[s], ref.centres[r]
-    dx = ch * p[:, 0] - sh * p[:, 1] + t[:, 0:1] - q[:, 0]  # (H, M): mapped minus reference centre
-    dy = sh * p[:, 0] + ch * p[:, 1] + t[:, 1:2] - q[:, 1]
-    dz = np.broadcast_to(p[:, 2] + t[:, 2:3] - q[:, 2], dx.shape)
-    cr, sr = np.cos(ref.yaw[r]), np.sin(ref.yaw[r])  # (M,)
-    local = (cr * dx + sr * dy, -sr * dx + cr * dy, dz)  # in the reference box's axes
-    phi = np.arctan2(sh, ch) + (src.yaw[s] - ref.yaw[r])  # (H, M) source box in reference box axes
+    return _MatchTerms(src, ref, matches).residuals(R, t, long_slack)
+
+
+class _MatchTerms:
+    """The per-match inputs of :func:`face_residuals` for candidate matches int (M, 2), computed
+    once per registration; :meth:`residuals` evaluates them densely under H hypotheses and
+    :meth:`sparse_gains` on chosen (hypothesis, match) entries only. Both run the one
+    elementwise :func:`_face_core`, so they give the same numbers on the same entries."""
+
+    def __init__(self, src: NodeGeometry, ref: NodeGeometry, matches: np.ndarray):
+        s, r = matches[:, 0], matches[:, 1]
+        self.matches = matches
+        self.p, self.q = src.centres[s], ref.centres[r]
+        self.cr, self.sr = np.cos(ref.yaw[r]), np.sin(ref.yaw[r])  # (M,)
+        self.dyaw = src.yaw[s] - ref.yaw[r]
+        self.hs, self.hr = src.half[s], ref.half[r]
+        self.boxed = src.has_box[s] & ref.has_box[r]  # (M,)
+
+    def columns(self, m: np.ndarray | slice = slice(None)) -> tuple:
+        p, q = self.p[m], self.q[m]
+        return (p[..., 0], p[..., 1], p[..., 2], q[..., 0], q[..., 1], q[..., 2], self.cr[m], self.sr[m],
+                self.dyaw[m], self.hs[m], self.hr[m], self.boxed[m])
+
+    def residuals(self, R: np.ndarray, t: np.ndarray, long_slack: bool = True, offsets: bool = True):
+        ch, sh = R[:, 0, 0][:, None], R[:, 1, 0][:, None]  # (H, 1) cos / sin of each hypothesis' yaw
+        return _face_core(ch, sh, np.arctan2(sh, ch), t[:, 0:1], t[:, 1:2], t[:, 2:3], *self.columns(),
+                          long_slack, offsets)
+
+    def sparse_gains(self, R: np.ndarray, t: np.ndarray, hh: np.ndarray, mm: np.ndarray, w: np.ndarray,
+                     thr: float) -> np.ndarray:
+        """float64 (K,) :func:`_score` gains of the entries (``hh[k]``, ``mm[k]``) (long-axis slack on)."""
+        ch, sh = R[:, 0, 0], R[:, 1, 0]
+        ang = np.arctan2(sh, ch)
+        res, _, cert = _face_core(ch[hh], sh[hh], ang[hh], t[hh, 0], t[hh, 1], t[hh, 2], *self.columns(mm),
+                                  True, False)
+        return w[mm] * cert * np.maximum(0.0, 1.0 - (res / thr) ** 2)
+
+
+def _face_core(ch, sh, ang, tx, ty, tz, px, py, pz, qx, qy, qz, cr, sr, dyaw, hs, hr, boxed,
+               long_slack: bool, offsets: bool) -> tuple[np.ndarray, np.ndarray | None, np.ndarray]:
+    """:func:`face_residuals` on arrays that broadcast to the output's shape: per hypothesis the
+    yaw's cos, sin and angle and the translation, per match the centres, the reference yaw's
+    cos / sin, the yaw difference, the half sizes (..., 3) and whether both have boxes. The
+    (..., 3) offsets only when ``offsets`` (the scoring needs none)."""
+    # Per axis on arrays of the output's shape (no (H, M, 3, 3) temporaries): this is the inner
+    # loop of every hypothesis score.
+    dx = ch * px - sh * py + tx - qx  # mapped minus reference centre
+    dy = sh * px + ch * py + ty - qy
+    local = (cr * dx + sr * dy, -sr * dx + cr * dy, pz + tz - qz)  # in the reference box's axes
+    phi = ang + dyaw  # source box in reference box axes
     c, si = np.abs(np.cos(phi)), np.abs(np.sin(phi))
-    hs, hr = src.half[s], ref.half[r]
-    half_mapped = (c * hs[:, 0] + si * hs[:, 1], si * hs[:, 0] + c * hs[:, 1], np.broadcast_to(hs[:, 2], c.shape))
-    boxed = src.has_box[s] & ref.has_box[r]  # (M,)
-    offset, scored, size_gap, slack_sum = [], [], 0.0, 0.0
+    hs0, hs1 = hs[..., 0], hs[..., 1]
+    half_mapped = (c * hs0 + si * hs1, si * hs0 + c * hs1, hs[..., 2])
+    scored, size_gap, slack_sum = [], 0.0, 0.0
     for k in range(3):
-        lk, hm = local[k], half_mapped[k]
-        lo_gap = lk - hm + hr[:, k]  # low faces' disagreement
-        hi_gap = lk + hm - hr[:, k]  # high faces'
+        lk, hm, hr_k = local[k], half_mapped[k], hr[..., k]
+        lo_gap = lk - hm + hr_k  # low faces' disagreement
+        hi_gap = lk + hm - hr_k  # high faces'
         # the smallest of the three in absolute value (ties: centre, then low, then high face)
         a_c, a_lo, a_hi = np.abs(lk), np.abs(lo_gap), np.abs(hi_gap)
         off = np.where(a_lo < a_c, lo_gap, lk)
         off = np.where(a_hi < np.minimum(a_c, a_lo), hi_gap, off)
         off = np.where(boxed, off, lk)
-        offset.append(off)
-        size_gap = size_gap + np.abs(hm - hr[:, k])
+        size_gap = size_gap + np.abs(hm - hr_k)
         if k < 2 and long_slack and LONG_SHARE > 0:  # long axes: a slack of LONG_SHARE * (extent - LONG_MIN)
-            slack = np.where(boxed, LONG_SHARE * np.maximum(2.0 * np.maximum(hm, hr[:, k]) - LONG_MIN, 0.0), 0.0)
+            slack = np.where(boxed, LONG_SHARE * np.maximum(2.0 * np.maximum(hm, hr_k) - LONG_MIN, 0.0), 0.0)
             slack_sum = slack_sum + slack
             off = np.sign(off) * np.maximum(np.abs(off) - slack, 0.0)
         scored.append(off)
     certainty = np.where(boxed, np.exp(-(size_gap + slack_sum) / CROP_SCALE), 1.0)
-    scored_arr = np.stack(scored, axis=-1)  # (H, M, 3)
+    scored_arr = np.stack(np.broadcast_arrays(*scored), axis=-1) if offsets else None
     return np.sqrt(scored[0] ** 2 + scored[1] ** 2 + scored[2] ** 2), scored_arr, certainty
 
 
@@ -180,7 +217,7 @@ def _pair_sets(matches: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     """int (H, 2) candidate index pairs whose source nodes and reference nodes both differ."""
     m = len(matches)
     if math.comb(m, 2) <= PAIR_BUDGET:
-        sets = np.array(list(combinations(range(m), 2)), dtype=np.int64).reshape(-1, 2)
+        sets = np.stack(np.triu_indices(m, 1), axis=1).astype(np.int64)  # the order of itertools.combinations
     else:
         a = rng.integers(0, m, PAIR_BUDGET)
         b = (a + rng.integers(1, m, PAIR_BUDGET)) % m
@@ -192,43 +229,144 @@ def _pair_sets(matches: np.ndarray, rng: np.random.Generator) -> np.ndarray:
 def _one_to_one(residuals: np.ndarray, matches: np.ndarray, weights: np.ndarray, thr: float) -> np.ndarray:
     """Ascending indices of the inliers (residual < thr), keeping per source node and per reference
     node only the candidate with the highest gain (ties: the lower index)."""
-    gain = weights * np.maximum(0.0, 1.0 - (residuals / thr) ** 2)
-    order = np.lexsort((np.arange(len(gain)), -gain))
+    cand = np.nonzero(residuals < thr)[0]  # the others are never kept (and sort after these)
+    gain = weights[cand] * np.maximum(0.0, 1.0 - (residuals[cand] / thr) ** 2)
     used_s, used_r, keep = set(), set(), []
-    for i in order:
-        if residuals[i] >= thr:
-            continue
+    for i in cand[np.lexsort((cand, -gain))].tolist():
         s, r = int(matches[i, 0]), int(matches[i, 1])
         if s in used_s or r in used_r:
             continue
         used_s.add(s)
         used_r.add(r)
-        keep.append(int(i))
+        keep.append(i)
     return np.array(sorted(keep), dtype=np.int64)
+
+
+def _node_groups(matches: np.ndarray) -> tuple[list[np.ndarray], list[np.ndarray]]:
+    """Per side (source, reference): slots of candidate indices, slot ``j`` holding each node's
+    ``j``-th candidate (nodes ascending; ``len(matches)`` where a node has fewer), so a per-node
+    maximum is a few gathers of a gain matrix padded with one zero column."""
+    out = []
+    for side in (0, 1):
+        order = np.argsort(matches[:, side], kind="stable")
+        nodes = matches[order, side]
+        starts = np.flatnonzero(np.r_[True, nodes[1:] != nodes[:-1]])
+        counts = np.diff(np.r_[starts, len(nodes)])
+        slots = []
+        for j in range(int(counts.max())):
+            idx = np.full(len(starts), len(matches), dtype=np.int64)
+            has = counts > j
+            idx[has] = order[starts[has] + j]
+            slots.append(idx)
+        out.append(slots)
+    return out[0], out[1]
+
+
+def _grouped_score(padded: np.ndarray, groups) -> np.ndarray:
+    """float64 (H,): the smaller of the two sums of per-node best gains of ``padded`` (H, M + 1)
+    (gains >= 0 and a last column of zeros)."""
+    totals = []
+    for slots in groups:
+        best = padded[:, slots[0]]
+        for idx in slots[1:]:
+            np.maximum(best, padded[:, idx], out=best)
+        totals.append(np.ascontiguousarray(best).sum(axis=1))  # row sums in memory order (as numpy sums rows)
+    return np.minimum(*totals)
 
 
 def _score(res: np.ndarray, certainty: np.ndarray, matches: np.ndarray, weights: np.ndarray, thr: float) -> np.ndarray:
     """float64 (H,) hypothesis scores: the similarity-weighted truncated-quadratic gains, with each
     source node and each reference node counted once (the smaller of the two sums of per-node best
     gains, a cheap bound of the one-to-one assignment's gain)."""
-    gain = weights[None] * certainty * np.maximum(0.0, 1.0 - (res / thr) ** 2)  # (H, M)
-    totals = []
-    for side in (0, 1):
-        _, node = np.unique(matches[:, side], return_inverse=True)
-        best = np.zeros((len(res), int(node.max()) + 1))
-        np.maximum.at(best, (slice(None), node), gain)
-        totals.append(best.sum(axis=1))
-    return np.minimum(*totals)
+    padded = np.zeros((len(res), len(matches) + 1))
+    padded[:, :-1] = weights[None] * certainty * np.maximum(0.0, 1.0 - (res / thr) ** 2)
+    return _grouped_score(padded, _node_groups(matches))
+
+
+def _score_bounds(R: np.ndarray, t: np.ndarray, terms: _MatchTerms, mt: np.ndarray, w: np.ndarray, thr: float,
+                  groups) -> tuple[np.ndarray, np.ndarray]:
+    """(float64 (H,) upper bounds of the :func:`_score` of each hypothesis, bool (H, M) the
+    entries whose residual may be below ``thr``), from centre distances.
+
+    Whatever features :func:`face_residuals` picks, a box match's horizontal residual is at least
+    the centres' horizontal distance less sqrt(2) * (the largest half-size difference any yaw can
+    give + the largest long-axis slack), and its vertical one the height gap less the half-height
+    difference; its certainty is at most that of the smallest size gap and slack any yaw can give
+    (the mapped half sizes lie between the smaller half size and the half diagonal). No
+    trigonometry per (hypothesis, match): a fraction of the exact score's work."""
+    hs, hr, boxed = terms.hs, terms.hr, terms.boxed
+    lo_h, hi_h = np.minimum(hs[:, 0], hs[:, 1]), np.hypot(hs[:, 0], hs[:, 1])  # mapped half sizes lie in between
+    big = np.maximum(hi_h, np.maximum(hr[:, 0], hr[:, 1]))
+    slack_max = LONG_SHARE * np.maximum(2.0 * big - LONG_MIN, 0.0) if LONG_SHARE > 0 else 0.0
+    reach = np.where(boxed, math.sqrt(2.0) * (big + slack_max), 0.0) + _BOUND_SLACK  # (M,), with a rounding margin
+    z_gap = np.where(boxed, np.abs(hs[:, 2] - hr[:, 2]), 0.0) + _BOUND_SLACK
+    gap_min = np.where(boxed, np.abs(hs[:, 2] - hr[:, 2]), 0.0)  # the smallest size gap + slack any yaw gives
+    for k in range(2):
+        gap_min = gap_min + np.maximum(0.0, np.maximum(lo_h - hr[:, k], hr[:, k] - hi_h))
+        if LONG_SHARE > 0:
+            gap_min = gap_min + LONG_SHARE * np.maximum(2.0 * np.maximum(lo_h, hr[:, k]) - LONG_MIN, 0.0)
+    wc = (w * np.where(boxed, np.exp(-gap_min / CROP_SCALE), 1.0)).astype(np.float32)
+    # float32 (a bound, with margins far above its rounding): half the memory traffic
+    f = np.float32
+    ch, sh = R[:, 0, 0, None].astype(f), R[:, 1, 0, None].astype(f)
+    p, q = terms.p.astype(f), terms.q.astype(f)
+    dx = ch * p[:, 0] - sh * p[:, 1] + (t[:, 0:1].astype(f) - q[:, 0])
+    dy = sh * p[:, 0] + ch * p[:, 1] + (t[:, 1:2].astype(f) - q[:, 1])
+    lb_h = np.maximum(np.sqrt(dx * dx + dy * dy) - reach.astype(f), f(0))
+    lb_z = np.maximum(np.abs(t[:, 2:3].astype(f) + (p[:, 2] - q[:, 2])) - z_gap.astype(f), f(0))
+    ratio = (lb_h * lb_h + lb_z * lb_z) * f(1.0 / (thr * thr))
+    padded = np.zeros((len(R), len(mt) + 1), dtype=f)
+    np.multiply(wc, np.maximum(f(0), f(1) - ratio), out=padded[:, :-1])
+    return _grouped_score(padded, groups).astype(np.float64), ratio < f(1)
+
+
+#: Metres a bound's distances are lowered by, far above the float32 rounding of room coordinates.
+_BOUND_SLACK = 1e-4
+#: Relative and absolute margins by which a bound must fall below the best exact score to skip a
+#: hypothesis (the bound and the score round differently; these are far above any rounding).
+_BOUND_MARGIN = (1e-4, 1e-6)
 
 
 def _best_hypothesis(R: np.ndarray, t: np.ndarray, src: NodeGeometry, ref: NodeGeometry, mt: np.ndarray,
-                     w: np.ndarray, thr: float) -> int:
-    """Index of the hypothesis with the highest :func:`_score` (ties: the first)."""
-    scores = np.zeros(0)
-    for lo in range(0, len(R), 2000):  # bounded memory: (chunk, M, 3) arrays per step
-        res, _, cert = face_residuals(R[lo:lo + 2000], t[lo:lo + 2000], src, ref, mt)
-        scores = np.concatenate([scores, _score(res, cert, mt, w, thr)])
-    return int(np.argmax(scores))
+                     w: np.ndarray, thr: float, terms: _MatchTerms | None = None) -> int:
+    """Index of the hypothesis with the highest :func:`_score` (ties: the first), the one scoring
+    every hypothesis on every candidate gives, to the bit.
+
+    Identical hypotheses are scored once. Branch and bound: the others are scored exactly in the
+    order of their :func:`_score_bounds` (highest first, in growing batches) until no bound left
+    can reach the best score, and only on the (hypothesis, match) entries the bound leaves (the
+    others gain 0)."""
+    terms = terms if terms is not None else _MatchTerms(src, ref, mt)
+    groups = _node_groups(mt)
+    first = _distinct_hypotheses(R, t)
+    R, t = R[first], t[first]
+    bound, near = _score_bounds(R, t, terms, mt, w, thr, groups)
+    order = np.lexsort((np.arange(len(bound)), -bound))
+    best_i, best_s, lo, size = -1, -np.inf, 0, 32
+    while lo < len(order):
+        if best_i >= 0 and bound[order[lo]] * (1.0 + _BOUND_MARGIN[0]) + _BOUND_MARGIN[1] < best_s:
+            break  # every hypothesis left scores below the best one
+        idx = order[lo:lo + size]
+        hh, mm = np.nonzero(near[idx])
+        gain = np.zeros((len(idx), len(mt) + 1))
+        gain[hh, mm] = terms.sparse_gains(R[idx], t[idx], hh, mm, w, thr)
+        sc = _grouped_score(gain, groups)
+        top = float(sc.max())
+        i = int(idx[sc == top].min())
+        if top > best_s or (top == best_s and i < best_i):
+            best_i, best_s = i, top
+        lo, size = lo + size, min(2 * size, 2000)
+    return int(first[best_i])
+
+
+def _distinct_hypotheses(R: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """Ascending indices of the first of each group of identical hypotheses (the same yaw cosine,
+    sine and translation, to the bit, so the same score): every pair of true matches of two
+    copies of one room gives the same transform, often to the last bit."""
+    key = np.column_stack([R[:, 0, 0], R[:, 1, 0], t])
+    order = np.lexsort((np.arange(len(key)), *key.T[::-1]))  # by key, then index
+    k = key[order]
+    return np.sort(order[np.r_[True, (k[1:] != k[:-1]).any(axis=1)]])
 
 
 def register_boxes(src: NodeGeometry, ref: NodeGeometry, matches: np.ndarray | Sequence[Sequence[int]],
@@ -260,19 +398,20 @@ def register_boxes(src: NodeGeometry, ref: NodeGeometry, matches: np.ndarray | S
     R, t = np.concatenate([R1, R2]), np.concatenate([t1, t2])
     if not len(R):
         return None
-    best = _best_hypothesis(R, t, src, ref, mt, w, thr)
+    terms = _MatchTerms(src, ref, mt)
+    best = _best_hypothesis(R, t, src, ref, mt, w, thr, terms)
     T = np.eye(4)
     T[:3, :3], T[:3, 3] = R[best], t[best]
-    T, inl = _refit(T, src, ref, mt, w, thr, config)
+    T, inl = _refit(T, src, ref, mt, w, thr, config, terms=terms)
     if POLISH:
-        T2, inl2 = _refit(T, src, ref, mt, w, thr, config, long_slack=False)  # polish on the exact faces
+        T2, inl2 = _refit(T, src, ref, mt, w, thr, config, long_slack=False, terms=terms)  # polish on the exact faces
         if len(inl2) >= config.min_inliers:
             T = T2
     if len(inl) < config.min_inliers:
         return None
     if config.icp:
-        T = _icp(T, src, ref, mt, w, inl, thr, config)
-    res, _, _ = face_residuals(T[None, :3, :3], T[None, :3, 3], src, ref, mt)
+        T = _icp(T, src, ref, mt, w, inl, thr, config, terms)
+    res, _, _ = terms.residuals(T[None, :3, :3], T[None, :3, 3], offsets=False)
     inl = _one_to_one(res[0], mt, w, thr)
     if len(inl) < config.min_inliers:
         return None
@@ -289,11 +428,13 @@ def register_boxes(src: NodeGeometry, ref: NodeGeometry, matches: np.ndarray | S
 
 
 def _refit(T: np.ndarray, src: NodeGeometry, ref: NodeGeometry, mt: np.ndarray, w: np.ndarray, thr: float,
-           config: RegistrationConfig, long_slack: bool = True) -> tuple[np.ndarray, np.ndarray]:
+           config: RegistrationConfig, long_slack: bool = True,
+           terms: _MatchTerms | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Least squares on the inliers against face-corrected targets until the inlier set is stable."""
+    terms = terms if terms is not None else _MatchTerms(src, ref, mt)
     inl = np.zeros(0, dtype=np.int64)
     for _ in range(10):
-        res, offset, cert = face_residuals(T[None, :3, :3], T[None, :3, 3], src, ref, mt, long_slack)
+        res, offset, cert = terms.residuals(T[None, :3, :3], T[None, :3, 3], long_slack)
         new = _one_to_one(res[0], mt, w, thr)
         if len(new) < 2:
             return T, new
@@ -303,7 +444,7 @@ def _refit(T: np.ndarray, src: NodeGeometry, ref: NodeGeometry, mt: np.ndarray, 
         # Target: where the mapped centre would sit if the chosen features (centre or kept faces)
         # agreed exactly, i.e. the mapped centre minus the remaining offset (back in the frame's
         # axes). Without a box the offset is the whole centre difference: the target is the centre.
-        cr, sr = np.cos(ref.yaw[r]), np.sin(ref.yaw[r])
+        cr, sr = terms.cr[inl], terms.sr[inl]
         off = offset[0, inl]
         off_frame = np.stack([cr * off[:, 0] - sr * off[:, 1], sr * off[:, 0] + cr * off[:, 1], off[:, 2]], axis=1)
         mapped = src.centres[s] @ T[:3, :3].T + T[:3, 3]
@@ -343,7 +484,7 @@ def _with_box_yaw(T: np.ndarray, src: NodeGeometry, ref: NodeGeometry, s: np.nda
 
 
 def _icp(T: np.ndarray, src: NodeGeometry, ref: NodeGeometry, mt: np.ndarray, w: np.ndarray, inl: np.ndarray,
-         thr: float, config: RegistrationConfig) -> np.ndarray:
+         thr: float, config: RegistrationConfig, terms: _MatchTerms | None = None) -> np.ndarray:
     """ICP on the inlier objects' points; kept only when it loses no inlier."""
     pairs = [(src.points[mt[i, 0]], ref.points[mt[i, 1]]) for i in inl]
     pairs = [(a, b) for a, b in pairs if a is not None and b is not None and len(a) and len(b)]
@@ -357,12 +498,13 @@ def _icp(T: np.ndarray, src: NodeGeometry, ref: NodeGeometry, mt: np.ndarray, w:
         refined = icp_refine(refined, p_all, q_all, dataclasses.replace(
             config, icp_max_distance=distance, icp_iterations=min(config.icp_iterations, 10),
             icp_max_points=min(config.icp_max_points, 1500)))
-    res, _, _ = face_residuals(refined[None, :3, :3], refined[None, :3, 3], src, ref, mt)
+    terms = terms if terms is not None else _MatchTerms(src, ref, mt)
+    res, _, _ = terms.residuals(refined[None, :3, :3], refined[None, :3, 3], offsets=False)
     if len(_one_to_one(res[0], mt, w, thr)) < len(inl):
         return T
     # and it must not pull the exact faces (no long-axis slack) apart: their truncated cost may not grow
     cost = []
     for X in (T, refined):
-        r, _, _ = face_residuals(X[None, :3, :3], X[None, :3, 3], src, ref, mt[inl], long_slack=False)
-        cost.append(float(np.sum(w[inl] * np.minimum((r[0] / thr) ** 2, 1.0))))
+        r, _, _ = terms.residuals(X[None, :3, :3], X[None, :3, 3], long_slack=False, offsets=False)
+        cost.append(float(np.sum(w[inl] * np.minimum((r[0, inl] / thr) ** 2, 1.0))))
     return refined if cost[1] <= cost[0] + 1e-9 else T

@@ -78,12 +78,12 @@ def verified_assignment(T: np.ndarray, src: NodeGeometry, ref: NodeGeometry, sim
                         threshold: float, min_similarity: float) -> list[Match]:
     """One-to-one matches (maximum total similarity) among the node pairs whose face residual
     under ``T`` (4, 4) is below ``threshold`` and whose similarity is at least ``min_similarity``."""
-    si, ri = np.nonzero(src.placed)[0], np.nonzero(ref.placed)[0]
-    if not len(si) or not len(ri):
+    alike = (sim >= min_similarity) & src.placed[:, None] & ref.placed[None, :]
+    pairs = np.argwhere(alike)  # (source, reference), row-major (the residuals never need the others)
+    if not len(pairs):
         return []
-    pairs = np.stack(np.meshgrid(si, ri, indexing="ij"), axis=-1).reshape(-1, 2)
     res, _, _ = face_residuals(T[None, :3, :3], T[None, :3, 3], src, ref, pairs, long_slack=False)
-    ok = (res[0] < threshold) & (sim[pairs[:, 0], pairs[:, 1]] >= min_similarity)
+    ok = res[0] < threshold
     if not ok.any():
         return []
     gain = np.zeros(sim.shape)
@@ -152,8 +152,9 @@ def verify_pair(source: Fragment, reference: Fragment, sim: np.ndarray, config: 
     src = src_geometry or node_geometry(source)
     ref = ref_geometry or node_geometry(reference)
     score = alignment_score(src_embeddings, ref_embeddings) if src_embeddings is not None else float("nan")
+    src_placed, ref_placed = src.placed, ref.placed
     cands = tuple(m for m in top_k_matches(sim, config.top_k, config.min_candidate_similarity)
-                  if src.placed[m.source] and ref.placed[m.reference])
+                  if src_placed[m.source] and ref_placed[m.reference])
     if not cands or score < config.min_alignment_score:  # cannot overlap: skip the registration
         return Verification((), (), None, score, 0.0, False)
     pairs = np.array([[m.source, m.reference] for m in cands], dtype=np.int64)
