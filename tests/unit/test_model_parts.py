@@ -14,6 +14,7 @@ from sgalign_client.geometry import apply, transform_fragment, yaw_transform
 from sgalign_server.model.fusion import MaskedAttentionFusion, masked_modality_weights
 from sgalign_server.model.heads import ProjectionHead
 from sgalign_server.model.losses import UncertaintyWeighting, ial_loss, icl_loss
+from sgalign_server.model import point_encoder
 from sgalign_server.model.point_encoder import (
     PointNet, canonicalize, farthest_point_sample, farthest_point_sample_batch, point_features, sample_mesh_surface,
 )
@@ -42,6 +43,30 @@ def test_fps_batch_equals_single_and_is_rigid_invariant():
     T = yaw_transform(1.3, (5.0, -2.0, 0.3))
     moved = apply(T, clouds[2])
     assert np.array_equal(farthest_point_sample(moved, 64), batch[2])
+
+
+@pytest.mark.skipif(point_encoder._fpsample is None, reason="fpsample is not installed (the numpy loop is used)")
+def test_fps_compiled_equals_the_numpy_loop():
+    """The compiled sampler (fpsample) picks the same indices as the numpy loop on clouds without
+    exact distance ties: presampled ones, small ones, one equal to k."""
+    clouds = [_cloud(n, s) for s, n in enumerate((129, 700, 3000, 20_000, 64, 128))]
+    fast = farthest_point_sample_batch(clouds, 128, presample=8192)
+    slow = farthest_point_sample_batch(clouds, 128, presample=8192, compiled=False)
+    for f, s in zip(fast, slow):
+        np.testing.assert_array_equal(f, s)
+
+
+@pytest.mark.skipif(point_encoder._fpsample is None, reason="fpsample is not installed (the numpy loop is used)")
+def test_fps_compiled_equals_the_numpy_loop_on_real_objects():
+    from shared_data import data_path
+
+    from sgalign_client.io.scannet import load_scannet_points
+
+    scan = load_scannet_points(data_path("scannet-scene0000", "scene0000_00.npz"),
+                               data_path("scannet-layouts", "train", "scene0000_00.json"))
+    clouds = [n.points for n in scan.nodes if n.points is not None][:20]
+    for f, s in zip(farthest_point_sample_batch(clouds, 512), farthest_point_sample_batch(clouds, 512, compiled=False)):
+        np.testing.assert_array_equal(f, s)
 
 
 def test_fps_rejects_empty_cloud():

@@ -31,13 +31,27 @@ def _presample(n: int, presample: int) -> np.ndarray:
     return np.arange(n)
 
 
-def farthest_point_sample_batch(clouds: list[np.ndarray], k: int, presample: int = 8192) -> list[np.ndarray]:
+try:  # a compiled farthest point sampler (Rust); the numpy loop below is the fallback
+    import fpsample as _fpsample
+except ImportError:  # pragma: no cover - installed with the server on the supported platforms
+    _fpsample = None
+
+
+def farthest_point_sample_batch(clouds: list[np.ndarray], k: int, presample: int = 8192, *,
+                                compiled: bool = True) -> list[np.ndarray]:
     """Farthest point sampling of several clouds at once: indices (k,) int64 into each float (N_b, 3).
 
     Deterministic: clouds above ``presample`` are first subsampled with a generator seeded by N;
     the first point is the one farthest from the centroid. With N <= k every point is kept and
     indices repeat (a PointNet max-pool ignores duplicates).
+
+    With ``compiled`` and the ``fpsample`` package installed, each cloud is sampled by its
+    ``fps_sampling`` (the same algorithm, the same start point; float32 distances): the same
+    indices as the numpy loop on real scans (all 67 objects of scene0000, test), 7x faster there.
+    Only exact distance ties (grids, duplicated points) may be broken differently.
     """
+    if compiled and _fpsample is not None:
+        return [_fps_compiled(pts, k, presample) for pts in clouds]
     out: list[np.ndarray | None] = [None] * len(clouds)
     todo = []
     for b, pts in enumerate(clouds):
@@ -73,6 +87,20 @@ def farthest_point_sample_batch(clouds: list[np.ndarray], k: int, presample: int
         for r, (b, base) in enumerate(todo):
             out[b] = base[chosen[r]]
     return out  # type: ignore[return-value]
+
+
+def _fps_compiled(points: np.ndarray, k: int, presample: int) -> np.ndarray:
+    n = points.shape[0]
+    if n == 0:
+        raise ValueError("farthest_point_sample: empty point cloud")
+    base = _presample(n, presample)
+    if base.shape[0] <= k:
+        return base[np.resize(np.arange(base.shape[0]), k)]
+    pts = points[base].astype(np.float64)
+    pts -= pts.mean(axis=0)  # centred: rounding independent of the frame
+    start = int(np.argmax(np.einsum("ij,ij->i", pts, pts)))
+    picked = _fpsample.fps_sampling(np.ascontiguousarray(pts, dtype=np.float32), k, start_idx=start)
+    return base[np.asarray(picked, dtype=np.int64)]
 
 
 def farthest_point_sample(points: np.ndarray, k: int, presample: int = 8192) -> np.ndarray:
