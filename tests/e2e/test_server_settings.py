@@ -36,17 +36,25 @@ def test_faiss_idle_threads_reach_the_index(tmp_path: Path) -> None:
 
     assert _settings([], {}).faiss_idle_threads == 1
     assert _settings([], {"SGALIGN_FAISS_IDLE_THREADS": "2"}).faiss_idle_threads == 2
-    settings = _settings(["--faiss-idle-threads", "2", "--data-dir", str(tmp_path), "--port", "0"], {})
+    assert (_settings([], {}).nprobe, _settings([], {"SGALIGN_NPROBE": "8"}).nprobe) == (16, 8)
+    settings = _settings(["--faiss-idle-threads", "2", "--nprobe", "4", "--data-dir", str(tmp_path), "--port", "0"], {})
     server, _ = create_server(settings, encoder=BaselineEncoder())
     try:
-        assert (server.maps.index.threads, server.maps.index.idle_threads) == (1, 2)
+        assert (server.maps.index.threads, server.maps.index.idle_threads, server.maps.index.nprobe) == (1, 2, 4)
+    finally:
+        server.stop(0)
+    again = _settings(["--nprobe", "8", "--data-dir", str(tmp_path), "--port", "0"], {})
+    server, _ = create_server(again, encoder=BaselineEncoder())  # from the snapshot: the flag still wins
+    try:
+        assert server.maps.index.nprobe == 8
     finally:
         server.stop(0)
 
 
 @pytest.mark.parametrize("env, message", [({"SGALIGN_PORT": "http"}, "--port"), ({"SGALIGN_PORT": "70000"}, "--port"),
                                           ({"SGALIGN_WORKERS": "0"}, "--workers"),
-                                          ({"SGALIGN_FAISS_IDLE_THREADS": "0"}, "--faiss-idle-threads")])
+                                          ({"SGALIGN_FAISS_IDLE_THREADS": "0"}, "--faiss-idle-threads"),
+                                          ({"SGALIGN_NPROBE": "0"}, "--nprobe"), ({"SGALIGN_NPROBE": "x"}, "--nprobe")])
 def test_bad_values_are_named(env: dict[str, str], message: str) -> None:
     with pytest.raises(ValueError, match=message):
         _settings([], env)

@@ -37,6 +37,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--faiss-idle-threads", type=int, default=None,
                    help=f"FAISS threads for a search that runs alone; concurrent searches use one each "
                         f"(env {ENV['faiss_idle_threads']}; default 1)")
+    p.add_argument("--nprobe", type=int, default=None,
+                   help=f"IVF lists probed per query once a map is above the exact size "
+                        f"(env {ENV['nprobe']}; default 16; 8 is faster at a little recall)")
     p.add_argument("--json-logs", action="store_true", help="every log line as JSON (request lines are JSON anyway)")
     p.set_defaults(func=run)
 

@@ -138,7 +138,8 @@ def create_server(settings: Settings, encoder: FragmentEncoder | None = None,
                                      encoder.dim, encoder.version)
         else:
             index = FaissIndex.open(store, settings.snapshot_path, encoder.dim, encoder.version,
-                                    threads=settings.faiss_threads, idle_threads=settings.faiss_idle_threads)
+                                    threads=settings.faiss_threads, idle_threads=settings.faiss_idle_threads,
+                                    nprobe=settings.nprobe)
     except BaseException:
         store.close()
         raise

@@ -25,6 +25,7 @@ ENV = {
     "index": "SGALIGN_INDEX",
     "milvus_uri": "SGALIGN_MILVUS_URI",
     "faiss_idle_threads": "SGALIGN_FAISS_IDLE_THREADS",
+    "nprobe": "SGALIGN_NPROBE",
 }
 
 
@@ -54,6 +55,9 @@ class Settings:
         faiss_idle_threads: OpenMP threads for a search that runs while no other search is in
             flight (a 30-node query against 1M vectors: 33 ms on one thread, 19 ms on two when the
             machine is quiet; docs/BENCHMARKS.md "Index"). 1 by default.
+        nprobe: IVF lists probed per query (maps above the exact size). 16 by default (recall@10
+            0.99 on real embeddings); 8 keeps a 1M-node search under 20 ms on one thread at
+            recall 0.98 (docs/BENCHMARKS.md "Index").
         follow_interval_s: how often the index follower polls the store for other replicas'
             writes (index/follower.py); 0 = no follower.
         index_backend: "faiss" (in process, the default) or "milvus" (index/milvus_index.py).
@@ -75,6 +79,7 @@ class Settings:
     index_snapshot: str = ""
     faiss_threads: int = 1
     faiss_idle_threads: int = 1  # OpenMP threads for a FAISS search that runs alone (e.g. 2 on a quiet 2-core host)
+    nprobe: int = 16
     follow_interval_s: float = 0.15
     index_backend: str = "faiss"
     milvus_uri: str = ""
@@ -131,6 +136,12 @@ class Settings:
             raise ValueError(f"--faiss-idle-threads must be an integer: {e}") from None
         if idle_threads < 1:
             raise ValueError(f"--faiss-idle-threads: must be >= 1, got {idle_threads}")
+        try:
+            nprobe = int(pick("nprobe", cls.nprobe))
+        except ValueError as e:
+            raise ValueError(f"--nprobe must be an integer: {e}") from None
+        if nprobe < 1:
+            raise ValueError(f"--nprobe: must be >= 1, got {nprobe}")
         limits, request_limits, sizes = limits_from_args(args, environ)
         max_message = sizes.get("max_message_bytes", cls.max_message_bytes)
         return cls(
@@ -140,7 +151,7 @@ class Settings:
             port=port, workers=workers, model=pick("model", ""), max_message_bytes=int(max_message),
             overlap_threshold=getattr(args, "overlap_threshold", None),
             follow_interval_s=follow_ms / 1000, index_backend=index_backend, milvus_uri=pick("milvus_uri", ""),
-            faiss_idle_threads=idle_threads,
+            faiss_idle_threads=idle_threads, nprobe=nprobe,
         )
 
 
