@@ -54,7 +54,8 @@ def test_faiss_idle_threads_reach_the_index(tmp_path: Path) -> None:
 @pytest.mark.parametrize("env, message", [({"SGALIGN_PORT": "http"}, "--port"), ({"SGALIGN_PORT": "70000"}, "--port"),
                                           ({"SGALIGN_WORKERS": "0"}, "--workers"),
                                           ({"SGALIGN_FAISS_IDLE_THREADS": "0"}, "--faiss-idle-threads"),
-                                          ({"SGALIGN_NPROBE": "0"}, "--nprobe"), ({"SGALIGN_NPROBE": "x"}, "--nprobe")])
+                                          ({"SGALIGN_NPROBE": "0"}, "--nprobe"), ({"SGALIGN_NPROBE": "x"}, "--nprobe"),
+                                          ({"SGALIGN_TORCH_THREADS": "0"}, "--torch-threads")])
 def test_bad_values_are_named(env: dict[str, str], message: str) -> None:
     with pytest.raises(ValueError, match=message):
         _settings([], env)
@@ -64,3 +65,30 @@ def test_settings_are_frozen() -> None:
     with pytest.raises(AttributeError):
         Settings().port = 1  # type: ignore[misc]
     assert isinstance(build_parser(), argparse.ArgumentParser)
+
+
+def test_the_server_runs_numpy_blas_on_one_thread_and_torch_as_set(tmp_path: Path) -> None:
+    """Request threads call numpy's BLAS concurrently: OpenBLAS's own threads (one per core by
+    default) would fight over the cores, so the server limits every BLAS pool to one thread; the
+    encoder's torch threads follow --torch-threads / SGALIGN_TORCH_THREADS."""
+    from threadpoolctl import threadpool_info, threadpool_limits
+
+    from sgalign_server.matching.baseline import BaselineEncoder
+    from sgalign_server.service.app import create_server
+
+    import torch
+
+    before = torch.get_num_threads()
+    assert _settings([], {}).torch_threads == 1
+    settings = _settings(["--data-dir", str(tmp_path), "--port", "0"], {"SGALIGN_TORCH_THREADS": "2"})
+    try:
+        with threadpool_limits(limits=2, user_api="blas"):  # restored after the test
+            server, _ = create_server(settings, encoder=BaselineEncoder())
+            try:
+                pools = [p for p in threadpool_info() if p["user_api"] == "blas"]
+                assert pools and all(p["num_threads"] == 1 for p in pools), pools
+                assert torch.get_num_threads() == 2
+            finally:
+                server.stop(0)
+    finally:
+        torch.set_num_threads(before)

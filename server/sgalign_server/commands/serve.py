@@ -40,6 +40,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--nprobe", type=int, default=None,
                    help=f"IVF lists probed per query once a map is above the exact size "
                         f"(env {ENV['nprobe']}; default 16; 8 is faster at a little recall)")
+    p.add_argument("--torch-threads", type=int, default=None,
+                   help=f"the encoder's torch threads, process-wide (env {ENV['torch_threads']}; default 1: "
+                        "uploads encode concurrently)")
     p.add_argument("--json-logs", action="store_true", help="every log line as JSON (request lines are JSON anyway)")
     p.set_defaults(func=run)
 

@@ -26,6 +26,7 @@ ENV = {
     "milvus_uri": "SGALIGN_MILVUS_URI",
     "faiss_idle_threads": "SGALIGN_FAISS_IDLE_THREADS",
     "nprobe": "SGALIGN_NPROBE",
+    "torch_threads": "SGALIGN_TORCH_THREADS",
 }
 
 
@@ -55,6 +56,9 @@ class Settings:
         faiss_idle_threads: OpenMP threads for a search that runs while no other search is in
             flight (a 30-node query against 1M vectors: 33 ms on one thread, 19 ms on two when the
             machine is quiet; docs/BENCHMARKS.md "Index"). 1 by default.
+        torch_threads: the encoder's torch intra-op threads (process-wide). 1 by default: uploads
+            encode concurrently, and at load 3.5 on 2 cores one thread encoded a 30-node P+S+T+R
+            fragment in 24 ms against 70 ms with two (docs/BENCHMARKS.md, Upload).
         nprobe: IVF lists probed per query (maps above the exact size). 16 by default (recall@10
             0.99 on real embeddings); 8 keeps a 1M-node search under 20 ms on one thread at
             recall 0.98 (docs/BENCHMARKS.md "Index").
@@ -80,6 +84,7 @@ class Settings:
     faiss_threads: int = 1
     faiss_idle_threads: int = 1  # OpenMP threads for a FAISS search that runs alone (e.g. 2 on a quiet 2-core host)
     nprobe: int = 16
+    torch_threads: int = 1
     follow_interval_s: float = 0.15
     index_backend: str = "faiss"
     milvus_uri: str = ""
@@ -142,6 +147,12 @@ class Settings:
             raise ValueError(f"--nprobe must be an integer: {e}") from None
         if nprobe < 1:
             raise ValueError(f"--nprobe: must be >= 1, got {nprobe}")
+        try:
+            torch_threads = int(pick("torch_threads", cls.torch_threads))
+        except ValueError as e:
+            raise ValueError(f"--torch-threads must be an integer: {e}") from None
+        if torch_threads < 1:
+            raise ValueError(f"--torch-threads: must be >= 1, got {torch_threads}")
         limits, request_limits, sizes = limits_from_args(args, environ)
         max_message = sizes.get("max_message_bytes", cls.max_message_bytes)
         return cls(
@@ -151,7 +162,7 @@ class Settings:
             port=port, workers=workers, model=pick("model", ""), max_message_bytes=int(max_message),
             overlap_threshold=getattr(args, "overlap_threshold", None),
             follow_interval_s=follow_ms / 1000, index_backend=index_backend, milvus_uri=pick("milvus_uri", ""),
-            faiss_idle_threads=idle_threads, nprobe=nprobe,
+            faiss_idle_threads=idle_threads, nprobe=nprobe, torch_threads=torch_threads,
         )
 
 
