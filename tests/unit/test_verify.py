@@ -183,3 +183,39 @@ def test_best_hypothesis_is_the_argmax_of_scoring_every_hypothesis_and_bounds_ho
         assert best == int(np.argmax(dense)) and best < len(R) // 2  # the first of two equal ones
         checked += 1
     assert checked >= 4
+
+
+def test_box_hypotheses_put_the_shared_face_of_two_crops_on_each_other():
+    """Two crops of one wall that keep the same (high) end: their centres differ, a face
+    hypothesis is the true transform."""
+    from sgalign_server.matching.box_registration import _box_yaw_hypotheses
+
+    wall = Box(center=np.array([0.0, 0.0, 1.0]), size=np.array([4.0, 0.2, 2.0]), yaw=0.3)
+    T = yaw_transform(1.1, (2.0, -1.0, 0.0))
+    src = node_geometry(frag([cut(wall, 0.5)]))
+    ref = node_geometry(transform_fragment(T, frag([cut(wall, 0.8)])))
+    R, t = _box_yaw_hypotheses(src, ref, np.array([[0, 0]]))
+    err = [np.abs(R[i] - T[:3, :3]).max() + np.abs(t[i] - T[:3, 3]).max() for i in range(len(R))]
+    assert min(err) < 1e-9
+    assert np.abs(t[:4] - T[:3, 3]).max(axis=1).min() > 0.5  # the centre hypotheses are 0.6 m off
+
+
+def test_overlay_conflicts_and_unseen_boxes_tell_a_right_transform_from_a_shifted_one():
+    from sgalign_server.matching.verify import VerifyConfig, overlay_conflicts, unseen_boxes
+
+    boxes = [Box(center=np.array([x, y, 0.4]), size=np.array([0.8, 0.8, 0.8])) for x, y in
+             [(0, 0), (2, 0), (4, 0), (0, 2), (2, 2), (4, 2)]]
+    labels = ["bed", "table", "sofa", "desk", "chair", "lamp"]
+    room = Fragment(nodes=tuple(Node(f"o{i}", box=b, label=lab) for i, (b, lab) in enumerate(zip(boxes, labels))))
+    T = yaw_transform(0.5, (1.0, 3.0, 0.0))
+    g_src, g_ref = node_geometry(room), node_geometry(transform_fragment(T, room))
+    sim = np.eye(6)  # each object is only like itself
+    right = overlay_conflicts(T, g_src, g_ref, sim, labels, labels, VerifyConfig())
+    assert right == (6, 0)
+    shifted = T @ yaw_transform(0.0, (2.0, 0.0, 0.0))  # every object onto its neighbour along x
+    alike, conflicting = overlay_conflicts(shifted, g_src, g_ref, sim, labels, labels, VerifyConfig())
+    assert alike == 0 and conflicting == 4
+    assert unseen_boxes(T, g_src, g_ref, 0.3) == (6, 0)  # everything put inside the other's extent is there
+    bed = node_geometry(Fragment(nodes=room.nodes[:1]))
+    assert unseen_boxes(T @ yaw_transform(0.0, (2.0, 2.0, 0.0)), bed, g_ref, 0.3) == (1, 0)  # onto the chair
+    assert unseen_boxes(T @ yaw_transform(0.0, (1.0, 1.0, 0.0)), bed, g_ref, 0.3) == (1, 1)  # onto empty floor

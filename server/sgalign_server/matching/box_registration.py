@@ -202,7 +202,10 @@ def box_overlap(T: np.ndarray, src: NodeGeometry, ref: NodeGeometry, pairs: np.n
 
 
 def _box_yaw_hypotheses(src: NodeGeometry, ref: NodeGeometry, matches: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Four hypotheses per boxed candidate: the yaws aligning its boxes' axes, centres on each other."""
+    """Four hypotheses per boxed candidate: the yaws aligning its boxes' axes, centres on each
+    other; with ``FACE_HYPOTHESES`` also, along each horizontal axis whose two extents differ,
+    the low faces or the high faces on each other instead (a crop keeps one face of the whole
+    box: two crops of one wall or floor share a face, not a centre)."""
     boxed = np.nonzero(src.has_box[matches[:, 0]] & ref.has_box[matches[:, 1]])[0]
     if not len(boxed):
         return np.zeros((0, 3, 3)), np.zeros((0, 3))
@@ -210,7 +213,32 @@ def _box_yaw_hypotheses(src: NodeGeometry, ref: NodeGeometry, matches: np.ndarra
     yaw = (ref.yaw[r] - src.yaw[s])[:, None] + np.arange(4)[None] * (math.pi / 2)  # (B, 4)
     R = _yaw_R(yaw.reshape(-1))
     t = np.repeat(ref.centres[r], 4, axis=0) - np.einsum("hij,hj->hi", R, np.repeat(src.centres[s], 4, axis=0))
-    return R, t
+    if not FACE_HYPOTHESES:
+        return R, t
+    # the mapped source half sizes in the reference box's axes: swapped on odd quarter turns
+    hs, hr = np.repeat(src.half[s], 4, axis=0), np.repeat(ref.half[r], 4, axis=0)
+    odd = np.tile(np.arange(4) % 2 == 1, len(boxed))
+    hm = np.where(odd[:, None], hs[:, [1, 0, 2]], hs)
+    gap = hr - hm  # (4B, 3): where the mapped centre sits, in reference box axes, when the high faces meet
+    ry = np.repeat(ref.yaw[r], 4)
+    cr, sr = np.cos(ry), np.sin(ry)
+    Rs, ts = [R], [t]
+    for ox in (-1, 0, 1):
+        for oy in (-1, 0, 1):
+            if ox == oy == 0:
+                continue
+            use = ((ox == 0) | (np.abs(gap[:, 0]) > FACE_MIN_GAP)) & ((oy == 0) | (np.abs(gap[:, 1]) > FACE_MIN_GAP))
+            lx, ly = ox * gap[use, 0], oy * gap[use, 1]
+            shift = np.stack([cr[use] * lx - sr[use] * ly, sr[use] * lx + cr[use] * ly, np.zeros(int(use.sum()))], axis=1)
+            Rs.append(R[use])
+            ts.append(t[use] + shift)
+    return np.concatenate(Rs), np.concatenate(ts)
+
+
+#: Also hypothesise face-on-face placements of boxed candidates (see :func:`_box_yaw_hypotheses`).
+FACE_HYPOTHESES = True
+#: Metres two extents must differ by for their face placements to differ from the centre one.
+FACE_MIN_GAP = 0.05
 
 
 def _pair_sets(matches: np.ndarray, rng: np.random.Generator) -> np.ndarray:

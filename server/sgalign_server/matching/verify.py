@@ -4,8 +4,11 @@ The overlap verdict that merging relies on (issue 5, "Registration and verificat
 fragments overlap when their embeddings agree (the alignment score) AND a rigid transform puts at
 least ``min_verified`` matched objects on top of each other, with enough distinctive evidence
 (look-alike candidates count fractionally); two rooms that look alike but cannot be put into one
-frame are therefore not merged. Defaults chosen on the baseline encoder, seed 0, 200 + 200 pairs:
-synthetic recall 0.875 at 4 false overlaps of 200, ScanNet layouts 0.895 at 0 of 200.
+frame are therefore not merged. Two checks of the transform follow: the boxes it overlays must
+be alike (:func:`overlay_conflicts`), and for a weak pair what it puts inside the other
+fragment's extent must be there (:func:`unseen_boxes`). ``min_evidence``, ``max_conflict_share``
+and ``max_unseen_share`` were chosen on the merge scenarios of ScanNet layouts validation and
+synthetic (docs/RESULTS.md, section 7).
 
 Candidates are each source node's ``top_k`` most similar reference nodes (not only the mutual
 nearest neighbours, so a node whose best match is a look-alike still contributes its true
@@ -41,9 +44,24 @@ class VerifyConfig:
     min_similarity: float = 0.6  # a verified match needs at least this similarity (the geometry-found ones too)
     temperature: float = 0.05  # of the dual softmax that weighs candidates by how distinctive they are
     min_verified: int = 3  # verified matches needed to call the pair overlapping
-    min_evidence: float = 2.0  # summed dual-softmax weight of the verified matches needed as well
+    min_evidence: float = 2.75  # summed dual-softmax weight of the verified matches needed as well
     min_alignment_score: float = 0.4  # embedding alignment score needed too (when embeddings are given)
     registration: RegistrationConfig = field(default_factory=RegistrationConfig)
+    # Overlay check: under the transform, a source box that overlaps reference boxes (intersection
+    # over the smaller >= conflict_overlap) of which none is alike (similarity >= conflict_similarity
+    # and one label, or >= conflict_label_free) is a conflict; the pair is refused when conflicts
+    # are at least max_conflict_share of the overlapping source boxes. 1.0 turns the check off.
+    conflict_overlap: float = 0.3
+    conflict_similarity: float = 0.7
+    conflict_label_free: float = 0.8
+    max_conflict_share: float = 0.4
+    # Free-space check of weak pairs (at most weak_verified verified matches): the boxes that the
+    # transform puts well inside the other fragment's extent (its boxes' footprint shrunk by
+    # unseen_margin) yet onto none of its boxes are unseen there; the pair is refused when they
+    # are at least max_unseen_share of those put inside (both directions pooled). 1.0: off.
+    weak_verified: int = 4
+    unseen_margin: float = 0.3
+    max_unseen_share: float = 0.45
 
 
 @dataclass(frozen=True)
@@ -62,6 +80,7 @@ class Verification:
     alignment_score: float
     evidence: float
     overlaps: bool
+    overlay: tuple[int, int] = (0, 0)  # (alike, conflicting) overlapping source boxes (:func:`overlay_conflicts`)
 
 
 def dual_softmax(sim: np.ndarray, temperature: float) -> np.ndarray:
@@ -173,4 +192,59 @@ def verify_pair(source: Fragment, reference: Fragment, sim: np.ndarray, config: 
     evidence = float(sum(distinct[m.source, m.reference] for m in verified))
     overlaps = (len(verified) >= config.min_verified and evidence >= config.min_evidence
                 and not score < config.min_alignment_score)  # NaN score (no embeddings): geometry decides
-    return Verification(cands, verified, reg, score, evidence, overlaps)
+    overlay = (0, 0)
+    if overlaps and config.max_conflict_share < 1.0:
+        overlay = overlay_conflicts(np.asarray(reg.T), src, ref, sim, [n.label for n in source.nodes],
+                                    [n.label for n in reference.nodes], config)
+        overlaps = overlay[1] < config.max_conflict_share * sum(overlay)
+    if overlaps and config.max_unseen_share < 1.0 and len(verified) <= config.weak_verified:
+        T = np.asarray(reg.T)
+        inside, unseen = (a + b for a, b in zip(unseen_boxes(T, src, ref, config.unseen_margin),
+                                                 unseen_boxes(np.linalg.inv(T), ref, src, config.unseen_margin)))
+        overlaps = unseen < config.max_unseen_share * max(inside, 1)
+    return Verification(cands, verified, reg, score, evidence, overlaps, overlay)
+
+
+def unseen_boxes(T: np.ndarray, src: NodeGeometry, ref: NodeGeometry, margin: float) -> tuple[int, int]:
+    """(inside, unseen): the source boxes whose centres ``T`` (4, 4) puts inside the horizontal
+    footprint of the reference boxes shrunk by ``margin`` metres, and those of them that overlap
+    no reference box at all. Under a right transform most of what one robot saw inside the other's
+    extent, the other saw too; two look-alike corners of different rooms agree on the corner only."""
+    si, ri = np.nonzero(src.placed & src.has_box)[0], np.nonzero(ref.placed & ref.has_box)[0]
+    if not len(si) or not len(ri):
+        return 0, 0
+    reach = np.hypot(ref.half[ri, 0], ref.half[ri, 1])  # a box's footprint lies within its half diagonal
+    lo = (ref.centres[ri, :2] - reach[:, None]).min(axis=0) + margin
+    hi = (ref.centres[ri, :2] + reach[:, None]).max(axis=0) - margin
+    c = src.centres[si] @ T[:3, :3].T + T[:3, 3]
+    ins = si[np.all((c[:, :2] >= lo) & (c[:, :2] <= hi), axis=1)]
+    if not len(ins):
+        return 0, 0
+    pairs = np.stack(np.meshgrid(ins, ri, indexing="ij"), axis=-1).reshape(-1, 2)
+    touched = (box_overlap(T, src, ref, pairs) > 0.0).reshape(len(ins), len(ri)).any(axis=1)
+    return len(ins), int((~touched).sum())
+
+
+def overlay_conflicts(T: np.ndarray, src: NodeGeometry, ref: NodeGeometry, sim: np.ndarray,
+                      src_labels: Sequence[str | None], ref_labels: Sequence[str | None],
+                      config: VerifyConfig = VerifyConfig()) -> tuple[int, int]:
+    """(alike, conflicting): the source boxes that ``T`` (4, 4) puts into a reference box alike to
+    them, and those it puts only into reference boxes unlike them (see :class:`VerifyConfig`).
+
+    Two crops of one object overlap where both robots saw it and two distinct objects hardly
+    interpenetrate, so a right transform overlays alike objects; a wrong one (look-alike rooms,
+    a shifted row of chairs) overlays a bed on a table, a desk on a sofa."""
+    si, ri = np.nonzero(src.placed & src.has_box)[0], np.nonzero(ref.placed & ref.has_box)[0]
+    if not len(si) or not len(ri):
+        return 0, 0
+    pairs = np.stack(np.meshgrid(si, ri, indexing="ij"), axis=-1).reshape(-1, 2)
+    over = box_overlap(T, src, ref, pairs) >= config.conflict_overlap
+    if not over.any():
+        return 0, 0
+    a, b = pairs[over, 0], pairs[over, 1]
+    ls = np.array([x or "" for x in src_labels], dtype=object)[a]
+    lr = np.array([x or "" for x in ref_labels], dtype=object)[b]
+    s_ab = sim[a, b]
+    alike = (s_ab >= config.conflict_similarity) & (((ls == lr) & (ls != "")) | (s_ab >= config.conflict_label_free))
+    with_alike = set(a[alike].tolist())
+    return len(with_alike), len(set(a.tolist()) - with_alike)
