@@ -172,7 +172,7 @@ def _face_core(ch, sh, ang, tx, ty, tz, px, py, pz, qx, qy, qz, cr, sr, dyaw, hs
             off = np.sign(off) * np.maximum(np.abs(off) - slack, 0.0)
         scored.append(off)
     certainty = np.where(boxed, np.exp(-(size_gap + slack_sum) / CROP_SCALE), 1.0)
-    scored_arr = np.stack(np.broadcast_arrays(*scored), axis=-1) if offsets else None
+    scored_arr = np.stack(scored, axis=-1) if offsets else None  # (all three have the output's shape)
     return np.sqrt(scored[0] ** 2 + scored[1] ** 2 + scored[2] ** 2), scored_arr, certainty
 
 
