@@ -17,6 +17,7 @@ refresh from the store's sequence numbers; one process per database is assumed f
 
 from __future__ import annotations
 
+import dataclasses
 import threading
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Callable, Iterator, Sequence
@@ -53,7 +54,8 @@ class Merged:
 def oriented(link: PairLink, source: str) -> Verification:
     """``link``'s verification with ``source`` as its source fragment: a link is verified in one
     direction (from the smaller order key); the other direction swaps the matches and inverts the
-    transform (residuals, rmse and confidence are the same pairs' distances)."""
+    transform (residuals, rmse and confidence are the same pairs' distances; the verdict, its
+    evidence and the overlay counts are the link's)."""
     v = link.verification
     if link.source == source:
         return v
@@ -68,7 +70,7 @@ def oriented(link: PairLink, source: str) -> Verification:
         reg = Registration(np.linalg.inv(np.asarray(reg.T, dtype=np.float64)), reg.inliers, reg.rmse, reg.residuals,
                            reg.confidence)
     verified = tuple(sorted(swap(v.verified), key=lambda m: m.source))  # sorted by source, as verify_pair's
-    return Verification(swap(v.candidates), verified, reg, v.alignment_score, v.evidence, v.overlaps)
+    return dataclasses.replace(v, candidates=swap(v.candidates), verified=verified, registration=reg)
 
 
 @dataclass

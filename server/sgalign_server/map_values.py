@@ -9,6 +9,7 @@ import numpy as np
 
 from sgalign_client.fragment import Box, Fragment
 from sgalign_server.matching.global_map import MergeConfig
+from sgalign_server.matching.verify import VerifyConfig
 from sgalign_server.matching.registration import Registration, RegistrationConfig
 
 if TYPE_CHECKING:
@@ -146,3 +147,4 @@ class MapsConfig:
     cache_fragments: int = 256  # stored fragments (embeddings + geometry) kept in memory
     registration: RegistrationConfig = field(default_factory=RegistrationConfig)
     merge: MergeConfig = field(default_factory=MergeConfig)  # verification, poses, fusion of the unified graph
+    verify: VerifyConfig = field(default_factory=VerifyConfig)  # the overlap question's (lenient) verification

@@ -29,7 +29,7 @@ from sgalign_client.fragment import Fragment, LimitExceeded, ValidationError
 from sgalign_client.geometry import node_centroid
 from sgalign_server.encoding import FragmentEncoder
 from sgalign_server.matching.metrics import alignment_score
-from sgalign_server.matching.verify import Verification, verify_pair
+from sgalign_server.matching.verify import Verification, evidence_verdict, verify_pair
 from sgalign_server.matching.similarity import cosine_similarity, mutual_nearest_neighbours
 from sgalign_server.map_merge import MapMerger
 from sgalign_server.map_values import (
@@ -353,11 +353,15 @@ class Maps:
         for score, mutual, ref in scored[:limit]:  # registration (the costly part) only for those returned
             above = score >= self.config.overlap_threshold
             check = (known or {}).get(ref.stored.fragment_id)
-            if check is None and not (above or register_below):
+            if check is not None:  # the merge's registration, judged by this question's thresholds
+                overlaps = evidence_verdict(check, self.config.verify)
+            elif above or register_below:
+                check = self._verify(fragment, vectors, ref, icp)
+                overlaps = check.overlaps
+            else:
                 out.append(OverlapScore(ref.stored, score, len(mutual), False, None))
                 continue
-            check = check or self._verify(fragment, vectors, ref, icp)
-            out.append(OverlapScore(ref.stored, score, len(mutual), above and check.overlaps, check.registration))
+            out.append(OverlapScore(ref.stored, score, len(mutual), above and overlaps, check.registration))
         return out
 
     @staticmethod
@@ -372,7 +376,7 @@ class Maps:
         """Geometric verification of a fragment against a stored one (box-aware RANSAC over top-k
         candidates, ICP when ``icp`` and both sides have points): the overlap verdict needs it, so
         two rooms that look alike but cannot be put into one frame are not said to overlap."""
-        cfg = self.config.merge.verify
+        cfg = self.config.verify
         if not icp:
             cfg = dataclasses.replace(cfg, registration=dataclasses.replace(cfg.registration, icp=False))
         return verify_pair(fragment, ref.fragment, cosine_similarity(vectors, ref.vectors), cfg)

@@ -10,8 +10,8 @@ from sgalign_server.data.protocol import make_negative_pair, make_subscan_pair
 from sgalign_server.data.synthetic import generate_scenes
 from sgalign_server.matching.baseline import BaselineEncoder
 from sgalign_server.matching.box_registration import face_residuals, node_geometry, register_boxes
-from sgalign_server.matching.registration import RegistrationConfig
-from sgalign_server.matching.similarity import cosine_similarity
+from sgalign_server.matching.registration import Registration, RegistrationConfig
+from sgalign_server.matching.similarity import Match, cosine_similarity
 from sgalign_server.matching.verify import dual_softmax, verify_pair
 
 
@@ -219,3 +219,26 @@ def test_overlay_conflicts_and_unseen_boxes_tell_a_right_transform_from_a_shifte
     bed = node_geometry(Fragment(nodes=room.nodes[:1]))
     assert unseen_boxes(T @ yaw_transform(0.0, (2.0, 2.0, 0.0)), bed, g_ref, 0.3) == (1, 0)  # onto the chair
     assert unseen_boxes(T @ yaw_transform(0.0, (1.0, 1.0, 0.0)), bed, g_ref, 0.3) == (1, 1)  # onto empty floor
+
+
+def test_merge_links_need_more_than_the_overlap_question_and_the_evidence_verdict_recovers_it():
+    """A merge link is judged by MERGE_VERIFY (more evidence, overlay and free-space checks); the
+    overlap question by VerifyConfig's defaults (checks off). evidence_verdict re-judges a merge's
+    verification by the lenient thresholds, as verify_pair under them would."""
+    import dataclasses
+
+    from sgalign_server.matching.global_map import MergeConfig
+    from sgalign_server.matching.verify import MERGE_VERIFY, Verification, VerifyConfig, evidence_verdict
+
+    lenient = VerifyConfig()
+    assert MergeConfig().verify == MERGE_VERIFY
+    assert (lenient.max_conflict_share, lenient.max_unseen_share) == (1.0, 1.0)  # checks off
+    assert MERGE_VERIFY.min_evidence > lenient.min_evidence and MERGE_VERIFY.max_conflict_share < 1.0
+    reg = Registration(np.eye(4), np.arange(3), 0.01, np.zeros(3), 0.5)
+    three = tuple(Match(i, i, 0.9) for i in range(3))
+    refused = Verification(three, three, reg, 0.6, 2.5, False)  # e.g. by MERGE_VERIFY's evidence
+    assert evidence_verdict(refused, lenient) and not evidence_verdict(refused, MERGE_VERIFY)
+    assert not evidence_verdict(dataclasses.replace(refused, verified=three[:2]), lenient)
+    assert not evidence_verdict(dataclasses.replace(refused, registration=None), lenient)
+    assert not evidence_verdict(dataclasses.replace(refused, alignment_score=0.3), lenient)
+    assert evidence_verdict(dataclasses.replace(refused, alignment_score=float("nan")), lenient)  # geometry decides

@@ -27,7 +27,7 @@ from sgalign_server.matching.metrics import alignment_score
 from sgalign_server.matching.poses import MapPoses, PoseConfig, PoseLink, solve_poses
 from sgalign_server.matching.similarity import Match, cosine_similarity, l2_normalise
 from sgalign_server.matching.verify import (
-    AssociationConfig, Verification, VerifyConfig, geometric_assignment, verify_pair,
+    MERGE_VERIFY, AssociationConfig, Verification, VerifyConfig, geometric_assignment, verify_pair,
 )
 
 
@@ -38,7 +38,7 @@ class MergeConfig:
     candidate_score: float = 0.4  # symmetric alignment score a stored fragment needs to be verified
     max_candidates: int = 4  # stored fragments verified per upload (best scores first)
     voxel: float = 0.02  # metres, fused point clouds
-    verify: VerifyConfig = field(default_factory=VerifyConfig)
+    verify: VerifyConfig = MERGE_VERIFY  # stricter than the overlap question's (verify.py)
     poses: PoseConfig = field(default_factory=PoseConfig)
     associate: AssociationConfig = field(default_factory=AssociationConfig)
     associate_posed_pairs: bool = True  # also associate fragments joined only through the pose graph

@@ -4,11 +4,16 @@ The overlap verdict that merging relies on (issue 5, "Registration and verificat
 fragments overlap when their embeddings agree (the alignment score) AND a rigid transform puts at
 least ``min_verified`` matched objects on top of each other, with enough distinctive evidence
 (look-alike candidates count fractionally); two rooms that look alike but cannot be put into one
-frame are therefore not merged. Two checks of the transform follow: the boxes it overlays must
-be alike (:func:`overlay_conflicts`), and for a weak pair what it puts inside the other
-fragment's extent must be there (:func:`unseen_boxes`). ``min_evidence``, ``max_conflict_share``
-and ``max_unseen_share`` were chosen on the merge scenarios of ScanNet layouts validation and
-synthetic (docs/RESULTS.md, section 7).
+frame are therefore not merged. Two checks of the transform can follow: the boxes it overlays
+must be alike (:func:`overlay_conflicts`), and for a weak pair what it puts inside the other
+fragment's extent must be there (:func:`unseen_boxes`).
+
+Two verdicts use this: the overlap question (``ScoreOverlap``, ``evaluate``'s overlap check; its
+threshold calibrated on validation with it) takes :class:`VerifyConfig`'s defaults, with both
+checks off; a merge link (:data:`MERGE_VERIFY`, the default of ``MergeConfig.verify``) needs more
+evidence and both checks, since one false link merges two places. ``MERGE_VERIFY``'s
+``min_evidence``, ``max_conflict_share`` and ``max_unseen_share`` were chosen on the merge scenarios
+of ScanNet layouts validation and synthetic (docs/RESULTS.md, section 7).
 
 Candidates are each source node's ``top_k`` most similar reference nodes (not only the mutual
 nearest neighbours, so a node whose best match is a look-alike still contributes its true
@@ -44,7 +49,7 @@ class VerifyConfig:
     min_similarity: float = 0.6  # a verified match needs at least this similarity (the geometry-found ones too)
     temperature: float = 0.05  # of the dual softmax that weighs candidates by how distinctive they are
     min_verified: int = 3  # verified matches needed to call the pair overlapping
-    min_evidence: float = 2.75  # summed dual-softmax weight of the verified matches needed as well
+    min_evidence: float = 2.0  # summed dual-softmax weight of the verified matches needed as well
     min_alignment_score: float = 0.4  # embedding alignment score needed too (when embeddings are given)
     registration: RegistrationConfig = field(default_factory=RegistrationConfig)
     # Overlay check: under the transform, a source box that overlaps reference boxes (intersection
@@ -54,14 +59,18 @@ class VerifyConfig:
     conflict_overlap: float = 0.3
     conflict_similarity: float = 0.7
     conflict_label_free: float = 0.8
-    max_conflict_share: float = 0.4
+    max_conflict_share: float = 1.0
     # Free-space check of weak pairs (at most weak_verified verified matches): the boxes that the
     # transform puts well inside the other fragment's extent (its boxes' footprint shrunk by
     # unseen_margin) yet onto none of its boxes are unseen there; the pair is refused when they
     # are at least max_unseen_share of those put inside (both directions pooled). 1.0: off.
     weak_verified: int = 4
     unseen_margin: float = 0.3
-    max_unseen_share: float = 0.45
+    max_unseen_share: float = 1.0
+
+
+#: The verification a merge link needs (``MergeConfig.verify``): more evidence, and both checks.
+MERGE_VERIFY = VerifyConfig(min_evidence=2.75, max_conflict_share=0.4, max_unseen_share=0.45)
 
 
 @dataclass(frozen=True)
@@ -160,6 +169,14 @@ def geometric_assignment(T: np.ndarray, src: NodeGeometry, ref: NodeGeometry, si
     rows, cols = linear_sum_assignment(gain, maximize=True)
     return sorted((Match(int(i), int(j), float(sim[i, j])) for i, j in zip(rows, cols) if gain[i, j] > 0),
                   key=lambda m: m.source)
+
+
+def evidence_verdict(v: Verification, config: VerifyConfig) -> bool:
+    """``config``'s verdict from the evidence of a verification ``v`` made under any config with
+    the same registration and candidate knobs (e.g. a merge link's, made with more evidence
+    required and both checks on): what :func:`verify_pair` with both checks off would say."""
+    return (v.registration is not None and len(v.verified) >= config.min_verified
+            and v.evidence >= config.min_evidence and not v.alignment_score < config.min_alignment_score)
 
 
 def verify_pair(source: Fragment, reference: Fragment, sim: np.ndarray, config: VerifyConfig = VerifyConfig(), *,
