@@ -243,7 +243,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--clients", type=int, nargs="+", default=[1, 4, 16])
     ap.add_argument("--uploads", type=int, default=200, help="timed uploads per level (default %(default)s)")
     ap.add_argument("--warmup", type=int, default=10, help="untimed uploads first (default %(default)s)")
-    ap.add_argument("--model", default="baseline", help="'baseline', a checkpoint path, or '' for the shipped model")
+    ap.add_argument("--model", default="", help="'baseline', a checkpoint path, or '' (default) for the shipped model")
     ap.add_argument("--workers", type=int, default=16, help="server request threads (default %(default)s)")
     ap.add_argument("--json", type=Path, default=None, help="also write the results here")
     ap.add_argument("--stages", type=int, default=0, metavar="N",
