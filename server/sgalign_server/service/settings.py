@@ -60,8 +60,7 @@ class Settings:
             encode concurrently, and at load 3.5 on 2 cores one thread encoded a 30-node P+S+T+R
             fragment in 24 ms against 70 ms with two (docs/BENCHMARKS.md, Upload).
         nprobe: IVF lists probed per query (maps above the exact size). 16 by default (recall@10
-            0.99 on real embeddings); 8 keeps a 1M-node search under 20 ms on one thread at
-            recall 0.98 (docs/BENCHMARKS.md "Index").
+            0.99 on real embeddings); 8 is 1.1-1.5x faster at recall 0.98 (docs/BENCHMARKS.md "Index").
         follow_interval_s: how often the index follower polls the store for other replicas'
             writes (index/follower.py); 0 = no follower.
         index_backend: "faiss" (in process, the default) or "milvus" (index/milvus_index.py).
