@@ -64,7 +64,7 @@ def run(args: argparse.Namespace) -> int:
                          points=args.points, progress=lambda r: console.print(
                              f"  {r.modalities:>10} {r.cache}: {r.median_ms:.1f} ms", highlight=False))
     table = Table(title="encode one fragment (ms, median)")
-    for col in ("modalities", "text cache", "total", "p90", "featurize", "network", "stored B/node", "input B/node"):
+    for col in ("modalities", "caches", "total", "p90", "featurize", "network", "stored B/node", "input B/node"):
         table.add_column(col, justify="right")
     for r in rows:
         table.add_row(r.modalities, r.cache, f"{r.median_ms:.1f}", f"{r.p90_ms:.1f}", f"{r.featurize_ms:.1f}",
