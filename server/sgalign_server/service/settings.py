@@ -134,24 +134,17 @@ class Settings:
         index_backend = str(pick("index", cls.index_backend))
         if index_backend not in ("faiss", "milvus"):
             raise ValueError(f"--index: 'faiss' or 'milvus', got {index_backend!r}")
-        try:
-            idle_threads = int(pick("faiss_idle_threads", cls.faiss_idle_threads))
-        except ValueError as e:
-            raise ValueError(f"--faiss-idle-threads must be an integer: {e}") from None
-        if idle_threads < 1:
-            raise ValueError(f"--faiss-idle-threads: must be >= 1, got {idle_threads}")
-        try:
-            nprobe = int(pick("nprobe", cls.nprobe))
-        except ValueError as e:
-            raise ValueError(f"--nprobe must be an integer: {e}") from None
-        if nprobe < 1:
-            raise ValueError(f"--nprobe: must be >= 1, got {nprobe}")
-        try:
-            torch_threads = int(pick("torch_threads", cls.torch_threads))
-        except ValueError as e:
-            raise ValueError(f"--torch-threads must be an integer: {e}") from None
-        if torch_threads < 1:
-            raise ValueError(f"--torch-threads: must be >= 1, got {torch_threads}")
+        def at_least_one(name: str) -> int:
+            flag = "--" + name.replace("_", "-")
+            try:
+                value = int(pick(name, getattr(cls, name)))
+            except ValueError as e:
+                raise ValueError(f"{flag} must be an integer: {e}") from None
+            if value < 1:
+                raise ValueError(f"{flag}: must be >= 1, got {value}")
+            return value
+
+        idle_threads, nprobe, torch_threads = (at_least_one(n) for n in ("faiss_idle_threads", "nprobe", "torch_threads"))
         limits, request_limits, sizes = limits_from_args(args, environ)
         max_message = sizes.get("max_message_bytes", cls.max_message_bytes)
         return cls(
