@@ -348,7 +348,9 @@ class Maps:
                 continue
             score, mutual = self._similarity(vectors, ref, None)
             scored.append((score, mutual, ref))
-        scored.sort(key=lambda x: (-x[0], -len(x[1]), x[2].stored.fragment_id))
+        # equal scores (a share of nodes: ties are common): those already verified first
+        scored.sort(key=lambda x: (-x[0], x[2].stored.fragment_id not in (known or {}), -len(x[1]),
+                                   x[2].stored.fragment_id))
         out = []
         for score, mutual, ref in scored[:limit]:  # registration (the costly part) only for those returned
             above = score >= self.config.overlap_threshold
