@@ -50,8 +50,6 @@ def farthest_point_sample_batch(clouds: list[np.ndarray], k: int, presample: int
     indices as the numpy loop on real scans (all 67 objects of scene0000, test), 7x faster there.
     Only exact distance ties (grids, duplicated points) may be broken differently.
     """
-    if compiled and _fpsample is not None:
-        return [_fps_compiled(pts, k, presample) for pts in clouds]
     out: list[np.ndarray | None] = [None] * len(clouds)
     todo = []
     for b, pts in enumerate(clouds):
@@ -63,7 +61,10 @@ def farthest_point_sample_batch(clouds: list[np.ndarray], k: int, presample: int
             out[b] = base[np.resize(np.arange(base.shape[0]), k)]
         else:
             todo.append((b, base))
-    if todo:
+    if todo and compiled and _fpsample is not None:
+        for b, base in todo:
+            out[b] = base[_fps_compiled(clouds[b][base], k)]
+    elif todo:
         m = max(base.shape[0] for _, base in todo)
         P = np.zeros((3, len(todo), m))  # (3, B, M) padded; per-axis planes keep every op contiguous
         valid = np.zeros((len(todo), m), dtype=bool)
@@ -89,18 +90,13 @@ def farthest_point_sample_batch(clouds: list[np.ndarray], k: int, presample: int
     return out  # type: ignore[return-value]
 
 
-def _fps_compiled(points: np.ndarray, k: int, presample: int) -> np.ndarray:
-    n = points.shape[0]
-    if n == 0:
-        raise ValueError("farthest_point_sample: empty point cloud")
-    base = _presample(n, presample)
-    if base.shape[0] <= k:
-        return base[np.resize(np.arange(base.shape[0]), k)]
-    pts = points[base].astype(np.float64)
+def _fps_compiled(points: np.ndarray, k: int) -> np.ndarray:
+    """Indices (k,) int64 into ``points`` (N > k, 3) by fpsample, from the point farthest from the centroid."""
+    pts = points.astype(np.float64)
     pts -= pts.mean(axis=0)  # centred: rounding independent of the frame
     start = int(np.argmax(np.einsum("ij,ij->i", pts, pts)))
-    picked = _fpsample.fps_sampling(np.ascontiguousarray(pts, dtype=np.float32), k, start_idx=start)
-    return base[np.asarray(picked, dtype=np.int64)]
+    return np.asarray(_fpsample.fps_sampling(np.ascontiguousarray(pts, dtype=np.float32), k, start_idx=start),
+                      dtype=np.int64)
 
 
 def farthest_point_sample(points: np.ndarray, k: int, presample: int = 8192) -> np.ndarray:
