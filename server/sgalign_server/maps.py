@@ -328,6 +328,7 @@ class Maps:
         taken from ``known`` (fragment id -> verification) where given, else registered here;
         without ``register_below`` not for those scoring below the overlap threshold (their
         verdict is no overlap whatever the geometry says; they are listed without a transform)."""
+        known = known or {}
         map_ids, allowed = self._resolve(scope)
         if not len(vectors):
             return []
@@ -349,12 +350,12 @@ class Maps:
             score, mutual = self._similarity(vectors, ref, None)
             scored.append((score, mutual, ref))
         # equal scores (a share of nodes: ties are common): those already verified first
-        scored.sort(key=lambda x: (-x[0], x[2].stored.fragment_id not in (known or {}), -len(x[1]),
+        scored.sort(key=lambda x: (-x[0], x[2].stored.fragment_id not in known, -len(x[1]),
                                    x[2].stored.fragment_id))
         out = []
         for score, mutual, ref in scored[:limit]:  # registration (the costly part) only for those returned
             above = score >= self.config.overlap_threshold
-            check = (known or {}).get(ref.stored.fragment_id)
+            check = known.get(ref.stored.fragment_id)
             if check is not None:  # the merge's registration, judged by this question's thresholds
                 overlaps = evidence_verdict(check, self.config.verify)
             elif above or register_below:

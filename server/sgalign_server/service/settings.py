@@ -54,8 +54,8 @@ class Settings:
             parallel, and on a small shared machine OpenMP's spinning threads made one 30-query
             search over 1,200 vectors 40x slower (30 ms instead of 0.7 ms, 2 cores).
         faiss_idle_threads: OpenMP threads for a search that runs while no other search is in
-            flight (a 30-node query against 1M vectors: 33 ms on one thread, 19 ms on two when the
-            machine is quiet; docs/BENCHMARKS.md "Index"). 1 by default.
+            flight (a 30-node query against 1M vectors at nprobe 8: 20-28 ms on one thread, 11-14 ms
+            on two; docs/BENCHMARKS.md "Index"). 1 by default.
         torch_threads: the encoder's torch intra-op threads (process-wide). 1 by default: uploads
             encode concurrently, and at load 3.5 on 2 cores one thread encoded a 30-node P+S+T+R
             fragment in 24 ms against 70 ms with two (docs/BENCHMARKS.md, Upload).
