@@ -130,6 +130,21 @@ class AssociationConfig:
     label_free_similarity: float = 0.8  # ... and this much when the labels differ or are missing
 
 
+def _pair_grid(si: np.ndarray, ri: np.ndarray) -> np.ndarray:
+    """int64 (len(si) * len(ri), 2): every (source, reference) pair of the two index sets, row-major."""
+    return np.stack(np.meshgrid(si, ri, indexing="ij"), axis=-1).reshape(-1, 2)
+
+
+def _alike(a: np.ndarray, b: np.ndarray, sim: np.ndarray, src_labels: Sequence[str | None],
+           ref_labels: Sequence[str | None], min_similarity: float, label_free: float) -> np.ndarray:
+    """bool per pair (a[i], b[i]): similarity >= ``min_similarity`` and either one non-empty label
+    on both sides or similarity >= ``label_free``."""
+    ls = np.array([x or "" for x in src_labels], dtype=object)[a]
+    lr = np.array([x or "" for x in ref_labels], dtype=object)[b]
+    s_ab = sim[a, b]
+    return (s_ab >= min_similarity) & (((ls == lr) & (ls != "")) | (s_ab >= label_free))
+
+
 def geometric_assignment(T: np.ndarray, src: NodeGeometry, ref: NodeGeometry, sim: np.ndarray,
                          src_labels: Sequence[str | None], ref_labels: Sequence[str | None],
                          config: AssociationConfig = AssociationConfig(),
@@ -150,17 +165,14 @@ def geometric_assignment(T: np.ndarray, src: NodeGeometry, ref: NodeGeometry, si
     si, ri = np.nonzero(src.placed)[0], np.nonzero(ref.placed)[0]
     gain = np.zeros((ns, nr))
     if len(si) and len(ri):
-        pairs = np.stack(np.meshgrid(si, ri, indexing="ij"), axis=-1).reshape(-1, 2)
+        pairs = _pair_grid(si, ri)
         a, b = pairs[:, 0], pairs[:, 1]
         boxed = src.has_box[a] & ref.has_box[b]
         over = box_overlap(np.asarray(T, dtype=np.float64), src, ref, pairs)
         dist = np.linalg.norm(src.centres[a] @ np.asarray(T)[:3, :3].T + np.asarray(T)[:3, 3] - ref.centres[b], axis=1)
         near = np.where(boxed, over >= config.min_overlap, dist < config.max_distance)
-        ls = np.array([x or "" for x in src_labels], dtype=object)[a]
-        lr = np.array([x or "" for x in ref_labels], dtype=object)[b]
-        same_label = (ls == lr) & (ls != "")
         s_ab = sim[a, b]
-        ok = near & (s_ab >= config.min_similarity) & (same_label | (s_ab >= config.label_free_similarity))
+        ok = near & _alike(a, b, sim, src_labels, ref_labels, config.min_similarity, config.label_free_similarity)
         gain[a[ok], b[ok]] = np.where(boxed[ok], over[ok], 1.0) + s_ab[ok] + 1e-6
     for m in preferred:
         gain[m.source, m.reference] = max(gain[m.source, m.reference], 1.0 + sim[m.source, m.reference] + 1e-6) + 1.0
@@ -237,7 +249,7 @@ def unseen_boxes(T: np.ndarray, src: NodeGeometry, ref: NodeGeometry, margin: fl
     ins = si[np.all((c[:, :2] >= lo) & (c[:, :2] <= hi), axis=1)]
     if not len(ins):
         return 0, 0
-    pairs = np.stack(np.meshgrid(ins, ri, indexing="ij"), axis=-1).reshape(-1, 2)
+    pairs = _pair_grid(ins, ri)
     touched = (box_overlap(T, src, ref, pairs) > 0.0).reshape(len(ins), len(ri)).any(axis=1)
     return len(ins), int((~touched).sum())
 
@@ -254,14 +266,11 @@ def overlay_conflicts(T: np.ndarray, src: NodeGeometry, ref: NodeGeometry, sim: 
     si, ri = np.nonzero(src.placed & src.has_box)[0], np.nonzero(ref.placed & ref.has_box)[0]
     if not len(si) or not len(ri):
         return 0, 0
-    pairs = np.stack(np.meshgrid(si, ri, indexing="ij"), axis=-1).reshape(-1, 2)
+    pairs = _pair_grid(si, ri)
     over = box_overlap(T, src, ref, pairs) >= config.conflict_overlap
     if not over.any():
         return 0, 0
     a, b = pairs[over, 0], pairs[over, 1]
-    ls = np.array([x or "" for x in src_labels], dtype=object)[a]
-    lr = np.array([x or "" for x in ref_labels], dtype=object)[b]
-    s_ab = sim[a, b]
-    alike = (s_ab >= config.conflict_similarity) & (((ls == lr) & (ls != "")) | (s_ab >= config.conflict_label_free))
+    alike = _alike(a, b, sim, src_labels, ref_labels, config.conflict_similarity, config.conflict_label_free)
     with_alike = set(a[alike].tolist())
     return len(with_alike), len(set(a.tolist()) - with_alike)
