@@ -8,9 +8,7 @@ encoder here, all strings of all given fragments in one batched call.
 from __future__ import annotations
 
 import hashlib
-import threading
 import zlib
-from collections import OrderedDict
 from dataclasses import dataclass
 from typing import Sequence
 
@@ -19,6 +17,7 @@ import torch
 
 from sgalign_client.fragment import Fragment, Mesh
 from sgalign_server.model.config import MODALITY_ORDER, ModelConfig
+from sgalign_server.model.lru import LRUCache
 from sgalign_server.model.point_encoder import (POINT_CHANNELS, farthest_point_sample_batch, point_features_batch,
                                                 sample_mesh_surfaces)
 from sgalign_server.model.structure_encoder import relation_bucket, structure_inputs
@@ -72,7 +71,7 @@ def mesh_key(mesh: Mesh, k: int, yaw_canonical: bool) -> bytes:
     return h.digest()
 
 
-class MeshFeatureCache:
+class MeshFeatureCache(LRUCache):
     """LRU cache of the M PointNet's pooled features (float32 (W + 1,)) keyed by :func:`mesh_key`.
 
     CAD meshes repeat across objects and uploads; a hit skips the surface sampling, the
@@ -80,39 +79,7 @@ class MeshFeatureCache:
     weights): the values are that network's features. Thread-safe."""
 
     def __init__(self, size: int = 4096):
-        self.size = int(size)
-        self._data: OrderedDict[bytes, np.ndarray] = OrderedDict()
-        self._lock = threading.Lock()
-        self.hits = 0
-        self.misses = 0
-
-    def get(self, key: bytes) -> np.ndarray | None:
-        with self._lock:
-            v = self._data.get(key)
-            if v is None:
-                self.misses += 1
-                return None
-            self._data.move_to_end(key)
-            self.hits += 1
-            return v
-
-    def put(self, key: bytes, value: np.ndarray) -> None:
-        if self.size <= 0:
-            return
-        v = np.array(value, dtype=np.float32)  # an owned copy
-        v.setflags(write=False)
-        with self._lock:
-            self._data[key] = v
-            self._data.move_to_end(key)
-            while len(self._data) > self.size:
-                self._data.popitem(last=False)
-
-    def clear(self) -> None:
-        with self._lock:
-            self._data.clear()
-
-    def __len__(self) -> int:
-        return len(self._data)
+        super().__init__(size)
 
 
 def _words(text: str) -> list[str]:

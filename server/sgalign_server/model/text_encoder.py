@@ -15,7 +15,6 @@ import copy
 import hashlib
 import os
 import threading
-from collections import OrderedDict
 from pathlib import Path
 from typing import Sequence
 
@@ -23,6 +22,8 @@ import numpy as np
 import torch
 from torch import nn
 from torch.nn import functional as F
+
+from sgalign_server.model.lru import LRUCache
 
 TEXT_DIM = 384
 PRECISIONS = ("fp32", "bf16")
@@ -146,7 +147,7 @@ class TextEncoder:
         self.precision = resolve_precision(precision, self.device)
         self.cache_size = int(cache_size)
         self.batch_size = int(batch_size)
-        self._cache: OrderedDict[str, np.ndarray] = OrderedDict()
+        self._cache = LRUCache(cache_size)
         self._lock = threading.Lock()
         self._model = None
         self._model_bf16 = None  # bf16_linear_copy of the model, made on first bf16 use
@@ -206,28 +207,20 @@ class TextEncoder:
             if missing:
                 vecs = self._forward(missing)
                 for t, v in zip(missing, vecs):
-                    self._put(t, v)
+                    self._cache.put(t, v)
             rows = []
             for t in texts:
                 v = self._cache.get(t)
                 if v is None:  # evicted within this call (more distinct strings than the cache holds)
                     v = self._forward([t])[0]
-                else:
-                    self._cache.move_to_end(t)
                 rows.append(v)
         return np.stack(rows)
-
-    def _put(self, text: str, vec: np.ndarray) -> None:
-        self._cache[text] = vec
-        self._cache.move_to_end(text)
-        while len(self._cache) > self.cache_size:
-            self._cache.popitem(last=False)
 
     def preload(self, texts: Sequence[str], vectors: np.ndarray) -> None:
         """Insert known embeddings (e.g. read from a disk cache) without running the model."""
         with self._lock:
             for t, v in zip(texts, vectors):
-                self._put(t, np.asarray(v, dtype=np.float32))
+                self._cache.put(t, v)
 
     def clear(self) -> None:
         """Forget every cached string embedding (the model stays loaded)."""
