@@ -242,3 +242,28 @@ def test_merge_links_need_more_than_the_overlap_question_and_the_evidence_verdic
     assert not evidence_verdict(dataclasses.replace(refused, registration=None), lenient)
     assert not evidence_verdict(dataclasses.replace(refused, alignment_score=0.3), lenient)
     assert evidence_verdict(dataclasses.replace(refused, alignment_score=float("nan")), lenient)  # geometry decides
+
+
+def test_a_merge_link_scores_a_small_fragment_inside_a_big_one_both_ways():
+    """SGAligner's score counts the source's hits over the REFERENCE's nodes: a 4-node fragment
+    wholly inside a 20-node one scores 4/20 from the small side and is refused before any
+    registration; MERGE_VERIFY takes the larger of the two directions and links them."""
+    import dataclasses
+
+    from sgalign_server.matching.verify import MERGE_VERIFY
+
+    boxes = room(20, seed=3)
+    big = frag(boxes)
+    T = yaw_transform(0.7, [1.5, -2.0, 0.0])
+    small = transform_fragment(T, frag(boxes[:4]))  # o0..o3 of the big one, in another frame
+    rng = np.random.default_rng(0)
+    emb_big = rng.normal(size=(20, 64))
+    emb_small = emb_big[:4] + 0.05 * rng.normal(size=(4, 64))
+    sim = cosine_similarity(emb_small, emb_big)
+    kw = dict(src_embeddings=emb_small, ref_embeddings=emb_big)
+    one_way = verify_pair(small, big, sim, dataclasses.replace(MERGE_VERIFY, symmetric_score=False), **kw)
+    assert one_way.alignment_score == 4 / 20 and one_way.registration is None and not one_way.overlaps
+    both = verify_pair(small, big, sim, MERGE_VERIFY, **kw)
+    assert both.alignment_score == 4 / 20  # the reported score stays SGAligner's
+    assert both.overlaps and [m.reference for m in both.verified] == [0, 1, 2, 3]
+    assert np.allclose(np.asarray(both.registration.T), invert(T), atol=1e-6)

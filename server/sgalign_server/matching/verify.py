@@ -51,6 +51,10 @@ class VerifyConfig:
     min_verified: int = 3  # verified matches needed to call the pair overlapping
     min_evidence: float = 2.0  # summed dual-softmax weight of the verified matches needed as well
     min_alignment_score: float = 0.4  # embedding alignment score needed too (when embeddings are given)
+    # ... in the source-to-reference direction only (SGAligner's score, normalised by the reference's
+    # nodes), or with ``symmetric_score`` the larger of the two directions, so a small fragment
+    # whose every object is in a big one is not refused for the big one's size.
+    symmetric_score: bool = False
     registration: RegistrationConfig = field(default_factory=RegistrationConfig)
     # Overlay check: under the transform, a source box that overlaps reference boxes (intersection
     # over the smaller >= conflict_overlap) of which none is alike (similarity >= conflict_similarity
@@ -70,7 +74,7 @@ class VerifyConfig:
 
 
 #: The verification a merge link needs (``MergeConfig.verify``): more evidence, and both checks.
-MERGE_VERIFY = VerifyConfig(min_evidence=2.75, max_conflict_share=0.4, max_unseen_share=0.45)
+MERGE_VERIFY = VerifyConfig(min_evidence=2.75, max_conflict_share=0.4, max_unseen_share=0.45, symmetric_score=True)
 
 
 @dataclass(frozen=True)
@@ -200,10 +204,11 @@ def verify_pair(source: Fragment, reference: Fragment, sim: np.ndarray, config: 
     src = src_geometry or node_geometry(source)
     ref = ref_geometry or node_geometry(reference)
     score = alignment_score(src_embeddings, ref_embeddings) if src_embeddings is not None else float("nan")
+    gate = max(score, alignment_score(ref_embeddings, src_embeddings)) if config.symmetric_score and src_embeddings is not None else score
     src_placed, ref_placed = src.placed, ref.placed
     cands = tuple(m for m in top_k_matches(sim, config.top_k, config.min_candidate_similarity)
                   if src_placed[m.source] and ref_placed[m.reference])
-    if not cands or score < config.min_alignment_score:  # cannot overlap: skip the registration
+    if not cands or gate < config.min_alignment_score:  # cannot overlap: skip the registration
         return Verification((), (), None, score, 0.0, False)
     pairs = np.array([[m.source, m.reference] for m in cands], dtype=np.int64)
     distinct = dual_softmax(sim, config.temperature)
@@ -220,7 +225,7 @@ def verify_pair(source: Fragment, reference: Fragment, sim: np.ndarray, config: 
                                          config.min_similarity))
     evidence = float(sum(distinct[m.source, m.reference] for m in verified))
     overlaps = (len(verified) >= config.min_verified and evidence >= config.min_evidence
-                and not score < config.min_alignment_score)  # NaN score (no embeddings): geometry decides
+                and not gate < config.min_alignment_score)  # NaN score (no embeddings): geometry decides
     overlay = (0, 0)
     if overlaps and config.max_conflict_share < 1.0:
         overlay = overlay_conflicts(np.asarray(reg.T), src, ref, sim, [n.label for n in source.nodes],
