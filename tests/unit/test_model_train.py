@@ -67,6 +67,11 @@ def test_tiny_run_writes_weights_summary_and_resumes(cache):
     train(TINY, cache / "w3.pt", data_root=cache / "no-data", run_dir=cache / "run3", progress=False, command="test",
           check=False)
     assert load_checkpoint(cache / "w3.pt")[3] == digest
+    # the inference mesh points (ModelConfig.m_points) only shape validation inputs: the same weights
+    other = dataclasses.replace(TINY, model=dataclasses.replace(SMALL, m_points=64))
+    train(other, cache / "w4.pt", data_root=cache / "no-data", run_dir=cache / "run4", progress=False, check=False)
+    a, b = load_checkpoint(cache / "w3.pt")[0].state_dict(), load_checkpoint(cache / "w4.pt")[0].state_dict()
+    assert sorted(a) == sorted(b) and all(torch.equal(a[k], b[k]) for k in a)
 
 
 def test_config_files(tmp_path):
