@@ -1,7 +1,7 @@
 """Encoder runtime and memory per node by modality set (issue 3, results table 6).
 
 The fragment of the issue's speed goal: 30 object nodes of a generated room, each with exactly
-``points`` object points (512 by default) and its mesh (sampled to the model's 2,048 points),
+``points`` object points (512 by default) and its mesh (sampled to the model's ``m_points``, 512 in the shipped model),
 a caption, three referrals (30 captions, 90 referrals in all) and the room's structure edges.
 Each modality set keeps only its modalities. Times are medians over ``runs`` calls of
 ``encoder.encode`` (featurization + network, everything a server upload pays) after warm-up, with
