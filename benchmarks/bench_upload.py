@@ -7,6 +7,7 @@ temporary data dir, synchronous=FULL), so the clients' Python threads do not sha
 Every upload carries a unique key and is acknowledged only after it is committed.
 
     .venv/bin/python benchmarks/bench_upload.py [--clients 1 4 16] [--uploads 200] [--model baseline]
+        [--encode-processes N]   (the server's; default serve's: 1 with two or more CPUs, 0 = in process)
 
 Prints one table row per level and, with --json FILE, writes the figures.
 
@@ -62,9 +63,9 @@ def make_fragments(n: int, nodes: int = 30, seed: int = 0) -> list[Fragment]:
     return out
 
 
-def start_server(data_dir: Path, model: str, workers: int) -> tuple[subprocess.Popen, str]:
+def start_server(data_dir: Path, model: str, workers: int, encode_processes: int) -> tuple[subprocess.Popen, str]:
     cmd = [sys.executable, "-m", "sgalign_server.cli", "--log-level", "WARNING", "serve", "--data-dir", str(data_dir),
-           "--port", "0", "--model", model, "--workers", str(workers)]
+           "--port", "0", "--model", model, "--workers", str(workers), "--encode-processes", str(encode_processes)]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
     line = proc.stdout.readline()
     if not line.startswith("sgalign-server listening on"):
@@ -130,7 +131,8 @@ class _Stages:
         setattr(obj, attr, timed)
 
 
-def stage_breakdown(fragments: list[Fragment], model: str, uploads: int, threads: int, warmup: int) -> dict:
+def stage_breakdown(fragments: list[Fragment], model: str, uploads: int, threads: int, warmup: int,
+                    encode_processes: int = 0) -> dict:
     """In process (no gRPC): per-stage time of ``uploads`` sequential uploads into a map already
     holding ``warmup`` fragments, then ``uploads`` more from ``threads`` threads (group commit)."""
     import sgalign_server.maps as maps_module
@@ -144,7 +146,8 @@ def stage_breakdown(fragments: list[Fragment], model: str, uploads: int, threads
     if len(fragments) < need:
         raise SystemExit(f"--stages needs {need} fragments; raise --uploads")
     with tempfile.TemporaryDirectory(prefix="sgalign-stages-") as tmp:
-        settings = Settings(data_dir=Path(tmp) / "data", port=0, model=model, workers=max(threads, 1))
+        settings = Settings(data_dir=Path(tmp) / "data", port=0, model=model, workers=max(threads, 1),
+                            encode_processes=encode_processes)
         server, _port = create_server(settings)
         maps = server.maps
         try:
@@ -196,7 +199,10 @@ def stage_breakdown(fragments: list[Fragment], model: str, uploads: int, threads
             threaded = {k: round(1000 * sum(v) / len(rest), 2) for k, v in st.seconds.items()}
         finally:
             maps.store.close()
-    return {"uploads": uploads, "map_fragments_before": warmup, "median_upload_ms": round(1000 * float(np.median(total)), 2),
+            close = getattr(maps.encoder, "close", None)
+            if close is not None:
+                close()
+    return {"uploads": uploads, "encode_processes": encode_processes, "map_fragments_before": warmup, "median_upload_ms": round(1000 * float(np.median(total)), 2),
             "mean_upload_ms": round(1000 * float(np.mean(total)), 2), "per_upload_ms": per_upload,
             "threads": threads, "threaded_fragments_per_s": round(len(rest) / wall, 2),
             "threaded_stage_wall_ms": threaded,
@@ -245,6 +251,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--warmup", type=int, default=10, help="untimed uploads first (default %(default)s)")
     ap.add_argument("--model", default="", help="'baseline', a checkpoint path, or '' (default) for the shipped model")
     ap.add_argument("--workers", type=int, default=16, help="server request threads (default %(default)s)")
+    ap.add_argument("--encode-processes", type=int, default=None,
+                    help="the server's --encode-processes, also used by --stages (default: serve's, "
+                         "1 with two or more CPUs)")
     ap.add_argument("--json", type=Path, default=None, help="also write the results here")
     ap.add_argument("--stages", type=int, default=0, metavar="N",
                     help="also time the stages of N in-process uploads (default: off)")
@@ -254,15 +263,19 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--bulk-batch", type=int, default=990, help="vectors per add_fragments transaction")
     ap.add_argument("--bulk-db", default="", help="database URL for --bulk (default: a fresh SQLite file)")
     args = ap.parse_args(argv)
+    if args.encode_processes is None:
+        from sgalign_server.service.encode_process import encode_processes_default
+
+        args.encode_processes = encode_processes_default()
 
     fragments = make_fragments(max(args.uploads + args.warmup, args.warmup + 2 * args.stages))
     size = len(__import__("sgalign_client.convert", fromlist=["_"]).fragment_to_proto(fragments[0]).SerializeToString())
     print(f"{len(fragments)} fragments of 30 nodes (P+S+T+R), {size / 1024:.0f} KiB each; model {args.model!r}; "
-          f"{os.cpu_count()} CPUs", flush=True)
+          f"{os.cpu_count()} CPUs; {args.encode_processes} encoder process(es)", flush=True)
     results = []
     for clients in ([] if args.no_server else args.clients):
         with tempfile.TemporaryDirectory(prefix="sgalign-bench-") as tmp:
-            proc, target = start_server(Path(tmp) / "data", args.model, args.workers)
+            proc, target = start_server(Path(tmp) / "data", args.model, args.workers, args.encode_processes)
             try:
                 run_level(target, fragments[:args.warmup], 1, "warm")
                 r = run_level(target, fragments[args.warmup:], clients, "run")
@@ -273,10 +286,12 @@ def main(argv: list[str] | None = None) -> int:
         print(f"clients {clients:>3}: {r['fragments_per_s']:>7.1f} fragments/s ({r['nodes_per_s']:.0f} nodes/s), "
               f"latency p50 {r['p50_ms']} ms p99 {r['p99_ms']} ms, {r['uploads']} uploads in {r['seconds']} s, "
               f"{r['errors']} errors", flush=True)
-    out: dict = {"model": args.model, "results": results}
+    out: dict = {"model": args.model, "encode_processes": args.encode_processes, "results": results}
     if args.stages:
-        out["stages"] = stages = stage_breakdown(fragments, args.model, args.stages, args.stage_threads, args.warmup)
-        print(f"stages of {args.stages} sequential in-process uploads into a map of {args.warmup}+ fragments "
+        out["stages"] = stages = stage_breakdown(fragments, args.model, args.stages, args.stage_threads, args.warmup,
+                                                 args.encode_processes)
+        print(f"stages of {args.stages} sequential in-process uploads into a map of {args.warmup}+ fragments, "
+              f"{args.encode_processes} encoder process(es) "
               f"(median upload {stages['median_upload_ms']} ms, mean {stages['mean_upload_ms']} ms); "
               f"then the wall time of each stage with {args.stage_threads} threads:", flush=True)
         for name, ms in stages["per_upload_ms"].items():

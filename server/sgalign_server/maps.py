@@ -101,6 +101,10 @@ class Maps:
         self.merger = MapMerger(self._merge_input, lambda map_id: self.store.list_fragments(map_id=map_id), config.merge)
 
     @property
+    def _encoder_elsewhere(self) -> bool:
+        return bool(getattr(self.encoder, "out_of_process", False))
+
+    @property
     def model_version(self) -> str:
         return self.encoder.version
 
@@ -118,7 +122,9 @@ class Maps:
             existing = self.store.find_by_key(fragment.map_id, fragment.key)
             if existing is not None:
                 return self._replay(existing, digest)
-        with self._compute:
+        # An encoder in child processes (service/encode_process.py) costs this process no CPU:
+        # it does not take a compute slot, so a merge or summary runs here meanwhile.
+        with self._compute if not self._encoder_elsewhere else contextlib.nullcontext():
             vectors = self._encode(fragment)
         with contextlib.ExitStack() as pending:
             # The fragment is marked as this process's, awaiting its merge, from INSIDE its store

@@ -43,6 +43,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--torch-threads", type=int, default=None,
                    help=f"the encoder's torch threads, process-wide (env {ENV['torch_threads']}; default 1: "
                         "uploads encode concurrently)")
+    p.add_argument("--encode-processes", type=int, default=None,
+                   help=f"child processes running the encoder, 0 = in the server process "
+                        f"(env {ENV['encode_processes']}; default 1 with two or more CPUs, else 0)")
     p.add_argument("--json-logs", action="store_true", help="every log line as JSON (request lines are JSON anyway)")
     p.set_defaults(func=run)
 

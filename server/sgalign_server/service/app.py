@@ -107,6 +107,8 @@ class MapServer:
             if getattr(self, "security", None) is not None:
                 self.security.close()
             self.maps.store.close()
+            if getattr(self, "owns_encoder", False):
+                _close_encoder(self.maps.encoder)
         log.info("stopped")
 
     def wait_for_termination(self, timeout: float | None = None) -> bool:
@@ -129,11 +131,10 @@ def create_server(settings: Settings, encoder: FragmentEncoder | None = None,
     """Build the server for ``settings`` and bind it; returns it (not started) and the bound port.
 
     ``encoder`` overrides ``settings.model`` (tests pass one to share its load across servers);
-    ``interceptors`` run on every call, in order (one per concern: auth, metrics, ...).
+    ``interceptors`` run on every call, in order (one per concern: auth, metrics, ...). With
+    ``settings.encode_processes`` > 0 and no ``encoder`` the model runs in that many child
+    processes (service/encode_process.py), stopped by :meth:`MapServer.stop`.
     """
-    from sgalign_server.index.faiss_index import FaissIndex
-    from sgalign_server.store.repository import Store
-
     settings.data_dir.mkdir(parents=True, exist_ok=True)
     import faiss
 
@@ -142,7 +143,33 @@ def create_server(settings: Settings, encoder: FragmentEncoder | None = None,
     import torch
 
     torch.set_num_threads(settings.torch_threads)
+    owned = None
+    if encoder is None and settings.encode_processes > 0:  # the model loads in the children
+        from sgalign_server.service.encode_process import ProcessEncoder
+
+        encoder = owned = ProcessEncoder(settings.model, settings.encode_processes, torch_threads=settings.torch_threads)
     encoder = encoder if encoder is not None else load_model(settings.model)
+    try:
+        map_server, port = _create_server(settings, encoder, interceptors)
+    except BaseException:
+        if owned is not None:
+            owned.close()
+        raise
+    map_server.owns_encoder = owned is not None  # closed by stop()
+    return map_server, port
+
+
+def _close_encoder(encoder) -> None:  # noqa: ANN001 - a FragmentEncoder
+    close = getattr(encoder, "close", None)
+    if callable(close):
+        close()
+
+
+def _create_server(settings: Settings, encoder: FragmentEncoder,
+                   interceptors: Sequence[grpc.ServerInterceptor]) -> tuple[MapServer, int]:
+    from sgalign_server.index.faiss_index import FaissIndex
+    from sgalign_server.store.repository import Store
+
     store = Store.open(settings.db_url)
     try:
         check_model_versions(store, encoder)

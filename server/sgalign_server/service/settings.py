@@ -27,6 +27,7 @@ ENV = {
     "faiss_idle_threads": "SGALIGN_FAISS_IDLE_THREADS",
     "nprobe": "SGALIGN_NPROBE",
     "torch_threads": "SGALIGN_TORCH_THREADS",
+    "encode_processes": "SGALIGN_ENCODE_PROCESSES",
 }
 
 
@@ -59,6 +60,10 @@ class Settings:
         torch_threads: the encoder's torch intra-op threads (process-wide). 1 by default: uploads
             encode concurrently, and at load 3.5 on 2 cores one thread encoded a 30-node P+S+T+R
             fragment in 24 ms against 70 ms with two (docs/BENCHMARKS.md, Upload).
+        encode_processes: child processes that run the encoder (service/encode_process.py), so
+            that encoding runs on another core than this process's merges and summaries (threads of
+            one process share one GIL); 0 = encode in this process. 0 for a Settings built in code;
+            ``serve`` defaults to 1 on a machine with at least two CPUs, else 0.
         nprobe: IVF lists probed per query (maps above the exact size). 16 by default (recall@10
             0.99 on real embeddings); 8 is 1.1-1.5x faster at recall 0.98 (docs/BENCHMARKS.md "Index").
         follow_interval_s: how often the index follower polls the store for other replicas'
@@ -84,6 +89,7 @@ class Settings:
     faiss_idle_threads: int = 1  # OpenMP threads for a FAISS search that runs alone (e.g. 2 on a quiet 2-core host)
     nprobe: int = 16
     torch_threads: int = 1
+    encode_processes: int = 0
     follow_interval_s: float = 0.15
     index_backend: str = "faiss"
     milvus_uri: str = ""
@@ -145,6 +151,14 @@ class Settings:
             return value
 
         idle_threads, nprobe, torch_threads = (at_least_one(n) for n in ("faiss_idle_threads", "nprobe", "torch_threads"))
+        from sgalign_server.service.encode_process import encode_processes_default
+
+        try:
+            encode_processes = int(pick("encode_processes", encode_processes_default()))
+        except ValueError as e:
+            raise ValueError(f"--encode-processes must be an integer: {e}") from None
+        if encode_processes < 0:
+            raise ValueError(f"--encode-processes: must be >= 0, got {encode_processes}")
         limits, request_limits, sizes = limits_from_args(args, environ)
         max_message = sizes.get("max_message_bytes", cls.max_message_bytes)
         return cls(
@@ -155,6 +169,7 @@ class Settings:
             overlap_threshold=getattr(args, "overlap_threshold", None),
             follow_interval_s=follow_ms / 1000, index_backend=index_backend, milvus_uri=pick("milvus_uri", ""),
             faiss_idle_threads=idle_threads, nprobe=nprobe, torch_threads=torch_threads,
+            encode_processes=encode_processes,
         )
 
 
