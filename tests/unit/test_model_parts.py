@@ -118,6 +118,29 @@ def test_structure_features_are_rigid_invariant():
     assert a[1].shape == (6, node_feature_dim(4, 16)) and a[2].shape == (2, 6) and a[3].shape == (6, edge_feature_dim(16))
 
 
+def test_structure_edge_features_by_hand():
+    """Both directions of every edge between boxed nodes, in edge order; an edge to a node without
+    a box counts in the relation and degree features only."""
+    from sgalign_server.model.structure_encoder import relation_bucket
+
+    f = _boxes_fragment()
+    f = f.replace(nodes=f.nodes + (Node(id="t", caption="a lamp"),), edges=f.edges + (Edge("o5", "t", "near"),))
+    s_index, feats, ei, ea = structure_inputs(f, knn=4, buckets=16)
+    assert ei.tolist() == [[0, 1, 2, 1, 3, 4], [1, 0, 1, 2, 4, 3]]
+    c = np.stack([n.box.center for n in f.nodes[:6]])
+    for k, (u, v) in enumerate(ei.T):
+        d = c[v] - c[u]
+        e = f.edges[k // 2]
+        assert ea[k, relation_bucket(e.relation, 16)] == 1.0 and ea[k, :16].sum() == 1.0
+        assert ea[k, 16] == (1.0 if k % 2 == 0 else 0.0)  # direction flag: source -> target first
+        assert np.allclose(ea[k, 17:], [np.hypot(d[0], d[1]), d[2], np.linalg.norm(d)], atol=1e-6)
+    o = 9 + 3 * 4
+    deg_out, deg_in = np.expm1(feats[:, o]), np.expm1(feats[:, o + 1])
+    assert np.allclose(deg_out, [1, 0, 1, 1, 0, 1]) and np.allclose(deg_in, [0, 2, 0, 0, 1, 0])
+    assert np.allclose(feats[1, o + 2], np.mean([np.hypot(*(c[0] - c[1])[:2]), np.hypot(*(c[2] - c[1])[:2])]), atol=1e-6)
+    assert s_index.tolist() == list(range(6)) and feats[5, o + 2] == 0.0  # its only edge ends at no box
+
+
 def test_structure_without_boxes_or_edges():
     empty = Fragment(nodes=(Node(id="t", caption="a chair"),))
     s_index, feats, ei, ea = structure_inputs(empty)

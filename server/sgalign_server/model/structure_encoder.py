@@ -97,36 +97,38 @@ def structure_inputs(fragment: Fragment, knn: int = 4, buckets: int = 16, use_co
             feats[:, o + 3 * j] = _FAR
             feats[:, o + 3 * j + 1] = _FAR
     o += 3 * knn
-    # edges: neighbour statistics, relation counts, GAT edge list
-    rel_out = np.zeros((ns, buckets))
-    rel_in = np.zeros((ns, buckets))
-    src, dst, attrs = [], [], []
-    deg_out, deg_in = np.zeros(ns), np.zeros(ns)
+    # edges: neighbour statistics, relation counts, GAT edge list (vectorised over the edges; every
+    # sum adds the same terms in the same order as a loop over the edges would, and the norms use
+    # the dot kernel of np.linalg.norm on a vector, np.vecdot, so the features are the same bits)
+    n_e = len(fragment.edges)
+    a = np.fromiter((row_of.get(e.source, -1) for e in fragment.edges), dtype=np.int64, count=n_e)
+    b = np.fromiter((row_of.get(e.target, -1) for e in fragment.edges), dtype=np.int64, count=n_e)
+    bucket = np.fromiter((relation_bucket(e.relation, buckets) for e in fragment.edges), dtype=np.int64, count=n_e)
+    rel_out, rel_in = np.zeros((ns, buckets)), np.zeros((ns, buckets))
+    np.add.at(rel_out, (a[a >= 0], bucket[a >= 0]), 1.0)
+    np.add.at(rel_in, (b[b >= 0], bucket[b >= 0]), 1.0)
+    deg_out = np.bincount(a[a >= 0], minlength=ns).astype(np.float64)
+    deg_in = np.bincount(b[b >= 0], minlength=ns).astype(np.float64)
+    both = (a >= 0) & (b >= 0)
+    a, b, bucket = a[both], b[both], bucket[both]
+    d = centers[b] - centers[a]  # (E', 3)
+    h = np.minimum(np.sqrt(np.vecdot(np.ascontiguousarray(d[:, :2]), np.ascontiguousarray(d[:, :2]))), _FAR)
+    dz = np.clip(d[:, 2], -_FAR, _FAR)
+    d3 = np.minimum(np.sqrt(np.vecdot(d, d)), _FAR)
+    # each edge in both directions, a -> b then b -> a
+    u = np.stack([a, b], axis=1).reshape(-1)
+    v = np.stack([b, a], axis=1).reshape(-1)
+    signed = np.stack([dz, -dz], axis=1).reshape(-1)
+    hh, dd = np.repeat(h, 2), np.repeat(d3, 2)
+    edge_attr = np.zeros((len(u), edim))
+    edge_attr[np.arange(len(u)), np.repeat(bucket, 2)] = 1.0
+    edge_attr[:, buckets] = np.tile([1.0, 0.0], len(a))
+    edge_attr[:, buckets + 1], edge_attr[:, buckets + 2], edge_attr[:, buckets + 3] = hh, signed, dd
     sum_h, sum_dz, sum_adz, cnt = np.zeros(ns), np.zeros(ns), np.zeros(ns), np.zeros(ns)
-    for e in fragment.edges:
-        a, b = row_of.get(e.source), row_of.get(e.target)
-        bucket = relation_bucket(e.relation, buckets)
-        if a is not None:
-            rel_out[a, bucket] += 1
-            deg_out[a] += 1
-        if b is not None:
-            rel_in[b, bucket] += 1
-            deg_in[b] += 1
-        if a is None or b is None:
-            continue
-        d = centers[b] - centers[a]
-        h, dz, d3 = min(float(np.linalg.norm(d[:2])), _FAR), float(np.clip(d[2], -_FAR, _FAR)), min(float(np.linalg.norm(d)), _FAR)
-        for (u, v, sign, direction) in ((a, b, 1.0, 1.0), (b, a, -1.0, 0.0)):
-            att = np.zeros(edim)
-            att[bucket] = 1.0
-            att[buckets:] = (direction, h, sign * dz, d3)
-            src.append(u)
-            dst.append(v)
-            attrs.append(att)
-            sum_h[u] += h
-            sum_dz[u] += sign * dz
-            sum_adz[u] += abs(dz)
-            cnt[u] += 1
+    np.add.at(sum_h, u, hh)
+    np.add.at(sum_dz, u, signed)
+    np.add.at(sum_adz, u, np.abs(signed))
+    np.add.at(cnt, u, 1.0)
     safe = np.maximum(cnt, 1)
     feats[:, o:o + 5] = np.stack([np.log1p(deg_out), np.log1p(deg_in), sum_h / safe, sum_dz / safe, sum_adz / safe], axis=1)
     o += 5
@@ -139,9 +141,8 @@ def structure_inputs(fragment: Fragment, knn: int = 4, buckets: int = 16, use_co
             if c is not None:
                 feats[r, o:o + 3] = c
                 feats[r, o + 3] = 1.0
-    edge_index = np.array([src, dst], dtype=np.int64).reshape(2, -1)
-    edge_attr = np.array(attrs, dtype=np.float32).reshape(-1, edim)
-    return s_index, feats.astype(np.float32), edge_index, edge_attr
+    edge_index = np.stack([u, v]).astype(np.int64).reshape(2, -1)
+    return s_index, feats.astype(np.float32), edge_index, edge_attr.astype(np.float32)
 
 
 class StructureGAT(nn.Module):
