@@ -7,7 +7,8 @@ temporary data dir, synchronous=FULL), so the clients' Python threads do not sha
 Every upload carries a unique key and is acknowledged only after it is committed.
 
     .venv/bin/python benchmarks/bench_upload.py [--clients 1 4 16] [--uploads 200] [--model baseline]
-        [--encode-processes N]   (the server's; default serve's: 1 with two or more CPUs, 0 = in process)
+        [--encode-processes N] [--merge-process 0|1]   (the server's; default serve's: 1 with two
+        or more CPUs; 0 = in the server process)
 
 Prints one table row per level and, with --json FILE, writes the figures.
 
@@ -63,9 +64,11 @@ def make_fragments(n: int, nodes: int = 30, seed: int = 0) -> list[Fragment]:
     return out
 
 
-def start_server(data_dir: Path, model: str, workers: int, encode_processes: int) -> tuple[subprocess.Popen, str]:
+def start_server(data_dir: Path, model: str, workers: int, encode_processes: int,
+                 merge_process: int) -> tuple[subprocess.Popen, str]:
     cmd = [sys.executable, "-m", "sgalign_server.cli", "--log-level", "WARNING", "serve", "--data-dir", str(data_dir),
-           "--port", "0", "--model", model, "--workers", str(workers), "--encode-processes", str(encode_processes)]
+           "--port", "0", "--model", model, "--workers", str(workers), "--encode-processes", str(encode_processes),
+           "--merge-process", str(merge_process)]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
     line = proc.stdout.readline()
     if not line.startswith("sgalign-server listening on"):
@@ -132,7 +135,7 @@ class _Stages:
 
 
 def stage_breakdown(fragments: list[Fragment], model: str, uploads: int, threads: int, warmup: int,
-                    encode_processes: int = 0) -> dict:
+                    encode_processes: int = 0, merge_process: int = 0) -> dict:
     """In process (no gRPC): per-stage time of ``uploads`` sequential uploads into a map already
     holding ``warmup`` fragments, then ``uploads`` more from ``threads`` threads (group commit)."""
     import sgalign_server.maps as maps_module
@@ -147,14 +150,15 @@ def stage_breakdown(fragments: list[Fragment], model: str, uploads: int, threads
         raise SystemExit(f"--stages needs {need} fragments; raise --uploads")
     with tempfile.TemporaryDirectory(prefix="sgalign-stages-") as tmp:
         settings = Settings(data_dir=Path(tmp) / "data", port=0, model=model, workers=max(threads, 1),
-                            encode_processes=encode_processes)
+                            encode_processes=encode_processes, merge_process=merge_process)
         server, _port = create_server(settings)
         maps = server.maps
         try:
             for i, f in enumerate(fragments[:warmup]):
                 maps.upload(f.replace(key=f"warm-{i}"))
             st = _Stages()
-            st.wrap(maps_module, "content_hash", "content hash")
+            st.wrap(maps_module, "serialized", "serialize (for hash, children)")
+            st.wrap(maps_module, "hashed", "content hash")
             st.wrap(maps.store, "find_by_key", "key lookup")
             st.wrap(maps, "_encode", "encode")
             st.wrap(maps.store, "add_fragment", "store transaction")
@@ -199,10 +203,12 @@ def stage_breakdown(fragments: list[Fragment], model: str, uploads: int, threads
             threaded = {k: round(1000 * sum(v) / len(rest), 2) for k, v in st.seconds.items()}
         finally:
             maps.store.close()
-            close = getattr(maps.encoder, "close", None)
-            if close is not None:
-                close()
-    return {"uploads": uploads, "encode_processes": encode_processes, "map_fragments_before": warmup, "median_upload_ms": round(1000 * float(np.median(total)), 2),
+            for part in (maps.encoder, maps.merger):  # child processes, if any
+                close = getattr(part, "close", None)
+                if close is not None:
+                    close()
+    return {"uploads": uploads, "encode_processes": encode_processes, "merge_process": merge_process,
+            "map_fragments_before": warmup, "median_upload_ms": round(1000 * float(np.median(total)), 2),
             "mean_upload_ms": round(1000 * float(np.mean(total)), 2), "per_upload_ms": per_upload,
             "threads": threads, "threaded_fragments_per_s": round(len(rest) / wall, 2),
             "threaded_stage_wall_ms": threaded,
@@ -254,6 +260,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--encode-processes", type=int, default=None,
                     help="the server's --encode-processes, also used by --stages (default: serve's, "
                          "1 with two or more CPUs)")
+    ap.add_argument("--merge-process", type=int, choices=(0, 1), default=None,
+                    help="the server's --merge-process, also used by --stages (default: serve's, "
+                         "1 with two or more CPUs)")
     ap.add_argument("--json", type=Path, default=None, help="also write the results here")
     ap.add_argument("--stages", type=int, default=0, metavar="N",
                     help="also time the stages of N in-process uploads (default: off)")
@@ -267,15 +276,21 @@ def main(argv: list[str] | None = None) -> int:
         from sgalign_server.service.encode_process import encode_processes_default
 
         args.encode_processes = encode_processes_default()
+    if args.merge_process is None:
+        from sgalign_server.merge_process import merge_process_default
+
+        args.merge_process = merge_process_default()
 
     fragments = make_fragments(max(args.uploads + args.warmup, args.warmup + 2 * args.stages))
     size = len(__import__("sgalign_client.convert", fromlist=["_"]).fragment_to_proto(fragments[0]).SerializeToString())
     print(f"{len(fragments)} fragments of 30 nodes (P+S+T+R), {size / 1024:.0f} KiB each; model {args.model!r}; "
-          f"{os.cpu_count()} CPUs; {args.encode_processes} encoder process(es)", flush=True)
+          f"{os.cpu_count()} CPUs; {args.encode_processes} encoder process(es), merge process {args.merge_process}",
+          flush=True)
     results = []
     for clients in ([] if args.no_server else args.clients):
         with tempfile.TemporaryDirectory(prefix="sgalign-bench-") as tmp:
-            proc, target = start_server(Path(tmp) / "data", args.model, args.workers, args.encode_processes)
+            proc, target = start_server(Path(tmp) / "data", args.model, args.workers, args.encode_processes,
+                                        args.merge_process)
             try:
                 run_level(target, fragments[:args.warmup], 1, "warm")
                 r = run_level(target, fragments[args.warmup:], clients, "run")
@@ -286,12 +301,13 @@ def main(argv: list[str] | None = None) -> int:
         print(f"clients {clients:>3}: {r['fragments_per_s']:>7.1f} fragments/s ({r['nodes_per_s']:.0f} nodes/s), "
               f"latency p50 {r['p50_ms']} ms p99 {r['p99_ms']} ms, {r['uploads']} uploads in {r['seconds']} s, "
               f"{r['errors']} errors", flush=True)
-    out: dict = {"model": args.model, "encode_processes": args.encode_processes, "results": results}
+    out: dict = {"model": args.model, "encode_processes": args.encode_processes, "merge_process": args.merge_process,
+                 "results": results}
     if args.stages:
         out["stages"] = stages = stage_breakdown(fragments, args.model, args.stages, args.stage_threads, args.warmup,
-                                                 args.encode_processes)
+                                                 args.encode_processes, args.merge_process)
         print(f"stages of {args.stages} sequential in-process uploads into a map of {args.warmup}+ fragments, "
-              f"{args.encode_processes} encoder process(es) "
+              f"{args.encode_processes} encoder process(es), merge process {args.merge_process} "
               f"(median upload {stages['median_upload_ms']} ms, mean {stages['mean_upload_ms']} ms); "
               f"then the wall time of each stage with {args.stage_threads} threads:", flush=True)
         for name, ms in stages["per_upload_ms"].items():

@@ -58,7 +58,16 @@ class KeyConflict(Exception):
 
 def content_hash(fragment: Fragment) -> str:
     """Hex sha256 of the fragment's deterministic protobuf serialization."""
-    return hashlib.sha256(fragment_to_proto(fragment).SerializeToString(deterministic=True)).hexdigest()
+    return hashed(serialized(fragment))
+
+
+def serialized(fragment: Fragment) -> bytes:
+    """The fragment's deterministic protobuf serialization (what :func:`content_hash` hashes)."""
+    return fragment_to_proto(fragment).SerializeToString(deterministic=True)
+
+
+def hashed(data: bytes) -> str:
+    return hashlib.sha256(data).hexdigest()
 
 
 @dataclass(frozen=True)
@@ -104,6 +113,11 @@ class Maps:
     def _encoder_elsewhere(self) -> bool:
         return bool(getattr(self.encoder, "out_of_process", False))
 
+    def _merge_slot(self):  # noqa: ANN202 - a context manager
+        """A compute slot for an in-process merge; none for a merge in a child (merge_process.py),
+        which costs this process no CPU while it waits."""
+        return contextlib.nullcontext() if getattr(self.merger, "out_of_process", False) else self._compute
+
     @property
     def model_version(self) -> str:
         return self.encoder.version
@@ -117,7 +131,8 @@ class Maps:
             raise ValidationError("session", "must not be empty")
         if not fragment.nodes:
             raise ValidationError("nodes", "a fragment needs at least one node")
-        digest = content_hash(fragment)
+        data = serialized(fragment)  # also what child processes (encoder, merge) decode
+        digest = hashed(data)
         if fragment.key:
             existing = self.store.find_by_key(fragment.map_id, fragment.key)
             if existing is not None:
@@ -125,7 +140,7 @@ class Maps:
         # An encoder in child processes (service/encode_process.py) costs this process no CPU:
         # it does not take a compute slot, so a merge or summary runs here meanwhile.
         with self._compute if not self._encoder_elsewhere else contextlib.nullcontext():
-            vectors = self._encode(fragment)
+            vectors = self._encode(fragment, data)
         with contextlib.ExitStack() as pending:
             # The fragment is marked as this process's, awaiting its merge, from INSIDE its store
             # transaction: a change-log reader (the follower thread, or another upload's poll
@@ -143,8 +158,11 @@ class Maps:
                                    tuple(n.points for n in fragment.nodes)))
             with map_lock(self.store, stored.map_id):  # across processes
                 self._follow_other_processes()
-                with self._compute:  # taken inside the map lock, never the other way round
-                    merged = self.merger.add(stored, fragment, vectors)
+                with self._merge_slot():  # taken inside the map lock, never the other way round
+                    if getattr(self.merger, "out_of_process", False):
+                        merged = self.merger.add(stored, fragment, vectors, serialized=data)
+                    else:
+                        merged = self.merger.add(stored, fragment, vectors)
         with self._compute:  # the merge's verifications of this fragment are reused, not redone
             overlaps = self._summary(stored, fragment, vectors, merged.checked)
         log.info("stored fragment %s (%d nodes) in map %r", stored.fragment_id, len(stored.node_ids), stored.map_id)
@@ -158,7 +176,7 @@ class Maps:
         # between its commit and its merge): merging is idempotent, so merge it here if need be.
         with map_lock(self.store, existing.map_id):
             self._follow_other_processes()
-            with self._compute:
+            with self._merge_slot():
                 merged = self.merger.add(existing, loaded.fragment, loaded.vectors)
         with self._compute:
             overlaps = self._summary(existing, loaded.fragment, loaded.vectors, merged.checked)
@@ -286,8 +304,13 @@ class Maps:
         return loaded.stored, loaded.fragment, loaded.vectors
 
     # -- internals ----------------------------------------------------------------------------
-    def _encode(self, fragment: Fragment) -> np.ndarray:
-        vectors = np.asarray(self.encoder.encode(fragment), dtype=np.float32)
+    def _encode(self, fragment: Fragment, data: bytes | None = None) -> np.ndarray:
+        """float32 (N, D); ``data``: the fragment's protobuf bytes, which an encoder in a child
+        process (service/encode_process.py) takes instead of serializing it again."""
+        if data is not None and getattr(self.encoder, "out_of_process", False):
+            vectors = np.asarray(self.encoder.encode(fragment, data), dtype=np.float32)
+        else:
+            vectors = np.asarray(self.encoder.encode(fragment), dtype=np.float32)
         assert vectors.shape == (len(fragment.nodes), self.encoder.dim), vectors.shape
         return vectors
 

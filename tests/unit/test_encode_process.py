@@ -57,7 +57,7 @@ def test_errors_come_back_and_a_dead_child_is_replaced(baseline_process: Process
 
 
 def test_a_model_that_does_not_load_is_named() -> None:
-    with pytest.raises(RuntimeError, match="could not load the model"):
+    with pytest.raises(RuntimeError, match="could not start"):
         ProcessEncoder("/nonexistent/weights.pt", 1)
 
 

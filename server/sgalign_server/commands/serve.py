@@ -46,6 +46,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--encode-processes", type=int, default=None,
                    help=f"child processes running the encoder, 0 = in the server process "
                         f"(env {ENV['encode_processes']}; default 1 with two or more CPUs, else 0)")
+    p.add_argument("--merge-process", type=int, choices=(0, 1), default=None,
+                   help=f"1 = the map merge in a child process, 0 = in the server process "
+                        f"(env {ENV['merge_process']}; default 1 with two or more CPUs, else 0)")
     p.add_argument("--json-logs", action="store_true", help="every log line as JSON (request lines are JSON anyway)")
     p.set_defaults(func=run)
 

@@ -109,6 +109,7 @@ class MapServer:
             self.maps.store.close()
             if getattr(self, "owns_encoder", False):
                 _close_encoder(self.maps.encoder)
+            _close_encoder(self.maps.merger)  # a merge process (merge_process.py), if any
         log.info("stopped")
 
     def wait_for_termination(self, timeout: float | None = None) -> bool:
@@ -187,6 +188,14 @@ def _create_server(settings: Settings, encoder: FragmentEncoder,
         raise
     maps = Maps(store, index, encoder, MapsConfig(overlap_threshold=overlap_threshold_of(encoder, settings.overlap_threshold),
                                                   max_top_k=settings.request_limits.max_top_k))
+    if settings.merge_process:  # the merge state in a child process on the same database
+        from sgalign_server.merge_process import ProcessMerger
+
+        try:
+            maps.merger = ProcessMerger(settings.db_url, encoder.version, maps.config.merge, maps.config.cache_fragments)
+        except BaseException:
+            store.close()
+            raise
     if settings.follow_interval_s > 0 and hasattr(maps, "merger"):  # replicas: merge state follows the store
         from sgalign_server.index.follower import MergeStateWatcher
 

@@ -81,10 +81,10 @@ class TimedEncoder:
     def __init__(self, encoder, histogram: Histogram):  # noqa: ANN001 - a FragmentEncoder
         self._encoder, self._histogram = encoder, histogram
 
-    def encode(self, fragment):  # noqa: ANN001, ANN201
+    def encode(self, fragment, *args):  # noqa: ANN001, ANN002, ANN201 - args: ProcessEncoder's serialized bytes
         start = time.perf_counter()
         try:
-            return self._encoder.encode(fragment)
+            return self._encoder.encode(fragment, *args)
         finally:
             self._histogram.observe(time.perf_counter() - start)
 

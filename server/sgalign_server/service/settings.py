@@ -28,6 +28,7 @@ ENV = {
     "nprobe": "SGALIGN_NPROBE",
     "torch_threads": "SGALIGN_TORCH_THREADS",
     "encode_processes": "SGALIGN_ENCODE_PROCESSES",
+    "merge_process": "SGALIGN_MERGE_PROCESS",
 }
 
 
@@ -64,6 +65,10 @@ class Settings:
             that encoding runs on another core than this process's merges and summaries (threads of
             one process share one GIL); 0 = encode in this process. 0 for a Settings built in code;
             ``serve`` defaults to 1 on a machine with at least two CPUs, else 0.
+        merge_process: 1 = the map merge state in a child process (merge_process.py) that reads
+            the same database, so merges run on another core than this process's other work; 0 =
+            in this process. 0 for a Settings built in code; ``serve`` defaults to 1 on a machine
+            with at least two CPUs, else 0.
         nprobe: IVF lists probed per query (maps above the exact size). 16 by default (recall@10
             0.99 on real embeddings); 8 is 1.1-1.5x faster at recall 0.98 (docs/BENCHMARKS.md "Index").
         follow_interval_s: how often the index follower polls the store for other replicas'
@@ -90,6 +95,7 @@ class Settings:
     nprobe: int = 16
     torch_threads: int = 1
     encode_processes: int = 0
+    merge_process: int = 0
     follow_interval_s: float = 0.15
     index_backend: str = "faiss"
     milvus_uri: str = ""
@@ -159,6 +165,9 @@ class Settings:
             raise ValueError(f"--encode-processes must be an integer: {e}") from None
         if encode_processes < 0:
             raise ValueError(f"--encode-processes: must be >= 0, got {encode_processes}")
+        merge_process = str(pick("merge_process", 1 if (os.cpu_count() or 1) >= 2 else 0)).strip()
+        if merge_process not in ("0", "1"):
+            raise ValueError(f"--merge-process: 0 or 1, got {merge_process!r}")
         limits, request_limits, sizes = limits_from_args(args, environ)
         max_message = sizes.get("max_message_bytes", cls.max_message_bytes)
         return cls(
@@ -169,7 +178,7 @@ class Settings:
             overlap_threshold=getattr(args, "overlap_threshold", None),
             follow_interval_s=follow_ms / 1000, index_backend=index_backend, milvus_uri=pick("milvus_uri", ""),
             faiss_idle_threads=idle_threads, nprobe=nprobe, torch_threads=torch_threads,
-            encode_processes=encode_processes,
+            encode_processes=encode_processes, merge_process=int(merge_process),
         )
 
 

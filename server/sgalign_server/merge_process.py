@@ -1,0 +1,193 @@
+"""The map merge in a child process: :class:`ProcessMerger` has :class:`~sgalign_server.map_merge.MapMerger`'s
+interface and runs one in a helper process (service/child.py) that reads the store itself.
+
+Why: the merge (verifying an upload against up to 4 stored fragments, the pose graph) is about
+half of an upload's CPU, pure Python and numpy, serial per map. In the server process it shares
+one GIL with every other upload's decoding, store transaction and overlap summary, so those took
+turns with it on one core, and every small numpy call of the merge handed the GIL to another
+request thread (16 uploads in flight: the merge's wall time 42 -> 75 ms, docs/BENCHMARKS.md,
+Upload). In its own process it runs on the other core, on one thread, at its sequential speed.
+
+What crosses the socket: for ``add`` the stored record, the fragment's protobuf bytes (made
+anyway for the content hash) and its embeddings, or only its id (a replay: the child reads the
+committed fragment from the store, bit-identical: store/codec.py); back the
+:class:`~sgalign_server.map_merge.Merged` (pose and verifications, without candidate lists). The child's merge
+state is the same deterministic function of the store as the in-process one (map_merge.py);
+a child that dies is started again on the next call and rebuilds its maps from the store.
+Per-map serialisation stays with the caller (Maps holds the map's lock around ``add``) and the
+child handles one request at a time.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import threading
+from collections import OrderedDict
+from typing import TYPE_CHECKING, Iterator, Sequence
+
+import numpy as np
+
+from sgalign_client.fragment import Fragment
+from sgalign_server.map_merge import MapMerger, Merged
+from sgalign_server.service.child import Child, serve_child
+
+if TYPE_CHECKING:
+    from sgalign_server.map_values import FragmentPose, GraphPage
+    from sgalign_server.matching.global_map import MergeConfig
+    from sgalign_server.store.repository import StoredFragment
+
+log = logging.getLogger(__name__)
+
+
+def _init(setup: dict):  # noqa: ANN202 - the child's side (service/child.py)
+    from threadpoolctl import threadpool_limits
+
+    threadpool_limits(limits=1, user_api="blas")
+    from sgalign_server.store.repository import Store
+
+    store = Store.open(setup["db_url"], create=False, group_commit=False)
+    version, size = setup["model_version"], int(setup["cache_fragments"])
+    cache: OrderedDict[int, tuple] = OrderedDict()
+
+    def load(fragment_id: int):  # noqa: ANN202 - as Maps._load: (stored, fragment, float32 (N, D))
+        hit = cache.get(fragment_id)
+        if hit is not None:
+            cache.move_to_end(fragment_id)
+            return hit
+        stored, fragment = store.get_fragment(fragment_id)
+        ids, vecs = store.fragment_embeddings(fragment_id, version)
+        order = {int(i): r for r, i in enumerate(ids)}
+        missing = [int(i) for i in stored.node_ids if int(i) not in order]
+        if missing:
+            raise RuntimeError(f"fragment {fragment_id} has no {version} embeddings for {len(missing)} nodes; "
+                               "run `sgalign-server reindex`")
+        out = (stored, fragment, np.asarray(vecs, dtype=np.float32)[[order[int(i)] for i in stored.node_ids]])
+        cache[fragment_id] = out
+        while len(cache) > size:
+            cache.popitem(last=False)
+        return out
+
+    def remember(stored, fragment: Fragment, vectors: np.ndarray) -> None:  # noqa: ANN001
+        cache[int(stored.fragment_id)] = (stored, fragment, vectors)
+        cache.move_to_end(int(stored.fragment_id))
+        while len(cache) > size:
+            cache.popitem(last=False)
+
+    from sgalign.v1 import fragment_pb2
+    from sgalign_client.convert import fragment_from_proto
+    from sgalign_server.store.codec import STORED_LIMITS
+
+    def codec_fragment(data: bytes) -> Fragment:
+        return fragment_from_proto(fragment_pb2.Fragment.FromString(data), STORED_LIMITS)
+
+    merger = MapMerger(load, lambda map_id: store.list_fragments(map_id=map_id), setup["config"])
+
+    def handle(request: tuple):  # noqa: ANN202
+        method, args = request
+        if method == "add":  # (fragment id,) or (stored, serialized fragment, vectors): see ProcessMerger.add
+            if len(args) == 1:
+                stored, fragment, vectors = load(int(args[0]))
+            else:
+                stored, data, vectors = args
+                fragment = codec_fragment(data)
+                remember(stored, fragment, vectors)
+            merged = merger.add(stored, fragment, vectors)
+            # The summary reads a verification's registration, verified matches, evidence and score:
+            # the candidate lists (the bulk of a Merged) stay here.
+            return Merged(merged.pose, {k: dataclasses.replace(v, candidates=()) for k, v in merged.checked.items()})
+        if method == "remove":
+            for fid in args:
+                cache.pop(int(fid), None)
+            return merger.remove(args)
+        if method == "pose":
+            return merger.pose(load(int(args))[0])
+        if method == "graph_pages":
+            return list(merger.graph_pages(*args))
+        if method == "forget_stale":
+            return merger.forget_stale(args)
+        if method == "loaded_maps":
+            return sorted(merger._maps)
+        raise ValueError(f"unknown merge request {method!r}")
+
+    return {"pid": __import__("os").getpid()}, handle
+
+
+class ProcessMerger:
+    """:class:`MapMerger`'s interface, the state in a child process on the same database."""
+
+    out_of_process = True  # Maps: a merge costs this process no CPU worth rationing
+
+    def __init__(self, db_url: str, model_version: str, config: "MergeConfig", cache_fragments: int = 4096,
+                 start_timeout_s: float = 120.0):
+        self.config = config
+        self._setup = {"db_url": db_url, "model_version": model_version, "config": config,
+                       "cache_fragments": int(cache_fragments)}
+        self.start_timeout_s = start_timeout_s
+        self._lock = threading.Lock()  # guards _child (restarts)
+        self._closed = False
+        self._child: Child | None = self._new_child()
+        log.info("map merge in process %d", self._child.proc.pid)
+
+    def _new_child(self) -> Child:
+        return Child(__name__, self._setup, self.start_timeout_s, name="merge")
+
+    @property
+    def pid(self) -> int:
+        return self._child.proc.pid if self._child is not None else 0
+
+    def _call(self, method: str, args: object):  # noqa: ANN202
+        with self._lock:
+            if self._closed or self._child is None:
+                raise RuntimeError("the merger is closed")
+            if not self._child.alive:  # died: a new one rebuilds the maps from the store on use
+                log.warning("merge process %d exited; starting it again", self._child.proc.pid)
+                self._child.close()
+                self._child = self._new_child()
+            child = self._child
+        return child.call((method, args))
+
+    # -- MapMerger's interface ----------------------------------------------------------------
+    def add(self, stored: "StoredFragment", fragment: Fragment, vectors: np.ndarray, *,
+            serialized: bytes | None = None) -> Merged:
+        """Merge a committed fragment. With ``serialized`` (the fragment's protobuf bytes, which
+        the upload has made for its content hash) the child decodes those and takes ``vectors``;
+        without, it reads both from the store. Either way the values the store holds (lossless,
+        store/codec.py). The verifications in the reply carry no candidate lists."""
+        if serialized is None:
+            return self._call("add", (int(stored.fragment_id),))
+        return self._call("add", (stored, serialized, np.ascontiguousarray(vectors, dtype=np.float32)))
+
+    def remove(self, fragment_ids: Sequence[int]) -> None:
+        self._call("remove", [int(f) for f in fragment_ids])
+
+    def pose(self, stored: "StoredFragment") -> "FragmentPose":
+        return self._call("pose", int(stored.fragment_id))
+
+    def graph_pages(self, map_id: str, page_size: int, include_points: bool = False) -> Iterator["GraphPage"]:
+        return iter(self._call("graph_pages", (map_id, int(page_size), bool(include_points))))
+
+    def forget_stale(self, changes: Sequence[tuple[str, str, int]]) -> list[str]:
+        return self._call("forget_stale", [(str(k), str(m), int(f)) for k, m, f in changes])
+
+    def loaded_maps(self) -> list[str]:
+        """Maps whose merge state the child holds (tests)."""
+        return self._call("loaded_maps", None)
+
+    def close(self) -> None:
+        with self._lock:
+            self._closed = True
+            child, self._child = self._child, None
+        if child is not None:
+            child.close()
+
+
+def merge_process_default() -> int:
+    """The merge in a child process where there are at least two CPUs (else in the server's)."""
+    import os
+
+    return 1 if (os.cpu_count() or 1) >= 2 else 0
+
+
+if __name__ == "__main__":  # a child: python -m sgalign_server.merge_process FD
+    serve_child(_init)

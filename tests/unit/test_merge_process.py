@@ -1,0 +1,103 @@
+"""The map merge in a child process (merge_process.py): the same poses, overlap summaries and
+unified graph as the in-process MapMerger, deletions and replays followed, a dead child replaced."""
+
+from __future__ import annotations
+
+import os
+import signal
+import time
+from pathlib import Path
+
+import numpy as np
+
+from sgalign_client.fragment import Fragment
+from sgalign_client.geometry import transform_fragment, yaw_transform
+
+
+def _fragments(n: int) -> list[Fragment]:
+    from sgalign_server.data.synthetic import generate_scene
+
+    rng = np.random.default_rng(0)
+    rooms = [generate_scene(s, n_objects=(10, 14)).with_modalities("PSTR") for s in range(2)]
+    out = []
+    for i in range(n):
+        room = rooms[i % 2]
+        keep = room.nodes[(i // 2) % 3:][:9]  # overlapping pieces of each room
+        ids = {k.id for k in keep}
+        piece = room.replace(nodes=keep, edges=tuple(e for e in room.edges if e.source in ids and e.target in ids))
+        T = yaw_transform(float(rng.uniform(-np.pi, np.pi)), [*rng.uniform(-3, 3, 2), 0.0])
+        out.append(transform_fragment(T, piece).replace(map_id="m", session=f"r{i % 3}", key=f"k{i}"))
+    return out
+
+
+def _run(tmp: Path, merge_process: int) -> tuple[list, list, list]:
+    from sgalign_server.service.app import create_server
+    from sgalign_server.service.settings import Settings
+
+    server, _ = create_server(Settings(data_dir=tmp, port=0, model="baseline", merge_process=merge_process))
+    try:
+        maps = server.maps
+        assert bool(getattr(maps.merger, "out_of_process", False)) == bool(merge_process)
+        frags = _fragments(8)
+        uploads = []
+        for f in frags:
+            r = maps.upload(f)
+            uploads.append((r.pose.transform.tobytes(), r.pose.component, r.pose.in_map_frame,
+                            tuple((o.fragment.fragment_id, o.alignment_score, o.mutual_matches, o.overlaps,
+                                   None if o.registration is None else np.asarray(o.registration.T).tobytes())
+                                  for o in r.overlaps)))
+        replay = maps.upload(frags[3])  # the same key and content: the stored fragment, its pose
+        assert not replay.created
+        uploads.append((replay.pose.transform.tobytes(), replay.pose.component))
+        maps.delete_fragment(str(maps.list_fragments("m")[1].fragment_id))
+
+        def graph() -> list:
+            return [(n.cluster_id, n.label, tuple(m.node_id for m in n.members), n.component,
+                     np.asarray(n.box.center).tobytes()) for p in maps.unified_graph("m", 7) for n in p.nodes]
+
+        after_delete = graph()
+        with_points = [len(p.nodes) for p in maps.unified_graph("m", 1000, include_points=True)]
+        return uploads, after_delete, with_points
+    finally:
+        server.stop(0)
+
+
+def test_merge_in_a_child_equals_in_process(tmp_path: Path) -> None:
+    here = _run(tmp_path / "a", 0)
+    child = _run(tmp_path / "b", 1)
+    assert child[0] == here[0]  # poses, overlap summaries (scores, verdicts, transforms), the replay
+    assert child[1] == here[1]  # the unified graph after a deletion
+    assert child[2] == here[2]
+
+
+def test_a_dead_merge_process_is_replaced_and_rebuilds_from_the_store(tmp_path: Path) -> None:
+    from sgalign_server.service.app import create_server
+    from sgalign_server.service.settings import Settings
+
+    server, _ = create_server(Settings(data_dir=tmp_path, port=0, model="baseline", merge_process=1))
+    try:
+        maps = server.maps
+        frags = _fragments(4)
+        first = [maps.upload(f).pose.transform for f in frags[:3]]
+        pid = maps.merger.pid
+        os.kill(pid, signal.SIGKILL)
+        deadline = time.monotonic() + 10
+        while maps.merger._child.alive and time.monotonic() < deadline:
+            time.sleep(0.01)
+        r = maps.upload(frags[3])  # a new child, the map rebuilt from the store first
+        assert maps.merger.pid != pid and r.created
+        assert maps.merger.loaded_maps() == ["m"]
+        for f, T in zip(frags[:3], first):  # replays: the same poses as before the crash
+            np.testing.assert_array_equal(maps.upload(f).pose.transform, T)
+        pid = maps.merger.pid
+    finally:
+        server.stop(0)
+    deadline = time.monotonic() + 10
+    while time.monotonic() < deadline:  # stop() ended the child
+        try:
+            os.kill(pid, 0)
+        except ProcessLookupError:
+            break
+        time.sleep(0.05)
+    else:
+        raise AssertionError(f"merge process {pid} still runs")
