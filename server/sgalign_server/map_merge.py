@@ -51,14 +51,15 @@ class Merged:
     checked: dict[int, Verification]
 
 
-def oriented(link: PairLink, source: str) -> Verification:
+def oriented(link: PairLink, source: str, *, candidates: bool = True) -> Verification:
     """``link``'s verification with ``source`` as its source fragment: a link is verified in one
     direction (from the smaller order key); the other direction swaps the matches and inverts the
     transform (residuals, rmse and confidence are the same pairs' distances; the verdict, its
-    evidence and the overlay counts are the link's)."""
+    evidence and the overlay counts are the link's). Without ``candidates`` the candidate list is
+    left empty (the bulk of a verification; the overlap summary does not read it)."""
     v = link.verification
     if link.source == source:
-        return v
+        return v if candidates else dataclasses.replace(v, candidates=())
     if link.reference != source:
         raise ValueError(f"fragment {source!r} is not part of link {link.source!r} -> {link.reference!r}")
 
@@ -70,7 +71,8 @@ def oriented(link: PairLink, source: str) -> Verification:
         reg = Registration(np.linalg.inv(np.asarray(reg.T, dtype=np.float64)), reg.inliers, reg.rmse, reg.residuals,
                            reg.confidence)
     verified = tuple(sorted(swap(v.verified), key=lambda m: m.source))  # sorted by source, as verify_pair's
-    return dataclasses.replace(v, candidates=swap(v.candidates), verified=verified, registration=reg)
+    return dataclasses.replace(v, candidates=swap(v.candidates) if candidates else (), verified=verified,
+                               registration=reg)
 
 
 @dataclass
@@ -83,8 +85,10 @@ class _MapEntry:
 class MapMerger:
     """Per-map merge states, built lazily from the store and updated on every write."""
 
-    def __init__(self, load: Loader, list_fragments: Lister, config: MergeConfig = MergeConfig()):
+    def __init__(self, load: Loader, list_fragments: Lister, config: MergeConfig = MergeConfig(), *,
+                 checked_candidates: bool = True):
         self._load, self._list, self.config = load, list_fragments, config
+        self.checked_candidates = checked_candidates  # Merged.checked with candidate lists (see oriented)
         self._maps: dict[str, _MapEntry] = {}
         self._registry = threading.Lock()
 
@@ -110,15 +114,15 @@ class MapMerger:
                 entry.lock.release()
         return entry
 
-    @staticmethod
-    def _add_locked(entry: _MapEntry, stored: "StoredFragment", fragment: Fragment,
+    def _add_locked(self, entry: _MapEntry, stored: "StoredFragment", fragment: Fragment,
                     vectors: np.ndarray) -> dict[int, Verification]:
         name = str(stored.fragment_id)
         if name in entry.stored:
             return {}
         placement = entry.state.add(name, fragment, vectors, order_key=stored.content_hash)
         entry.stored[name] = stored
-        return {int(lk.reference if lk.source == name else lk.source): oriented(lk, name) for lk in placement.checked}
+        return {int(lk.reference if lk.source == name else lk.source): oriented(lk, name, candidates=self.checked_candidates)
+                for lk in placement.checked}
 
     # -- writes -------------------------------------------------------------------------------
     def add(self, stored: "StoredFragment", fragment: Fragment, vectors: np.ndarray) -> Merged:

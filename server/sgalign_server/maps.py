@@ -99,7 +99,8 @@ class Maps:
         # time-slice one GIL and OpenBLAS: with 16 uploads computing at once on 2 cores the merge
         # (serial per map) stretched 2-50x and throughput fell to 0.05-1.8 fragments/s, against
         # 2.2 with 2 at a time (docs/BENCHMARKS.md, Upload). Store commits are outside it, so the
-        # uploads waiting here still share transactions (group commit).
+        # uploads waiting here still share transactions (group commit). An encoder or merger in a
+        # child process (service/encode_process.py, merge_process.py) takes no slot while it works.
         self.upload_compute = _upload_compute(upload_compute)
         self._compute = threading.BoundedSemaphore(self.upload_compute)
         self._cache: OrderedDict[int, _Loaded] = OrderedDict()
@@ -158,13 +159,21 @@ class Maps:
                                    tuple(n.points for n in fragment.nodes)))
             with map_lock(self.store, stored.map_id):  # across processes
                 self._follow_other_processes()
-                with self._merge_slot():  # taken inside the map lock, never the other way round
-                    if getattr(self.merger, "out_of_process", False):
-                        merged = self.merger.add(stored, fragment, vectors, serialized=data)
-                    else:
+                prepared = None
+                if getattr(self.merger, "out_of_process", False):  # merge_process.py
+                    # While the child merges, the summary's search and scoring run here (they
+                    # read the index and the store, which the merge does not change).
+                    in_flight = self.merger.submit_add(stored, fragment, vectors, serialized=data)
+                    try:
+                        with self._compute:  # taken inside the map lock, never the other way round
+                            prepared = self._summary_candidates(stored, vectors)
+                    finally:
+                        merged = in_flight.result()  # the merge ends before the map lock is released
+                else:
+                    with self._compute:  # taken inside the map lock, never the other way round
                         merged = self.merger.add(stored, fragment, vectors)
         with self._compute:  # the merge's verifications of this fragment are reused, not redone
-            overlaps = self._summary(stored, fragment, vectors, merged.checked)
+            overlaps = self._summary(stored, fragment, vectors, merged.checked, prepared)
         log.info("stored fragment %s (%d nodes) in map %r", stored.fragment_id, len(stored.node_ids), stored.map_id)
         return UploadResult(stored, True, overlaps, merged.pose)
 
@@ -193,13 +202,18 @@ class Maps:
             watcher.poll()
 
     def _summary(self, stored: StoredFragment, fragment: Fragment, vectors: np.ndarray,
-                 checked: dict[int, Verification]) -> tuple[OverlapScore, ...]:
+                 checked: dict[int, Verification], prepared: list | None = None) -> tuple[OverlapScore, ...]:
         """The upload's overlap summary: :meth:`_score` against its map, reusing the merge's
-        verifications (``checked``, other fragment id -> verification from this fragment)."""
-        scores = self._score(fragment, vectors, Scope(map_id=stored.map_id), stored.fragment_id,
-                             self.config.summary_size, icp=self.config.summary_icp, known=checked,
-                             register_below=False)
-        return tuple(scores)
+        verifications (``checked``, other fragment id -> verification from this fragment);
+        ``prepared``: its candidates, :meth:`_summary_candidates`, if already made."""
+        if prepared is None:
+            prepared = self._summary_candidates(stored, vectors)
+        return tuple(self._rank(prepared, fragment, vectors, self.config.summary_size, icp=self.config.summary_icp,
+                                known=checked, register_below=False))
+
+    def _summary_candidates(self, stored: StoredFragment, vectors: np.ndarray) -> list:
+        """The first half of the summary (:meth:`_candidates`), which needs nothing of the merge."""
+        return self._candidates(vectors, Scope(map_id=stored.map_id), stored.fragment_id, self.config.summary_size)
 
     def delete_fragment(self, fragment_id: str) -> int:
         """Delete one fragment; returns the store's sequence number of the deletion."""
@@ -357,7 +371,12 @@ class Maps:
         taken from ``known`` (fragment id -> verification) where given, else registered here;
         without ``register_below`` not for those scoring below the overlap threshold (their
         verdict is no overlap whatever the geometry says; they are listed without a transform)."""
-        known = known or {}
+        return self._rank(self._candidates(vectors, scope, exclude, limit), fragment, vectors, limit, icp, known,
+                          register_below)
+
+    def _candidates(self, vectors: np.ndarray, scope: Scope, exclude: int | None, limit: int) -> list:
+        """The first half of :meth:`_score`: the stored fragments sharing nearest neighbours with
+        the query, each as (alignment score, mutual matches, loaded fragment), not yet ordered."""
         map_ids, allowed = self._resolve(scope)
         if not len(vectors):
             return []
@@ -378,6 +397,13 @@ class Maps:
                 continue
             score, mutual = self._similarity(vectors, ref, None)
             scored.append((score, mutual, ref))
+        return scored
+
+    def _rank(self, scored: list, fragment: Fragment, vectors: np.ndarray, limit: int, icp: bool = True,
+              known: dict[int, Verification] | None = None, register_below: bool = True) -> list[OverlapScore]:
+        """The second half of :meth:`_score`: order :meth:`_candidates`' list, verify the first ``limit``."""
+        known = known or {}
+        scored = list(scored)
         # equal scores (a share of nodes: ties are common): those already verified first
         scored.sort(key=lambda x: (-x[0], x[2].stored.fragment_id not in known, -len(x[1]),
                                    x[2].stored.fragment_id))

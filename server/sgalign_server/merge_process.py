@@ -20,10 +20,10 @@ child handles one request at a time.
 
 from __future__ import annotations
 
-import dataclasses
 import logging
 import threading
 from collections import OrderedDict
+from concurrent.futures import Future
 from typing import TYPE_CHECKING, Iterator, Sequence
 
 import numpy as np
@@ -81,7 +81,8 @@ def _init(setup: dict):  # noqa: ANN202 - the child's side (service/child.py)
     def codec_fragment(data: bytes) -> Fragment:
         return fragment_from_proto(fragment_pb2.Fragment.FromString(data), STORED_LIMITS)
 
-    merger = MapMerger(load, lambda map_id: store.list_fragments(map_id=map_id), setup["config"])
+    merger = MapMerger(load, lambda map_id: store.list_fragments(map_id=map_id), setup["config"],
+                       checked_candidates=False)
 
     def handle(request: tuple):  # noqa: ANN202
         method, args = request
@@ -92,10 +93,9 @@ def _init(setup: dict):  # noqa: ANN202 - the child's side (service/child.py)
                 stored, data, vectors = args
                 fragment = codec_fragment(data)
                 remember(stored, fragment, vectors)
-            merged = merger.add(stored, fragment, vectors)
             # The summary reads a verification's registration, verified matches, evidence and score:
-            # the candidate lists (the bulk of a Merged) stay here.
-            return Merged(merged.pose, {k: dataclasses.replace(v, candidates=()) for k, v in merged.checked.items()})
+            # the candidate lists (the bulk of a Merged) are not oriented nor sent (checked_candidates).
+            return merger.add(stored, fragment, vectors)
         if method == "remove":
             for fid in args:
                 cache.pop(int(fid), None)
@@ -137,6 +137,9 @@ class ProcessMerger:
         return self._child.proc.pid if self._child is not None else 0
 
     def _call(self, method: str, args: object):  # noqa: ANN202
+        return self._submit(method, args).result()
+
+    def _submit(self, method: str, args: object) -> Future:
         with self._lock:
             if self._closed or self._child is None:
                 raise RuntimeError("the merger is closed")
@@ -145,7 +148,7 @@ class ProcessMerger:
                 self._child.close()
                 self._child = self._new_child()
             child = self._child
-        return child.call((method, args))
+        return child.submit((method, args))
 
     # -- MapMerger's interface ----------------------------------------------------------------
     def add(self, stored: "StoredFragment", fragment: Fragment, vectors: np.ndarray, *,
@@ -154,9 +157,15 @@ class ProcessMerger:
         the upload has made for its content hash) the child decodes those and takes ``vectors``;
         without, it reads both from the store. Either way the values the store holds (lossless,
         store/codec.py). The verifications in the reply carry no candidate lists."""
+        return self.submit_add(stored, fragment, vectors, serialized=serialized).result()
+
+    def submit_add(self, stored: "StoredFragment", fragment: Fragment, vectors: np.ndarray, *,
+                   serialized: bytes | None = None) -> Future:
+        """:meth:`add` started: a Future of its :class:`Merged` (the caller holds the map's lock
+        until it is done)."""
         if serialized is None:
-            return self._call("add", (int(stored.fragment_id),))
-        return self._call("add", (stored, serialized, np.ascontiguousarray(vectors, dtype=np.float32)))
+            return self._submit("add", (int(stored.fragment_id),))
+        return self._submit("add", (stored, serialized, np.ascontiguousarray(vectors, dtype=np.float32)))
 
     def remove(self, fragment_ids: Sequence[int]) -> None:
         self._call("remove", [int(f) for f in fragment_ids])

@@ -1,4 +1,4 @@
-"""map_merge.oriented: a link verified in one direction, read from either fragment."""
+"""map_merge.oriented: a link verified in one direction, read from either fragment (with or without its candidates)."""
 
 from __future__ import annotations
 
@@ -38,3 +38,14 @@ def test_oriented_from_the_reference_inverts_the_transform_and_swaps_the_matches
 def test_oriented_refuses_a_fragment_outside_the_link() -> None:
     with pytest.raises(ValueError, match="not part of link"):
         oriented(_link(), "c")
+
+
+def test_oriented_without_candidates_is_the_same_verification_less_its_candidate_list() -> None:
+    import dataclasses
+
+    link = _link()
+    for side in ("a", "b"):
+        full, lean = oriented(link, side), oriented(link, side, candidates=False)
+        assert lean.candidates == ()
+        assert dataclasses.replace(full, candidates=()) == dataclasses.replace(lean, registration=full.registration)
+        np.testing.assert_array_equal(lean.registration.T, full.registration.T)
