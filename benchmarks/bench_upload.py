@@ -133,6 +133,19 @@ class _Stages:
 
         setattr(obj, attr, timed)
 
+    def wrap_future(self, obj: object, attr: str, name: str) -> None:
+        """Like :meth:`wrap` for a callable returning a Future: the time until it is done."""
+        fn = getattr(obj, attr)
+        record = self.seconds.setdefault(name, [])
+
+        def timed(*a, **k):  # noqa: ANN002, ANN003, ANN202
+            t = time.perf_counter()
+            fut = fn(*a, **k)
+            fut.add_done_callback(lambda _f: record.append(time.perf_counter() - t))
+            return fut
+
+        setattr(obj, attr, timed)
+
 
 def stage_breakdown(fragments: list[Fragment], model: str, uploads: int, threads: int, warmup: int,
                     encode_processes: int = 0, merge_process: int = 0) -> dict:
@@ -169,6 +182,8 @@ def stage_breakdown(fragments: list[Fragment], model: str, uploads: int, threads
             st.wrap(maps.index, "search", "  of it: index searches")
             st.wrap(maps.store, "node_refs", "  of it: node lookups")
             st.wrap(maps.merger, "add", "merge (MapMerger.add)")
+            if hasattr(maps.merger, "submit_add"):  # merge_process.py: submit to reply
+                st.wrap_future(maps.merger, "submit_add", "merge (child, submit to reply)")
             decode, total = [], []
             batch = fragments[warmup:warmup + uploads]
             for i, f in enumerate(batch):

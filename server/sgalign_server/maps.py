@@ -157,18 +157,24 @@ class Maps:
             self.index.sync(self.store)
             self._remember(_Loaded(stored, fragment, vectors, _centroids(fragment),
                                    tuple(n.points for n in fragment.nodes)))
-            with map_lock(self.store, stored.map_id):  # across processes
+            prepared = None
+            with contextlib.ExitStack() as locked:
+                locked.enter_context(map_lock(self.store, stored.map_id))  # across processes
                 self._follow_other_processes()
-                prepared = None
                 if getattr(self.merger, "out_of_process", False):  # merge_process.py
-                    # While the child merges, the summary's search and scoring run here (they
-                    # read the index and the store, which the merge does not change).
                     in_flight = self.merger.submit_add(stored, fragment, vectors, serialized=data)
-                    try:
+                    if self.store.dialect != "postgresql":
+                        # The child merges one request at a time in the order they were sent, so
+                        # on an embedded store (one server process) the lock has only to order the
+                        # submissions: released now, the next upload's merge queues behind this
+                        # one instead of waiting for this reply to come back through the GIL.
+                        # (On PostgreSQL the lock also holds off other replicas until merged.)
+                        locked.close()
+                    try:  # while the child merges: the summary's search and scoring (index, store)
                         with self._compute:  # taken inside the map lock, never the other way round
                             prepared = self._summary_candidates(stored, vectors)
                     finally:
-                        merged = in_flight.result()  # the merge ends before the map lock is released
+                        merged = in_flight.result()
                 else:
                     with self._compute:  # taken inside the map lock, never the other way round
                         merged = self.merger.add(stored, fragment, vectors)

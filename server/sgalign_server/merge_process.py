@@ -177,6 +177,10 @@ class ProcessMerger:
         return iter(self._call("graph_pages", (map_id, int(page_size), bool(include_points))))
 
     def forget_stale(self, changes: Sequence[tuple[str, str, int]]) -> list[str]:
+        # Called under the map's lock by every upload (index/follower.py), mostly with nothing
+        # foreign: no round trip then, which would wait behind the merges queued in the child.
+        if not changes:
+            return []
         return self._call("forget_stale", [(str(k), str(m), int(f)) for k, m, f in changes])
 
     def loaded_maps(self) -> list[str]:

@@ -101,3 +101,60 @@ def test_a_dead_merge_process_is_replaced_and_rebuilds_from_the_store(tmp_path: 
         time.sleep(0.05)
     else:
         raise AssertionError(f"merge process {pid} still runs")
+
+
+def test_concurrent_uploads_merge_in_the_child_as_one_at_a_time(tmp_path: Path) -> None:
+    """Uploads from many threads: the lock only orders their submissions to the child, which
+    merges them one by one; the clusters (order independent, global_map.py) equal those of the
+    same fragments uploaded one at a time in process, and every upload got its pose."""
+    import threading
+
+    from sgalign_server.service.app import create_server
+    from sgalign_server.service.settings import Settings
+
+    frags = _fragments(10)
+
+    def clusters(maps) -> list:  # noqa: ANN001
+        return sorted(tuple(sorted(m.node_id for m in n.members)) for p in maps.unified_graph("m", 1000) for n in p.nodes)
+
+    server, _ = create_server(Settings(data_dir=tmp_path / "seq", port=0, model="baseline"))
+    try:
+        for f in frags:
+            server.maps.upload(f)
+        want = clusters(server.maps)
+        ids = [s.fragment_id for s in server.maps.list_fragments("m")]
+    finally:
+        server.stop(0)
+    server, _ = create_server(Settings(data_dir=tmp_path / "par", port=0, model="baseline", merge_process=1))
+    try:
+        results, errors = {}, []
+
+        def up(i: int) -> None:
+            try:
+                results[i] = server.maps.upload(frags[i])
+            except BaseException as e:  # noqa: BLE001
+                errors.append(e)
+
+        threads = [threading.Thread(target=up, args=(i,)) for i in range(len(frags))]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join()
+        assert not errors and len(results) == len(frags)
+        assert all(r.pose is not None and r.created for r in results.values())
+        # node ids differ between the two stores by the commit order: compare by (fragment key, node key)
+        key_of = {}
+        for s in server.maps.list_fragments("m"):
+            key_of.update({int(n): (s.key, k) for n, k in zip(s.node_ids, s.node_keys)})
+        got = sorted(tuple(sorted(key_of[n] for n in c)) for c in clusters(server.maps))
+    finally:
+        server.stop(0)
+    server, _ = create_server(Settings(data_dir=tmp_path / "seq", port=0, model="baseline"))
+    try:
+        key_of = {}
+        for s in server.maps.list_fragments("m"):
+            key_of.update({int(n): (s.key, k) for n, k in zip(s.node_ids, s.node_keys)})
+        assert sorted(tuple(sorted(key_of[n] for n in c)) for c in want) == got
+        assert ids
+    finally:
+        server.stop(0)
