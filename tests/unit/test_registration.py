@@ -97,3 +97,21 @@ def test_register_matches_uses_indices_and_icp_refines_on_points():
     refined = icp_refine(no_icp.T, np.concatenate(clouds), np.concatenate(ref_clouds))
     assert rotation_error_deg(refined[:3, :3], T[:3, :3]) < 0.5
     assert register_matches(src_c, ref_c, np.zeros((0, 2))) is None
+
+
+def test_icp_schedule_equals_one_call_per_distance():
+    """A coarse-to-fine schedule runs on one k-d tree and one subsample: the same transform, to
+    the bit, as one call per distance starting where the previous ended."""
+    import dataclasses
+
+    rng = np.random.default_rng(3)
+    q = rng.uniform(-1, 1, (3000, 3))
+    T = yaw_transform(0.05, [0.08, -0.05, 0.0])
+    p = (q - T[:3, 3]) @ T[:3, :3] + rng.normal(0, 0.003, q.shape)  # q = T p (+ noise)
+    cfg = RegistrationConfig(icp_max_points=1500, icp_iterations=10)
+    one = np.eye(4)
+    for d in (0.3, 0.1):
+        one = icp_refine(one, p, q, dataclasses.replace(cfg, icp_max_distance=d))
+    both = icp_refine(np.eye(4), p, q, cfg, distances=(0.3, 0.1))
+    assert np.array_equal(one, both)
+    assert np.abs(both - T).max() < 0.01

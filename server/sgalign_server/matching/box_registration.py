@@ -521,11 +521,9 @@ def _icp(T: np.ndarray, src: NodeGeometry, ref: NodeGeometry, mt: np.ndarray, w:
     p_all, q_all = np.concatenate([a for a, _ in pairs]), np.concatenate([b for _, b in pairs])
     if len(q_all) > ICP_MAX_REF_POINTS:
         q_all = q_all[np.sort(np.random.default_rng(config.seed).choice(len(q_all), ICP_MAX_REF_POINTS, replace=False))]
-    refined = T
-    for distance in ICP_SCHEDULE:
-        refined = icp_refine(refined, p_all, q_all, dataclasses.replace(
-            config, icp_max_distance=distance, icp_iterations=min(config.icp_iterations, 10),
-            icp_max_points=min(config.icp_max_points, 1500)))
+    refined = icp_refine(T, p_all, q_all, dataclasses.replace(
+        config, icp_iterations=min(config.icp_iterations, 10), icp_max_points=min(config.icp_max_points, 1500)),
+        distances=ICP_SCHEDULE)  # one k-d tree and one subsample for the whole schedule
     terms = terms if terms is not None else _MatchTerms(src, ref, mt)
     res, _, _ = terms.residuals(refined[None, :3, :3], refined[None, :3, 3], offsets=False)
     if len(_one_to_one(res[0], mt, w, thr)) < len(inl):

@@ -242,10 +242,15 @@ def crop_tolerances(src_sizes: np.ndarray, ref_sizes: np.ndarray, share: float =
 # -- ICP --------------------------------------------------------------------------------------
 def icp_refine(
     T: np.ndarray, src_points: np.ndarray, ref_points: np.ndarray, config: RegistrationConfig = RegistrationConfig(),
+    distances: Sequence[float] | None = None,
 ) -> np.ndarray:
     """Point-to-point ICP from the initial ``T`` (4, 4): ``src_points`` (N, 3) and ``ref_points``
     (K, 3) are the matched objects' points in their own frames. Returns the refined (4, 4); the
-    initial ``T`` when too few points pair up within ``config.icp_max_distance``."""
+    initial ``T`` when too few points pair up within ``config.icp_max_distance``.
+
+    ``distances``: a coarse-to-fine schedule of correspondence distances (metres), each run for up
+    to ``config.icp_iterations`` iterations from where the previous one ended, on one k-d tree and
+    one subsample (default: ``config.icp_max_distance`` alone)."""
     p = np.asarray(src_points, dtype=np.float64).reshape(-1, 3)
     q = np.asarray(ref_points, dtype=np.float64).reshape(-1, 3)
     if len(p) < 10 or len(q) < 10:
@@ -255,17 +260,18 @@ def icp_refine(
         p = p[np.sort(idx)]
     tree = cKDTree(q)
     current = np.asarray(T, dtype=np.float64).copy()
-    for _ in range(config.icp_iterations):
-        moved = p @ current[:3, :3].T + current[:3, 3]
-        dist, j = tree.query(moved, distance_upper_bound=config.icp_max_distance)
-        ok = np.isfinite(dist)
-        if ok.sum() < 10:
-            break
-        new = fit_rigid(p[ok], q[j[ok]], mode=config.mode)
-        step = np.abs(new - current).max()
-        current = new
-        if step < 1e-5:
-            break
+    for max_distance in (config.icp_max_distance,) if distances is None else distances:
+        for _ in range(config.icp_iterations):
+            moved = p @ current[:3, :3].T + current[:3, 3]
+            dist, j = tree.query(moved, distance_upper_bound=max_distance)
+            ok = np.isfinite(dist)
+            if ok.sum() < 10:
+                break
+            new = fit_rigid(p[ok], q[j[ok]], mode=config.mode)
+            step = np.abs(new - current).max()
+            current = new
+            if step < 1e-5:
+                break
     return current
 
 
