@@ -14,6 +14,8 @@ import pytest
 from sgalign_client.fragment import Fragment
 from sgalign_server.service.encode_process import ProcessEncoder
 
+from processes import wait_gone
+
 
 def _fragments(n: int, modalities: str = "PSTR") -> list[Fragment]:
     from sgalign_server.data.synthetic import generate_scene
@@ -112,12 +114,4 @@ def test_server_encodes_in_a_child_and_stops_it(tmp_path: Path) -> None:
     finally:
         server.stop(0)
     for pid in pids:  # the child is gone with the server
-        deadline = time.monotonic() + 10
-        while time.monotonic() < deadline:
-            try:
-                os.kill(pid, 0)
-            except ProcessLookupError:
-                break
-            time.sleep(0.05)
-        else:
-            pytest.fail(f"encoder process {pid} still runs")
+        wait_gone(pid, "encoder process")

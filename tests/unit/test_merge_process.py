@@ -13,6 +13,8 @@ import numpy as np
 from sgalign_client.fragment import Fragment
 from sgalign_client.geometry import transform_fragment, yaw_transform
 
+from processes import wait_gone
+
 
 def _fragments(n: int) -> list[Fragment]:
     from sgalign_server.data.synthetic import generate_scene
@@ -92,15 +94,7 @@ def test_a_dead_merge_process_is_replaced_and_rebuilds_from_the_store(tmp_path: 
         pid = maps.merger.pid
     finally:
         server.stop(0)
-    deadline = time.monotonic() + 10
-    while time.monotonic() < deadline:  # stop() ended the child
-        try:
-            os.kill(pid, 0)
-        except ProcessLookupError:
-            break
-        time.sleep(0.05)
-    else:
-        raise AssertionError(f"merge process {pid} still runs")
+    wait_gone(pid, "merge process")  # stop() ended the child
 
 
 def test_concurrent_uploads_merge_in_the_child_as_one_at_a_time(tmp_path: Path) -> None:
