@@ -460,14 +460,7 @@ class Maps:
             if hit is not None:
                 self._cache.move_to_end(fragment_id)
                 return hit
-        stored, fragment = self.store.get_fragment(fragment_id)
-        ids, vecs = self.store.fragment_embeddings(fragment_id, self.model_version)
-        order = {int(i): r for r, i in enumerate(ids)}
-        missing = [int(i) for i in stored.node_ids if int(i) not in order]
-        if missing:
-            raise RuntimeError(f"fragment {fragment_id} has no {self.model_version} embeddings for {len(missing)} "
-                               "nodes; run `sgalign-server reindex`")
-        vectors = np.asarray(vecs, dtype=np.float32)[[order[int(i)] for i in stored.node_ids]]
+        stored, fragment, vectors = self.store.fragment_with_embeddings(fragment_id, self.model_version)
         loaded = _Loaded(stored, fragment, vectors, _centroids(fragment), tuple(n.points for n in fragment.nodes))
         self._remember(loaded)
         return loaded

@@ -55,17 +55,8 @@ def _init(setup: dict):  # noqa: ANN202 - the child's side (service/child.py)
         if hit is not None:
             cache.move_to_end(fragment_id)
             return hit
-        stored, fragment = store.get_fragment(fragment_id)
-        ids, vecs = store.fragment_embeddings(fragment_id, version)
-        order = {int(i): r for r, i in enumerate(ids)}
-        missing = [int(i) for i in stored.node_ids if int(i) not in order]
-        if missing:
-            raise RuntimeError(f"fragment {fragment_id} has no {version} embeddings for {len(missing)} nodes; "
-                               "run `sgalign-server reindex`")
-        out = (stored, fragment, np.asarray(vecs, dtype=np.float32)[[order[int(i)] for i in stored.node_ids]])
-        cache[fragment_id] = out
-        while len(cache) > size:
-            cache.popitem(last=False)
+        out = store.fragment_with_embeddings(fragment_id, version)
+        remember(*out)
         return out
 
     def remember(stored, fragment: Fragment, vectors: np.ndarray) -> None:  # noqa: ANN001
@@ -193,13 +184,6 @@ class ProcessMerger:
             child, self._child = self._child, None
         if child is not None:
             child.close()
-
-
-def merge_process_default() -> int:
-    """The merge in a child process where there are at least two CPUs (else in the server's)."""
-    import os
-
-    return 1 if (os.cpu_count() or 1) >= 2 else 0
 
 
 if __name__ == "__main__":  # a child: python -m sgalign_server.merge_process FD

@@ -504,6 +504,19 @@ class Store:
                 raise NotFound(f"fragment_id: no embeddings of fragment {fragment_id} for model {model_version!r}")
             return codec.ids_from_blob(row.node_ids), codec.vectors_from_blob(row.vectors, row.num_nodes, row.dim)
 
+    def fragment_with_embeddings(self, fragment_id: int, model_version: str
+                                 ) -> tuple[StoredFragment, Fragment, np.ndarray]:
+        """:meth:`get_fragment` and the fragment's ``model_version`` embeddings float32 (N, D), row i
+        for node i; RuntimeError naming ``sgalign-server reindex`` when some node has none."""
+        stored, fragment = self.get_fragment(fragment_id)
+        ids, vecs = self.fragment_embeddings(fragment_id, model_version)
+        order = {int(i): r for r, i in enumerate(ids)}
+        missing = [int(i) for i in stored.node_ids if int(i) not in order]
+        if missing:
+            raise RuntimeError(f"fragment {fragment_id} has no {model_version} embeddings for {len(missing)} "
+                               "nodes; run `sgalign-server reindex`")
+        return stored, fragment, np.asarray(vecs, dtype=np.float32)[[order[int(i)] for i in stored.node_ids]]
+
     def last_seq(self) -> int:
         """The newest sequence number (0 for an empty store); every change up to it is committed."""
         with Session(self._engine) as s:
