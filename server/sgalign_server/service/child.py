@@ -26,6 +26,12 @@ from typing import Any, Callable
 log = logging.getLogger(__name__)
 
 
+def children_default() -> int:
+    """The server's default for its child processes (encoder, merge): 1 where there are at least
+    two CPUs, for them to run beside the server process; else 0 (all in process)."""
+    return 1 if (os.cpu_count() or 1) >= 2 else 0
+
+
 class Child:
     """The parent's side of one child process: its socket and the calls not answered yet.
     Thread-safe; :meth:`call` from any thread."""

@@ -20,7 +20,6 @@ A child that dies fails the calls it held (RuntimeError) and is started again on
 from __future__ import annotations
 
 import logging
-import os
 import threading
 from concurrent.futures import Future
 from typing import Sequence
@@ -143,11 +142,6 @@ class ProcessEncoder:
             children, self._children = [c for c in self._children if c is not None], []
         for c in children:
             c.close()
-
-
-def encode_processes_default() -> int:
-    """One encoder process where there are at least two CPUs (else encoding stays in process)."""
-    return 1 if (os.cpu_count() or 1) >= 2 else 0
 
 
 if __name__ == "__main__":  # a child: python -m sgalign_server.service.encode_process FD

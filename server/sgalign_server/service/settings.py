@@ -157,15 +157,15 @@ class Settings:
             return value
 
         idle_threads, nprobe, torch_threads = (at_least_one(n) for n in ("faiss_idle_threads", "nprobe", "torch_threads"))
-        from sgalign_server.service.encode_process import encode_processes_default
+        from sgalign_server.service.child import children_default
 
         try:
-            encode_processes = int(pick("encode_processes", encode_processes_default()))
+            encode_processes = int(pick("encode_processes", children_default()))
         except ValueError as e:
             raise ValueError(f"--encode-processes must be an integer: {e}") from None
         if encode_processes < 0:
             raise ValueError(f"--encode-processes: must be >= 0, got {encode_processes}")
-        merge_process = str(pick("merge_process", 1 if (os.cpu_count() or 1) >= 2 else 0)).strip()
+        merge_process = str(pick("merge_process", children_default())).strip()
         if merge_process not in ("0", "1"):
             raise ValueError(f"--merge-process: 0 or 1, got {merge_process!r}")
         limits, request_limits, sizes = limits_from_args(args, environ)
