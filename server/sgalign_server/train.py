@@ -344,7 +344,8 @@ def train(cfg: TrainConfig, out: Path, *, data_root: Path | None = None, resume:
     log.info("features: %d training pairs prepared in %.1f s", len(prepared), prep_s)
 
     model = build_model(cfg.model).to(dev)
-    weighting = UncertaintyWeighting(loss_names(model.modalities)).to(dev)
+    cross = (("P", "M"),) if cfg.cross_pm and {"P", "M"} <= set(model.modalities) else ()
+    weighting = UncertaintyWeighting(loss_names(model.modalities, cross)).to(dev)
     params = list(model.parameters()) + list(weighting.parameters())
     opt = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
     steps_per_epoch = math.ceil(len(prepared) / cfg.batch_pairs)
@@ -391,7 +392,7 @@ def train(cfg: TrainConfig, out: Path, *, data_root: Path | None = None, resume:
                               if j != k and q.scan != pp.scan for o in (a, b)]
                     extra = torch.cat(others) if others else None
                 terms = alignment_terms(o_s, o_r, pp.anchors.to(dev), mods, cfg.model.icl_temperature,
-                                        cfg.model.ial_temperature, extra)
+                                        cfg.model.ial_temperature, extra, cross)
                 loss = loss + weighting(terms) / len(outs)
             if loss.requires_grad:
                 loss.backward()

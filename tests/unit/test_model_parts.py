@@ -13,7 +13,7 @@ from sgalign_client.fragment import Box, Edge, Fragment, Node
 from sgalign_client.geometry import apply, transform_fragment, yaw_transform
 from sgalign_server.model.fusion import MaskedAttentionFusion, masked_modality_weights
 from sgalign_server.model.heads import ProjectionHead
-from sgalign_server.model.losses import UncertaintyWeighting, ial_loss, icl_loss
+from sgalign_server.model.losses import UncertaintyWeighting, alignment_terms, ial_loss, icl_loss, loss_names
 from sgalign_server.model import point_encoder
 from sgalign_server.model.point_encoder import (
     PointNet, canonicalize, farthest_point_sample, farthest_point_sample_batch, point_features, sample_mesh_surface,
@@ -203,6 +203,37 @@ def test_uncertainty_weighting_skips_missing_terms():
     w = UncertaintyWeighting(["a", "b"])
     total = w({"a": torch.tensor(2.0), "b": None})
     assert math.isclose(float(total), 2.0)
+
+
+def _outputs(phis: torch.Tensor, mask: torch.Tensor) -> dict:
+    return {"phis": phis, "mask": mask, "joint": torch.nn.functional.normalize(phis.sum(1), dim=1)}
+
+
+def test_cross_modal_term_pulls_one_sides_p_to_the_others_m():
+    n, d = 6, 16
+    anchors = torch.stack([torch.arange(n), torch.arange(n)], dim=1)
+    mods = ("P", "M", "S", "T", "R")
+    mask = torch.zeros(n, 5, dtype=torch.bool)
+    mask[:, :2] = True  # P and M on both sides
+    p = torch.nn.functional.normalize(torch.randn(n, d), dim=1)
+    m_far = torch.nn.functional.normalize(torch.randn(n, d), dim=1)
+    phis = lambda pp, mm: torch.cat([pp[:, None], mm[:, None], torch.zeros(n, 3, d)], dim=1)
+    cross = (("P", "M"),)
+    assert loss_names(mods, cross)[-1] == "icl_PM" and "icl_PM" not in loss_names(mods)
+    aligned = alignment_terms(_outputs(phis(p, p), mask), _outputs(phis(p, p), mask), anchors, mods, 0.1, 1.0, cross=cross)
+    apart = alignment_terms(_outputs(phis(p, m_far), mask), _outputs(phis(p, m_far), mask), anchors, mods, 0.1, 1.0, cross=cross)
+    assert float(aligned["icl_PM"]) < float(apart["icl_PM"])
+    # the per-modality terms do not see the cross term's pairing: P vs P is perfect in both
+    assert torch.allclose(aligned["icl_P"], apart["icl_P"])
+    assert "icl_PM" not in alignment_terms(_outputs(phis(p, p), mask), _outputs(phis(p, p), mask), anchors, mods, 0.1, 1.0)
+    # one side without M: only src M vs ref P is left, and without any M at all the term is absent
+    no_m = mask.clone()
+    no_m[:, 1] = False
+    one_way = alignment_terms(_outputs(phis(p, p), mask), _outputs(phis(p, p), no_m), anchors, mods, 0.1, 1.0, cross=cross)
+    direct = icl_loss(p, p, anchors, 0.1)
+    assert torch.allclose(one_way["icl_PM"], direct)
+    none = alignment_terms(_outputs(phis(p, p), no_m), _outputs(phis(p, p), no_m), anchors, mods, 0.1, 1.0, cross=cross)
+    assert none["icl_PM"] is None
 
 
 def test_icl_extra_negatives_from_other_scenes_raise_the_loss():

@@ -81,9 +81,15 @@ class UncertaintyWeighting(nn.Module):
 
 
 def alignment_terms(out_src: dict, out_ref: dict, anchors: torch.Tensor, modalities: tuple[str, ...],
-                    icl_t: float, ial_t: float, extra_joint: torch.Tensor | None = None) -> dict[str, torch.Tensor | None]:
+                    icl_t: float, ial_t: float, extra_joint: torch.Tensor | None = None,
+                    cross: tuple[tuple[str, str], ...] = ()) -> dict[str, torch.Tensor | None]:
     """The loss terms of one pair from two model outputs ({'joint', 'phis', 'mask'}); ``extra_joint``
-    (E, D) are joint embeddings of other scenes, extra negatives of the joint ICL."""
+    (E, D) are joint embeddings of other scenes, extra negatives of the joint ICL.
+
+    ``cross`` pairs of modalities (a, b) add a term ``icl_ab``: the ICL of one side's modality-a
+    embeddings against the other side's modality-b ones, both ways round (src a vs ref b and src b
+    vs ref a, averaged), e.g. ("P", "M") for scan-to-CAD. A node with only one of the two then
+    lands where a node with only the other does (the fusion of one modality is a function of it)."""
     terms: dict[str, torch.Tensor | None] = {
         "icl_joint": icl_loss(out_src["joint"], out_ref["joint"], anchors, icl_t,
                               out_src["mask"].any(1), out_ref["mask"].any(1), extra_joint),
@@ -93,8 +99,15 @@ def alignment_terms(out_src: dict, out_ref: dict, anchors: torch.Tensor, modalit
         ps, pr = out_src["phis"][:, k], out_ref["phis"][:, k]
         terms[f"icl_{m}"] = icl_loss(ps, pr, anchors, icl_t, sv, rv)
         terms[f"ial_{m}"] = ial_loss(ps, pr, out_src["joint"], out_ref["joint"], anchors, sv, rv, ial_t)
+    for a, b in cross:
+        ka, kb = modalities.index(a), modalities.index(b)
+        parts = [icl_loss(out_src["phis"][:, i], out_ref["phis"][:, j], anchors, icl_t,
+                          out_src["mask"][:, i], out_ref["mask"][:, j]) for i, j in ((ka, kb), (kb, ka))]
+        parts = [t for t in parts if t is not None]
+        terms[f"icl_{a}{b}"] = torch.stack(parts).mean() if parts else None
     return terms
 
 
-def loss_names(modalities: tuple[str, ...]) -> list[str]:
-    return ["icl_joint"] + [f"{p}_{m}" for m in modalities for p in ("icl", "ial")]
+def loss_names(modalities: tuple[str, ...], cross: tuple[tuple[str, str], ...] = ()) -> list[str]:
+    return (["icl_joint"] + [f"{p}_{m}" for m in modalities for p in ("icl", "ial")]
+            + [f"icl_{a}{b}" for a, b in cross])
