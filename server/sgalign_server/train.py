@@ -344,8 +344,8 @@ def train(cfg: TrainConfig, out: Path, *, data_root: Path | None = None, resume:
     log.info("features: %d training pairs prepared in %.1f s", len(prepared), prep_s)
 
     model = build_model(cfg.model).to(dev)
-    cross = (("P", "M"),) if cfg.cross_pm and {"P", "M"} <= set(model.modalities) else ()
-    weighting = UncertaintyWeighting(loss_names(model.modalities, cross)).to(dev)
+    cross = (("P", "M"),) if cfg.cross_pm > 0 and {"P", "M"} <= set(model.modalities) else ()
+    weighting = UncertaintyWeighting(loss_names(model.modalities)).to(dev)
     params = list(model.parameters()) + list(weighting.parameters())
     opt = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
     steps_per_epoch = math.ceil(len(prepared) / cfg.batch_pairs)
@@ -393,6 +393,9 @@ def train(cfg: TrainConfig, out: Path, *, data_root: Path | None = None, resume:
                     extra = torch.cat(others) if others else None
                 terms = alignment_terms(o_s, o_r, pp.anchors.to(dev), mods, cfg.model.icl_temperature,
                                         cfg.model.ial_temperature, extra, cross)
+                pm = terms.pop("icl_PM", None)
+                if pm is not None:
+                    loss = loss + cfg.cross_pm * pm / len(outs)
                 loss = loss + weighting(terms) / len(outs)
             if loss.requires_grad:
                 loss.backward()

@@ -73,9 +73,9 @@ def test_tiny_run_writes_weights_summary_and_resumes(cache):
     a, b = load_checkpoint(cache / "w3.pt")[0].state_dict(), load_checkpoint(cache / "w4.pt")[0].state_dict()
     assert sorted(a) == sorted(b) and all(torch.equal(a[k], b[k]) for k in a)
     # the scan-to-CAD term trains the same parameters and changes them
-    cross = dataclasses.replace(TINY, cross_pm=True)
+    cross = dataclasses.replace(TINY, cross_pm=0.5)
     s5 = train(cross, cache / "w5.pt", data_root=cache / "no-data", run_dir=cache / "run5", progress=False, check=False)
-    assert "icl_PM" in s5["loss_weights"] and s5["train_config"]["cross_pm"] is True
+    assert s5["train_config"]["cross_pm"] == 0.5
     c = load_checkpoint(cache / "w5.pt")[0].state_dict()
     assert sorted(c) == sorted(a) and not all(torch.equal(a[k], c[k]) for k in a)
 
