@@ -46,8 +46,9 @@ class FragmentTensors:
     t_emb: torch.Tensor  # (Nt, 384) caption embeddings
     r_index: torch.Tensor  # int64 (Nr,)
     r_emb: torch.Tensor  # (Nr, 384) mean referral embeddings
-    s_centroid: torch.Tensor  # (Ns, 3) box centre minus the fragment's mean (SGAligner baseline only)
-    rel_count: torch.Tensor  # (N, 2B) relation-type counts out/in (baseline)
+    # the SGAligner baseline's inputs (zeros for SGAligner++, which reads none of them)
+    s_centroid: torch.Tensor  # (Ns, 3) box centre minus the fragment's mean
+    rel_count: torch.Tensor  # (N, 2B) relation-type counts out/in
     attr_count: torch.Tensor  # (N, 64) hashed caption-word counts (the baseline's attribute vector)
     # With a mesh cache (see :class:`MeshFeatureCache`): the M PointNet's pooled features already
     # known, and which rows of m_index still need the PointNet (m_points / m_logr hold those only).
@@ -140,22 +141,23 @@ def featurize(fragment: Fragment, cfg: ModelConfig, text_vectors: dict[str, np.n
     s_index, s_feat, edge_index, edge_attr = structure_inputs(fragment, cfg.knn, cfg.relation_buckets, cfg.use_layout_color)
     for col, idx in ((0, p_idx), (1, m_idx), (2, s_index), (3, t_idx), (4, r_idx)):
         mask[np.asarray(idx, dtype=np.int64), col] = True
-    # SGAligner baseline inputs
-    centers = np.stack([nodes[i].box.center for i in s_index]) if len(s_index) else np.zeros((0, 3))
-    s_centroid = centers - centers.mean(axis=0) if len(s_index) else centers
+    # SGAligner baseline inputs (SGAligner++ reads none of them: zeros of the same shapes)
     b = cfg.relation_buckets
     rel = np.zeros((n, 2 * b), dtype=np.float32)
-    pos = {node.id: i for i, node in enumerate(nodes)}
-    for e in fragment.edges:
-        k = relation_bucket(e.relation, b)
-        rel[pos[e.source], k] += 1
-        rel[pos[e.target], b + k] += 1
     attr = np.zeros((n, ATTRIBUTE_BUCKETS), dtype=np.float32)
-    for i, node in enumerate(nodes):
-        # caption words only: free attributes may hold frame-dependent values (e.g. "centroid")
-        words = _words(node.caption or "")
-        for w in words:
-            attr[i, zlib.crc32(w.encode()) % ATTRIBUTE_BUCKETS] += 1
+    s_centroid = np.zeros((len(s_index), 3))
+    if cfg.architecture != "sgaligner++":
+        centers = np.stack([nodes[i].box.center for i in s_index]) if len(s_index) else np.zeros((0, 3))
+        s_centroid = centers - centers.mean(axis=0) if len(s_index) else centers
+        pos = {node.id: i for i, node in enumerate(nodes)}
+        for e in fragment.edges:
+            k = relation_bucket(e.relation, b)
+            rel[pos[e.source], k] += 1
+            rel[pos[e.target], b + k] += 1
+        for i, node in enumerate(nodes):
+            # caption words only: free attributes may hold frame-dependent values (e.g. "centroid")
+            for w in _words(node.caption or ""):
+                attr[i, zlib.crc32(w.encode()) % ATTRIBUTE_BUCKETS] += 1
     t = lambda a, dt=torch.float32: torch.as_tensor(np.asarray(a), dtype=dt)  # noqa: E731
     pc = POINT_CHANNELS
     return FragmentTensors(
