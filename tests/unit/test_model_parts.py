@@ -13,8 +13,7 @@ from sgalign_client.fragment import Box, Edge, Fragment, Node
 from sgalign_client.geometry import apply, transform_fragment, yaw_transform
 from sgalign_server.model.fusion import MaskedAttentionFusion, masked_modality_weights
 from sgalign_server.model.heads import ProjectionHead
-from sgalign_server.model.losses import (UncertaintyWeighting, alignment_terms, cross_rank_loss, ial_loss, icl_loss,
-                                        loss_names)
+from sgalign_server.model.losses import UncertaintyWeighting, alignment_terms, ial_loss, icl_loss, loss_names
 from sgalign_server.model import point_encoder
 from sgalign_server.model.point_encoder import (
     PointNet, canonicalize, farthest_point_sample, farthest_point_sample_batch, point_features, sample_mesh_surface,
@@ -210,7 +209,7 @@ def _outputs(phis: torch.Tensor, mask: torch.Tensor) -> dict:
     return {"phis": phis, "mask": mask, "joint": torch.nn.functional.normalize(phis.sum(1), dim=1)}
 
 
-def test_cross_modal_term_ranks_one_sides_p_against_the_others_m():
+def test_cross_modal_term_pulls_one_sides_p_to_the_others_m():
     n, d = 6, 16
     anchors = torch.stack([torch.arange(n), torch.arange(n)], dim=1)
     mods = ("P", "M", "S", "T", "R")
@@ -234,21 +233,23 @@ def test_cross_modal_term_ranks_one_sides_p_against_the_others_m():
     assert none["icl_PM"] is None
 
 
-def test_cross_rank_loss_asks_for_the_order_not_for_equal_embeddings():
-    n = 8
-    valid = torch.ones(n, dtype=torch.bool)
+def test_cross_modal_term_moves_m_towards_p_and_leaves_p_alone():
+    n, d = 6, 16
     anchors = torch.stack([torch.arange(n), torch.arange(n)], dim=1)
-    m = torch.nn.functional.normalize(torch.cat([torch.randn(n, 8), torch.zeros(n, 8)], dim=1), dim=1)
-    extra = torch.cat([torch.zeros(n, 8), torch.nn.functional.normalize(torch.randn(n, 8), dim=1)], dim=1)
-    p = torch.nn.functional.normalize(m + 3 * extra, dim=1)  # M's direction plus a large part of its own
-    same = cross_rank_loss(m, m, anchors, valid, valid)
-    assert torch.allclose(cross_rank_loss(p, m, anchors, valid, valid), same, atol=1e-5)
-    shuffled = cross_rank_loss(m[torch.roll(torch.arange(n), 1)], m, anchors, valid, valid)
-    assert float(same) < float(shuffled)
-    half = valid.clone()
-    half[::2] = False
-    assert cross_rank_loss(m, m, anchors, half, half) is not None
-    assert cross_rank_loss(m, m, anchors[:0], valid, valid) is None
+    mods = ("P", "M", "S", "T", "R")
+    mask = torch.zeros(n, 5, dtype=torch.bool)
+    mask[:, :2] = True
+    sides = []
+    for _ in range(2):
+        p = torch.nn.functional.normalize(torch.randn(n, d), dim=1).requires_grad_()
+        m = torch.nn.functional.normalize(torch.randn(n, d), dim=1).requires_grad_()
+        sides.append((p, m, torch.cat([p[:, None], m[:, None], torch.zeros(n, 3, d)], dim=1)))
+    terms = alignment_terms(_outputs(sides[0][2], mask), _outputs(sides[1][2], mask), anchors, mods, 0.1, 1.0,
+                            cross=(("P", "M"),))
+    terms["icl_PM"].backward()
+    for p, m, _ in sides:
+        assert p.grad is None or float(p.grad.abs().max()) == 0.0
+        assert float(m.grad.abs().max()) > 0
 
 
 def test_icl_extra_negatives_from_other_scenes_raise_the_loss():

@@ -49,29 +49,6 @@ def icl_loss(src: torch.Tensor, ref: torch.Tensor, anchors: torch.Tensor, temper
     return F.cross_entropy(logits, targets)
 
 
-def cross_rank_loss(query: torch.Tensor, cand: torch.Tensor, anchors: torch.Tensor, query_valid: torch.Tensor,
-                    cand_valid: torch.Tensor, temperature: float = 0.2) -> torch.Tensor | None:
-    """Cross-modal ranking: each anchor's query row (e.g. one side's P embedding) must rank its
-    partner first among the other side's valid candidate rows (e.g. M embeddings).
-
-    The similarities of each query are standardised over its candidates (zero mean, unit
-    deviation) before the softmax, so the loss asks for the right order only, not for the two
-    modalities to coincide: a P embedding may keep what tells two identical chairs apart (their
-    scans differ, their CAD meshes do not) and still rank the right mesh first.
-
-    Args: query (Nq, D), cand (Nc, D) unit rows; anchors (A, 2) (query row, candidate row);
-    query_valid (Nq,), cand_valid (Nc,) bool. Returns a scalar, or None without a usable anchor."""
-    a = anchors[query_valid[anchors[:, 0]] & cand_valid[anchors[:, 1]]] if anchors.shape[0] else anchors
-    rows = cand_valid.nonzero(as_tuple=True)[0]
-    if a.shape[0] == 0 or rows.shape[0] < 2:
-        return None
-    col = torch.full((cand.shape[0],), -1, dtype=torch.long, device=cand.device)
-    col[rows] = torch.arange(rows.shape[0], device=cand.device)
-    sims = query[a[:, 0]] @ cand[rows].T  # (A, C)
-    z = (sims - sims.mean(dim=1, keepdim=True)) / (sims.std(dim=1, keepdim=True) + 1e-6)
-    return F.cross_entropy(z / temperature, col[a[:, 1]])
-
-
 def ial_loss(src_k: torch.Tensor, ref_k: torch.Tensor, src_j: torch.Tensor, ref_j: torch.Tensor, anchors: torch.Tensor,
              src_valid: torch.Tensor, ref_valid: torch.Tensor, temperature: float = 1.0) -> torch.Tensor | None:
     """KL(joint || modality k) of each anchor's similarity distribution over valid reference nodes."""
@@ -109,9 +86,12 @@ def alignment_terms(out_src: dict, out_ref: dict, anchors: torch.Tensor, modalit
     """The loss terms of one pair from two model outputs ({'joint', 'phis', 'mask'}); ``extra_joint``
     (E, D) are joint embeddings of other scenes, extra negatives of the joint ICL.
 
-    ``cross`` pairs of modalities (a, b) add a term ``icl_ab``: :func:`cross_rank_loss` of each
-    side's modality-a embeddings against the other side's modality-b ones and b against a (four
-    directions, averaged), e.g. ("P", "M") for scan to CAD."""
+    ``cross`` pairs of modalities (a, b) add a term ``icl_ab``: the ICL of one side's modality-a
+    embeddings against the other side's modality-b ones, both ways round (src a vs ref b and src b
+    vs ref a, averaged), with the modality-a embeddings held fixed (no gradient): modality b learns
+    to land where a lands, and a is not pulled towards b. For ("P", "M") (scan to CAD) that matters:
+    identical chairs share one CAD mesh but not one scan, and what tells their scans apart must
+    stay in the P embedding."""
     terms: dict[str, torch.Tensor | None] = {
         "icl_joint": icl_loss(out_src["joint"], out_ref["joint"], anchors, icl_t,
                               out_src["mask"].any(1), out_ref["mask"].any(1), extra_joint),
@@ -123,9 +103,9 @@ def alignment_terms(out_src: dict, out_ref: dict, anchors: torch.Tensor, modalit
         terms[f"ial_{m}"] = ial_loss(ps, pr, out_src["joint"], out_ref["joint"], anchors, sv, rv, ial_t)
     for a, b in cross:
         ka, kb = modalities.index(a), modalities.index(b)
-        parts = [cross_rank_loss(q["phis"][:, i], c["phis"][:, j], qa, q["mask"][:, i], c["mask"][:, j])
-                 for q, c, qa in ((out_src, out_ref, anchors), (out_ref, out_src, anchors.flip(1)))
-                 for i, j in ((ka, kb), (kb, ka))]
+        fixed_s, fixed_r = out_src["phis"][:, ka].detach(), out_ref["phis"][:, ka].detach()
+        parts = [icl_loss(fixed_s, out_ref["phis"][:, kb], anchors, icl_t, out_src["mask"][:, ka], out_ref["mask"][:, kb]),
+                 icl_loss(out_src["phis"][:, kb], fixed_r, anchors, icl_t, out_src["mask"][:, kb], out_ref["mask"][:, ka])]
         parts = [t for t in parts if t is not None]
         terms[f"icl_{a}{b}"] = torch.stack(parts).mean() if parts else None
     return terms
