@@ -209,7 +209,7 @@ def _outputs(phis: torch.Tensor, mask: torch.Tensor) -> dict:
     return {"phis": phis, "mask": mask, "joint": torch.nn.functional.normalize(phis.sum(1), dim=1)}
 
 
-def test_cross_modal_term_pulls_one_sides_p_to_the_others_m():
+def test_cross_modal_term_is_low_when_m_lands_on_p():
     n, d = 6, 16
     anchors = torch.stack([torch.arange(n), torch.arange(n)], dim=1)
     mods = ("P", "M", "S", "T", "R")
@@ -219,7 +219,7 @@ def test_cross_modal_term_pulls_one_sides_p_to_the_others_m():
     m_far = torch.nn.functional.normalize(torch.randn(n, d), dim=1)
     phis = lambda pp, mm: torch.cat([pp[:, None], mm[:, None], torch.zeros(n, 3, d)], dim=1)
     cross = (("P", "M"),)
-    assert loss_names(mods, cross)[-1] == "icl_PM" and "icl_PM" not in loss_names(mods)
+    assert "icl_PM" not in loss_names(mods)  # outside the uncertainty weighting
     aligned = alignment_terms(_outputs(phis(p, p), mask), _outputs(phis(p, p), mask), anchors, mods, 0.1, 1.0, cross=cross)
     apart = alignment_terms(_outputs(phis(p, m_far), mask), _outputs(phis(p, m_far), mask), anchors, mods, 0.1, 1.0, cross=cross)
     assert float(aligned["icl_PM"]) < float(apart["icl_PM"])

@@ -74,8 +74,9 @@ class TrainConfig:
     yaw_augment: float = 0.25  # probability that an object's canonical points get a random extra yaw
     train_p_points: int = 256  # points per P cloud fed in training (random subset of the FPS set)
     train_m_points: int = 512  # points per mesh fed in training (random subset of the sampled set)
-    # weight of an extra ICL term of one side's P embeddings against the other's M (scan to CAD), both
-    # ways; added outside the uncertainty weighting, which would rescale any fixed weight to ~1 (0 = off)
+    # weight of an extra ICL term of one side's P embeddings (held fixed) against the other's M (scan to
+    # CAD), both ways: M learns to land where P does (losses.alignment_terms); added outside the
+    # uncertainty weighting, which would rescale any fixed weight to about 1 (0 = off; RESULTS section 0)
     cross_pm: float = 0.0
     threads: int = 1  # torch.set_num_threads: on the shared 2-core machine 2 threads ran 30x slower (spin contention)
     val_every: int = 1  # epochs between validation runs

@@ -111,6 +111,6 @@ def alignment_terms(out_src: dict, out_ref: dict, anchors: torch.Tensor, modalit
     return terms
 
 
-def loss_names(modalities: tuple[str, ...], cross: tuple[tuple[str, str], ...] = ()) -> list[str]:
-    return (["icl_joint"] + [f"{p}_{m}" for m in modalities for p in ("icl", "ial")]
-            + [f"icl_{a}{b}" for a, b in cross])
+def loss_names(modalities: tuple[str, ...]) -> list[str]:
+    """The terms the uncertainty weighting weighs (the ``cross`` terms of :func:`alignment_terms` are not among them)."""
+    return ["icl_joint"] + [f"{p}_{m}" for m in modalities for p in ("icl", "ial")]
