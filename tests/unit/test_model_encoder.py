@@ -132,6 +132,17 @@ def test_baseline_configuration_encodes(text):
     assert e.shape == (8, 32) and np.allclose(np.linalg.norm(e, axis=1), 1.0, atol=1e-5)
 
 
+def test_count_inputs_only_for_the_baseline(text):
+    """The relation and caption-word counts are the baseline's inputs; SGAligner++ gets zeros of the same shapes."""
+    frag = make_fragment()
+    base = SGAlignerEncoder(build_model(dataclasses.replace(SMALL, architecture="sgaligner")),
+                            dataclasses.replace(SMALL, architecture="sgaligner"), version="b", text=text).featurize([frag])[0]
+    pp = SGAlignerEncoder(build_model(SMALL), SMALL, version="p", text=text).featurize([frag])[0]
+    for name in ("rel_count", "attr_count", "s_centroid"):
+        a, b = getattr(base, name), getattr(pp, name)
+        assert a.shape == b.shape and float(a.abs().sum()) > 0 and float(b.abs().sum()) == 0, name
+
+
 def test_cuda_asked_but_absent_is_an_error(encoder):
     if torch.cuda.is_available():
         pytest.skip("CUDA present")
