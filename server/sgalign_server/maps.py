@@ -18,7 +18,6 @@ import hashlib
 import logging
 import os
 import threading
-from collections import OrderedDict
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Iterator, Sequence
 
@@ -32,6 +31,7 @@ from sgalign_server.matching.metrics import alignment_score
 from sgalign_server.matching.verify import Verification, evidence_verdict, verify_pair
 from sgalign_server.matching.similarity import cosine_similarity, mutual_nearest_neighbours
 from sgalign_server.map_merge import MapMerger
+from sgalign_server.model.lru import LRU
 from sgalign_server.map_values import (
     Alignment, Correspondence, GraphPage, MapsConfig, NodeMatch, OverlapScore,
     Query, QueryNodeMatches, Scope, UploadResult,
@@ -70,6 +70,7 @@ def hashed(data: bytes) -> str:
     return hashlib.sha256(data).hexdigest()
 
 
+
 @dataclass(frozen=True)
 class _Loaded:
     """A stored fragment ready for scoring: embeddings float32 (N, D), centroids float64 (N, 3)
@@ -103,8 +104,7 @@ class Maps:
         # child process (service/encode_process.py, merge_process.py) takes no slot while it works.
         self.upload_compute = _upload_compute(upload_compute)
         self._compute = threading.BoundedSemaphore(self.upload_compute)
-        self._cache: OrderedDict[int, _Loaded] = OrderedDict()
-        self._cache_lock = threading.Lock()
+        self._cache = LRU(self.config.cache_fragments)  # fragment id -> _Loaded
         # SQLite has one writer at a time and its busy handler polls with growing sleeps, so
         # writers of this process queue here instead (woken at once, no sleeping past the release).
         self._write_lock = threading.Lock() if getattr(store, "dialect", "") == "sqlite" else contextlib.nullcontext()
@@ -114,10 +114,14 @@ class Maps:
     def _encoder_elsewhere(self) -> bool:
         return bool(getattr(self.encoder, "out_of_process", False))
 
+    @property
+    def _merger_elsewhere(self) -> bool:
+        return bool(getattr(self.merger, "out_of_process", False))
+
     def _merge_slot(self):  # noqa: ANN202 - a context manager
         """A compute slot for an in-process merge; none for a merge in a child (merge_process.py),
         which costs this process no CPU while it waits."""
-        return contextlib.nullcontext() if getattr(self.merger, "out_of_process", False) else self._compute
+        return contextlib.nullcontext() if self._merger_elsewhere else self._compute
 
     @property
     def model_version(self) -> str:
@@ -161,7 +165,7 @@ class Maps:
             with contextlib.ExitStack() as locked:
                 locked.enter_context(map_lock(self.store, stored.map_id))  # across processes
                 self._follow_other_processes()
-                if getattr(self.merger, "out_of_process", False):  # merge_process.py
+                if self._merger_elsewhere:  # merge_process.py
                     in_flight = self.merger.submit_add(stored, fragment, vectors, serialized=data)
                     if self.store.dialect != "postgresql":
                         # The child merges one request at a time in the order they were sent, so
@@ -327,7 +331,7 @@ class Maps:
     def _encode(self, fragment: Fragment, data: bytes | None = None) -> np.ndarray:
         """float32 (N, D); ``data``: the fragment's protobuf bytes, which an encoder in a child
         process (service/encode_process.py) takes instead of serializing it again."""
-        if data is not None and getattr(self.encoder, "out_of_process", False):
+        if data is not None and self._encoder_elsewhere:
             vectors = np.asarray(self.encoder.encode(fragment, data), dtype=np.float32)
         else:
             vectors = np.asarray(self.encoder.encode(fragment), dtype=np.float32)
@@ -455,27 +459,20 @@ class Maps:
 
     def _load(self, fragment_id: int) -> _Loaded:
         """A stored fragment with its embeddings of the current model version (cached)."""
-        with self._cache_lock:
-            hit = self._cache.get(fragment_id)
-            if hit is not None:
-                self._cache.move_to_end(fragment_id)
-                return hit
+        hit = self._cache.get(fragment_id)
+        if hit is not None:
+            return hit
         stored, fragment, vectors = self.store.fragment_with_embeddings(fragment_id, self.model_version)
         loaded = _Loaded(stored, fragment, vectors, _centroids(fragment), tuple(n.points for n in fragment.nodes))
         self._remember(loaded)
         return loaded
 
     def _remember(self, loaded: _Loaded) -> None:
-        with self._cache_lock:
-            self._cache[loaded.stored.fragment_id] = loaded
-            self._cache.move_to_end(loaded.stored.fragment_id)
-            while len(self._cache) > self.config.cache_fragments:
-                self._cache.popitem(last=False)
+        self._cache.put(loaded.stored.fragment_id, loaded)
 
     def _forget(self, fragment_ids: Sequence[int]) -> None:
-        with self._cache_lock:
-            for fid in fragment_ids:
-                self._cache.pop(int(fid), None)
+        for fid in fragment_ids:
+            self._cache.pop(int(fid))
 
 
 def _upload_compute(given: int | None) -> int:

@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import logging
 import threading
-from collections import OrderedDict
 from concurrent.futures import Future
 from typing import TYPE_CHECKING, Iterator, Sequence
 
@@ -46,24 +45,18 @@ def _init(setup: dict):  # noqa: ANN202 - the child's side (service/child.py)
     threadpool_limits(limits=1, user_api="blas")
     from sgalign_server.store.repository import Store
 
+    from sgalign_server.model.lru import LRU
+
     store = Store.open(setup["db_url"], create=False, group_commit=False)
-    version, size = setup["model_version"], int(setup["cache_fragments"])
-    cache: OrderedDict[int, tuple] = OrderedDict()
+    version = setup["model_version"]
+    cache = LRU(int(setup["cache_fragments"]))  # fragment id -> (stored, fragment, vectors)
 
     def load(fragment_id: int):  # noqa: ANN202 - as Maps._load: (stored, fragment, float32 (N, D))
         hit = cache.get(fragment_id)
-        if hit is not None:
-            cache.move_to_end(fragment_id)
-            return hit
-        out = store.fragment_with_embeddings(fragment_id, version)
-        remember(*out)
-        return out
-
-    def remember(stored, fragment: Fragment, vectors: np.ndarray) -> None:  # noqa: ANN001
-        cache[int(stored.fragment_id)] = (stored, fragment, vectors)
-        cache.move_to_end(int(stored.fragment_id))
-        while len(cache) > size:
-            cache.popitem(last=False)
+        if hit is None:
+            hit = store.fragment_with_embeddings(fragment_id, version)
+            cache.put(fragment_id, hit)
+        return hit
 
     from sgalign.v1 import fragment_pb2
     from sgalign_client.convert import fragment_from_proto
@@ -83,13 +76,13 @@ def _init(setup: dict):  # noqa: ANN202 - the child's side (service/child.py)
             else:
                 stored, data, vectors = args
                 fragment = codec_fragment(data)
-                remember(stored, fragment, vectors)
+                cache.put(int(stored.fragment_id), (stored, fragment, vectors))
             # The summary reads a verification's registration, verified matches, evidence and score:
             # the candidate lists (the bulk of a Merged) are not oriented nor sent (checked_candidates).
             return merger.add(stored, fragment, vectors)
         if method == "remove":
             for fid in args:
-                cache.pop(int(fid), None)
+                cache.pop(int(fid))
             return merger.remove(args)
         if method == "pose":
             return merger.pose(load(int(args))[0])

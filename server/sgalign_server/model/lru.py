@@ -1,27 +1,28 @@
-"""A small thread-safe LRU cache of float32 vectors (string embeddings, mesh features)."""
+"""Small thread-safe LRU caches: :class:`LRU` of any values (stored fragments), :class:`LRUCache`
+of float32 vectors (string embeddings, mesh features)."""
 
 from __future__ import annotations
 
 import threading
 from collections import OrderedDict
-from typing import Hashable
+from typing import Any, Hashable
 
 import numpy as np
 
 
-class LRUCache:
-    """At most ``size`` float32 vectors by key, least recently used evicted first; ``hits`` and
-    ``misses`` count :meth:`get`. Values are stored as read-only owned copies. Thread-safe."""
+class LRU:
+    """At most ``size`` values by key, least recently used evicted first; ``hits`` and ``misses``
+    count :meth:`get`. Thread-safe."""
 
     def __init__(self, size: int):
         self.size = int(size)
-        self._data: OrderedDict[Hashable, np.ndarray] = OrderedDict()
+        self._data: OrderedDict[Hashable, Any] = OrderedDict()
         self._lock = threading.Lock()
         self.hits = 0
         self.misses = 0
 
-    def get(self, key: Hashable) -> np.ndarray | None:
-        """The vector (now the most recently used), or None."""
+    def get(self, key: Hashable) -> Any | None:
+        """The value (now the most recently used), or None."""
         with self._lock:
             v = self._data.get(key)
             if v is None:
@@ -31,16 +32,18 @@ class LRUCache:
             self.hits += 1
             return v
 
-    def put(self, key: Hashable, value: np.ndarray) -> None:
+    def put(self, key: Hashable, value: Any) -> None:
         if self.size <= 0:
             return
-        v = np.array(value, dtype=np.float32)  # an owned copy
-        v.setflags(write=False)
         with self._lock:
-            self._data[key] = v
+            self._data[key] = value
             self._data.move_to_end(key)
             while len(self._data) > self.size:
                 self._data.popitem(last=False)
+
+    def pop(self, key: Hashable) -> None:
+        with self._lock:
+            self._data.pop(key, None)
 
     def clear(self) -> None:
         with self._lock:
@@ -51,3 +54,12 @@ class LRUCache:
 
     def __len__(self) -> int:
         return len(self._data)
+
+
+class LRUCache(LRU):
+    """An :class:`LRU` of float32 vectors, stored as read-only owned copies."""
+
+    def put(self, key: Hashable, value: np.ndarray) -> None:
+        v = np.array(value, dtype=np.float32)  # an owned copy
+        v.setflags(write=False)
+        super().put(key, v)
