@@ -70,6 +70,15 @@ def hashed(data: bytes) -> str:
     return hashlib.sha256(data).hexdigest()
 
 
+def deserialized(data: bytes) -> Fragment:
+    """The fragment of :func:`serialized` bytes of a fragment already validated (the server's
+    child processes decode these; its limits are the store's, store/codec.py)."""
+    from sgalign.v1 import fragment_pb2
+    from sgalign_client.convert import fragment_from_proto
+    from sgalign_server.store.codec import STORED_LIMITS
+
+    return fragment_from_proto(fragment_pb2.Fragment.FromString(data), STORED_LIMITS)
+
 
 @dataclass(frozen=True)
 class _Loaded:

@@ -58,12 +58,7 @@ def _init(setup: dict):  # noqa: ANN202 - the child's side (service/child.py)
             cache.put(fragment_id, hit)
         return hit
 
-    from sgalign.v1 import fragment_pb2
-    from sgalign_client.convert import fragment_from_proto
-    from sgalign_server.store.codec import STORED_LIMITS
-
-    def codec_fragment(data: bytes) -> Fragment:
-        return fragment_from_proto(fragment_pb2.Fragment.FromString(data), STORED_LIMITS)
+    from sgalign_server.maps import deserialized
 
     merger = MapMerger(load, lambda map_id: store.list_fragments(map_id=map_id), setup["config"],
                        checked_candidates=False)
@@ -75,7 +70,7 @@ def _init(setup: dict):  # noqa: ANN202 - the child's side (service/child.py)
                 stored, fragment, vectors = load(int(args[0]))
             else:
                 stored, data, vectors = args
-                fragment = codec_fragment(data)
+                fragment = deserialized(data)
                 cache.put(int(stored.fragment_id), (stored, fragment, vectors))
             # The summary reads a verification's registration, verified matches, evidence and score:
             # the candidate lists (the bulk of a Merged) are not oriented nor sent (checked_candidates).

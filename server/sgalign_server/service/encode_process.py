@@ -26,15 +26,10 @@ from typing import Sequence
 
 import numpy as np
 
-from sgalign_client.fragment import Fragment, Limits
+from sgalign_client.fragment import Fragment
 from sgalign_server.service.child import Child, serve_child
 
 log = logging.getLogger(__name__)
-
-#: The child decodes fragments the server has already validated (or built in process): no size limit.
-_UNLIMITED = Limits(max_nodes=1 << 40, max_edges=1 << 40, max_points=1 << 40, max_vertices=1 << 40,
-                    max_faces=1 << 40, max_string=1 << 40, max_referrals=1 << 40, max_attributes=1 << 40)
-
 
 def _init(setup: dict):  # noqa: ANN202 - the child's side (service/child.py)
     """Load the model; requests are serialized protobuf fragments, replies float32 (N, dim)."""
@@ -48,16 +43,14 @@ def _init(setup: dict):  # noqa: ANN202 - the child's side (service/child.py)
         import torch
 
         torch.set_num_threads(max(1, int(setup["torch_threads"])))
-    from sgalign.v1 import fragment_pb2
-    from sgalign_client.convert import fragment_from_proto
+    from sgalign_server.maps import deserialized
 
     info = {"name": encoder.name, "version": encoder.version, "dim": int(encoder.dim),
             "meta": dict(getattr(encoder, "meta", None) or {}),
             "overlap_threshold": getattr(encoder, "overlap_threshold", None)}
 
     def handle(data: bytes) -> np.ndarray:
-        fragment = fragment_from_proto(fragment_pb2.Fragment.FromString(data), _UNLIMITED)
-        return np.asarray(encoder.encode(fragment), dtype=np.float32)
+        return np.asarray(encoder.encode(deserialized(data)), dtype=np.float32)
 
     return info, handle
 
