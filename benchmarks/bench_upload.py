@@ -288,14 +288,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--bulk-batch", type=int, default=990, help="vectors per add_fragments transaction")
     ap.add_argument("--bulk-db", default="", help="database URL for --bulk (default: a fresh SQLite file)")
     args = ap.parse_args(argv)
+    from sgalign_server.service.child import children_default  # serve's default for both
+
     if args.encode_processes is None:
-        from sgalign_server.service.encode_process import encode_processes_default
-
-        args.encode_processes = encode_processes_default()
+        args.encode_processes = children_default()
     if args.merge_process is None:
-        from sgalign_server.merge_process import merge_process_default
-
-        args.merge_process = merge_process_default()
+        args.merge_process = children_default()
 
     fragments = make_fragments(max(args.uploads + args.warmup, args.warmup + 2 * args.stages))
     size = len(__import__("sgalign_client.convert", fromlist=["_"]).fragment_to_proto(fragments[0]).SerializeToString())
