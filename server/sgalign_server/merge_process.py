@@ -40,9 +40,9 @@ log = logging.getLogger(__name__)
 
 
 def _init(setup: dict):  # noqa: ANN202 - the child's side (service/child.py)
-    from threadpoolctl import threadpool_limits
+    from sgalign_server.process_tuning import one_blas_thread
 
-    threadpool_limits(limits=1, user_api="blas")
+    one_blas_thread()
     from sgalign_server.store.repository import Store
 
     from sgalign_server.model.lru import LRU

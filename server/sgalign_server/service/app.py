@@ -19,6 +19,7 @@ from grpc_reflection.v1alpha import reflection
 from sgalign.v1 import map_service_pb2, map_service_pb2_grpc
 from sgalign_server.encoding import FragmentEncoder, calibrated_threshold
 from sgalign_server.maps import Maps, MapsConfig
+from sgalign_server.process_tuning import one_blas_thread
 from sgalign_server.service.servicer import MapServicer, ServiceLimits
 from sgalign_server.service.settings import Settings
 
@@ -116,17 +117,6 @@ class MapServer:
         return self.grpc_server.wait_for_termination(timeout)
 
 
-def _one_blas_thread() -> None:
-    """numpy's BLAS (OpenBLAS) on one thread for the whole process: its calls here are small
-    (30 x N similarity matrices, 3 x 3 fits) and come from many request threads at once, and
-    OpenBLAS's own threads (process-wide, one per core by default) then fight over the cores. On
-    the 2-core machine at load 3.5, 16 sequential uploads took a median 239 ms with OpenBLAS's 2
-    threads and 102 ms with 1 (encode 245 -> 38 ms, merge 82 -> 40 ms; docs/BENCHMARKS.md, Upload)."""
-    from threadpoolctl import threadpool_limits
-
-    threadpool_limits(limits=1, user_api="blas")
-
-
 def create_server(settings: Settings, encoder: FragmentEncoder | None = None,
                   interceptors: Sequence[grpc.ServerInterceptor] = ()) -> tuple[MapServer, int]:
     """Build the server for ``settings`` and bind it; returns it (not started) and the bound port.
@@ -140,7 +130,7 @@ def create_server(settings: Settings, encoder: FragmentEncoder | None = None,
     import faiss
 
     faiss.omp_set_num_threads(max(1, settings.faiss_threads))
-    _one_blas_thread()
+    one_blas_thread()
     import torch
 
     torch.set_num_threads(settings.torch_threads)

@@ -140,7 +140,10 @@ def serve_child(init: Callable[[Any], tuple[Any, Callable[[Any], Any]]]) -> None
     """The child's main: ``init(setup)`` -> (info for the parent, handler of one request)."""
     import signal
 
+    from sgalign_server.process_tuning import keep_freed_memory
+
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C reaches the process group: the server drains first
+    keep_freed_memory()
     conn = Connection(int(sys.argv[1]))
     try:
         setup = conn.recv()

@@ -33,9 +33,9 @@ log = logging.getLogger(__name__)
 
 def _init(setup: dict):  # noqa: ANN202 - the child's side (service/child.py)
     """Load the model; requests are serialized protobuf fragments, replies float32 (N, dim)."""
-    from threadpoolctl import threadpool_limits
+    from sgalign_server.process_tuning import one_blas_thread
 
-    threadpool_limits(limits=1, user_api="blas")
+    one_blas_thread()
     from sgalign_server.service.app import load_model
 
     encoder = load_model(setup["spec"])
