@@ -12,7 +12,10 @@ to a fresh :class:`~sgalign_server.matching.global_map.MapState` and scored:
   translation (metres) errors of those poses against the truth (first fragment = map frame);
 * a mixed map: the fragments of the first ``mixed_scans`` scenarios of distinct places (ScanNet
   rescans of one room count as one place) added to ONE map (interleaved); any cluster spanning two
-  places is a false merge across scans (the figure must be 0).
+  places is a false merge across scans (the figure must be 0);
+* what the data leaves reachable (:func:`reachable_recall`, no model involved): the pair recall
+  of a merger that linked, with the true transform, exactly the fragment pairs sharing at least
+  three objects of which one keeps a face of its box in both fragments.
 """
 
 from __future__ import annotations
@@ -131,6 +134,65 @@ def _pose_errors(state: MapState, sc: Scenario, names: list[str]) -> tuple[int, 
     return posed, rot, trans
 
 
+#: Box sizes (metres, per dimension) within which a fragment's box is the scan's box: not cut.
+UNCUT_TOLERANCE_M = 0.01
+
+
+def _uncut(node, full_size: np.ndarray | None) -> bool:
+    if node.box is None or full_size is None:
+        return False
+    size = np.asarray(node.box.size, dtype=np.float64)
+    return bool(np.allclose(np.sort(size[:2]), np.sort(full_size[:2]), atol=UNCUT_TOLERANCE_M)
+                and abs(size[2] - full_size[2]) <= UNCUT_TOLERANCE_M)
+
+
+def reachable_recall(scenarios: Sequence[Scenario], scans: Sequence[Fragment], min_shared: int = 3) -> dict:
+    """The pairwise merge recall of ``scenarios`` (scenario i cut from ``scans[i % len(scans)]``,
+    as :func:`make_scenarios` does) that a merger would reach by linking, with the true transform,
+    exactly the fragment pairs that meet a condition, from the data alone.
+
+    Fragments join through those links (a merger associates every pair of one component) and the
+    true node pairs whose fragments end up joined are counted. These are reference points, not
+    strict bounds: two shared objects can fix a yaw and a translation, and two objects cut on
+    both sides can still keep one common face, so a merger may link pairs outside a condition.
+    Conditions:
+
+    * ``shared``: the pair shares at least ``min_shared`` objects;
+    * ``face_kept``: ... and one of them is uncut (its box equals the scan's) in at least one of the two
+      fragments. An object cut by both fragments' slab edges (a wall or a floor running through
+      the whole overlap band) keeps no common face along the cut, so boxes alone leave the shift
+      along the cut open; if every shared object is such, nothing in the pair fixes it;
+    * ``uncut_in_both``: ... and one of them is uncut in both fragments.
+    """
+    names = {"shared": None, "face_kept": "either", "uncut_in_both": "both"}
+    hit = dict.fromkeys(names, 0)
+    total = 0
+    for i, sc in enumerate(scenarios):
+        full = {n.id: np.asarray(n.box.size, dtype=np.float64) for n in scans[i % len(scans)].nodes if n.box is not None}
+        frags = [{n.id: n for n in f.nodes} for f in sc.fragments]
+        m = len(frags)
+        pairs = [(a, b, set(frags[a]) & set(frags[b])) for a, b in combinations(range(m), 2)]
+        total += sum(len(sh) for _, _, sh in pairs)
+        for name, need in names.items():
+            parent = list(range(m))
+
+            def root(x: int) -> int:
+                while parent[x] != x:
+                    x = parent[x]
+                return x
+
+            for a, b, sh in pairs:
+                if len(sh) < min_shared:
+                    continue
+                if need is not None:
+                    kept = [(_uncut(frags[a][j], full.get(j)), _uncut(frags[b][j], full.get(j))) for j in sh]
+                    if not any((x and y) if need == "both" else (x or y) for x, y in kept):
+                        continue
+                parent[root(a)] = root(b)
+            hit[name] += sum(len(sh) for a, b, sh in pairs if root(a) == root(b))
+    return {"min_shared": min_shared, **{name: (hit[name] / total if total else None) for name in names}}
+
+
 def evaluate_scenarios(scenarios: Sequence[Scenario], encoder: FragmentEncoder, config: MergeConfig,
                        mixed_scans: int = 20) -> dict:
     """Every merge figure for ``scenarios`` (a JSON-ready dict)."""
@@ -228,6 +290,7 @@ def run_merge_evaluation(opts, command: str = "") -> dict:
     config = replace(base, verify=replace(base.verify, registration=replace(base.verify.registration, mode=mode,
                                                                             seed=opts.seed)))
     result = evaluate_scenarios(scenarios, encoder, config)
+    result["reachable_recall"] = reachable_recall(scenarios, scans)
     head = {"dataset": opts.dataset, "task": "merge", "modalities": "".join(sorted(letters, key="PMSTR".index)),
             "model": {"name": encoder.name, "version": encoder.version}, "seed": opts.seed,
             "transform": opts.transform, "scans": len(scans), "command": command}

@@ -211,3 +211,27 @@ def test_incremental_poses_candidates_and_clusters_equal_a_full_solve_after_ever
         assert state.clusters() == cluster_nodes({n: len(state.fragment(n).nodes) for n in state.fragments},
                                                  state.node_links())
     assert len(state.links) >= 2  # the rooms were linked up: the comparison covered real components
+
+
+def test_reachable_recall_links_only_pairs_that_keep_a_common_box_face():
+    from sgalign_server.data.scenarios import Scenario
+    from sgalign_server.evaluate_merge import reachable_recall
+
+    def node(i: str, size) -> Node:
+        return Node(id=i, box=Box(center=np.zeros(3), size=np.asarray(size, dtype=np.float64)))
+
+    full = [1.0, 0.5, 0.8]
+    scan = Fragment(nodes=tuple(node(i, full) for i in "abcdef"))
+    cut = [0.6, 0.5, 0.8]  # cut by a slab edge: no longer the scan's box
+    f0 = Fragment(nodes=(node("a", full), node("b", cut), node("c", cut)))
+    f1 = Fragment(nodes=(node("a", cut), node("b", cut), node("c", cut), node("d", cut), node("e", cut)))
+    f2 = Fragment(nodes=(node("c", cut), node("d", cut), node("e", cut), node("f", full)))
+    eye = (np.eye(4),) * 3
+    sc = Scenario("s", (f0, f1, f2), eye)
+    r = reachable_recall([sc], [scan])
+    # true pairs: f0-f1 share a, b, c (3); f1-f2 share c, d, e (3); f0-f2 share c (1): 7 in all
+    assert r["shared"] == 1.0  # both 3-object pairs linked: all three fragments joined
+    # f0-f1 keep a's face (a is uncut in f0); f1-f2 share only objects cut in both: f2 stays alone
+    assert r["face_kept"] == 3 / 7
+    assert r["uncut_in_both"] == 0.0
+    assert reachable_recall([sc], [scan], min_shared=4)["shared"] == 0.0

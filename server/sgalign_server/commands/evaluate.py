@@ -116,6 +116,10 @@ def print_merge_table(result: dict) -> None:
     mixed = result["mixed_map"]
     rows = [("modalities", result["modalities"]), ("fragments", result["fragments"]),
             ("merge precision / recall", f"{_fmt(result['merge_precision'], 3)} / {_fmt(result['merge_recall'], 3)}"),
+            ("recall linking the pairs of >= 3 shared objects",
+             _fmt(result["reachable_recall"]["shared"], 3) if "reachable_recall" in result else "-"),
+            ("... one of which keeps a box face in both",
+             _fmt(result["reachable_recall"]["face_kept"], 3) if "reachable_recall" in result else "-"),
             ("fragments posed in the map frame", result["posed_share"]),
             ("median pose error (deg / m)", f"{_fmt(result['median_pose_rotation_deg'], 2)} / "
                                             f"{_fmt(result['median_pose_translation_m'], 3)}"),
