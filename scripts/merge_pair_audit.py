@@ -1,0 +1,147 @@
+"""Audit of the registrations behind the merge: every fragment pair of the merge scenarios, verified.
+
+``sgalign-server evaluate --task merge`` reports what the map makes of the scenarios; this says
+why, pair by pair. For the same scenarios (same dataset, split, count and seed) it verifies every
+pair of fragments of one scan with the merge's verification (``MergeConfig().verify``, the checks
+computed as the merge does) and counts:
+
+* by what the pair shares (fewer than 3 objects; 3 or more, one of them uncut in both fragments;
+  ... uncut in one fragment only; ... all cut in both): how many got the right transform (RMSE of
+  the shared objects' box centres under the estimate against the truth < 0.2 m, the registration
+  success of ``evaluate``), a wrong one, or none, and how many of each the merge verdict accepts;
+* for the wrong transforms of pairs that share 3 or more objects: whether the registration's own
+  hypothesis score ranks the true transform above the estimate (then the search missed it) or
+  below (then the score prefers the wrong one);
+* pairs of fragments of different places (one fragment of each scenario against fragments of
+  three other scenarios): how many the verdict accepts.
+
+    .venv/bin/python scripts/merge_pair_audit.py [--dataset scannet-layouts] [--split validation]
+        [--scenarios 50] [--seed 0] [--model shipped] [--json FILE]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections import Counter
+from dataclasses import replace
+from itertools import combinations
+
+import numpy as np
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--dataset", default="scannet-layouts", choices=("scannet-layouts", "synthetic", "scannet-points"))
+    ap.add_argument("--split", default="validation")
+    ap.add_argument("--scenarios", type=int, default=50)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--model", default="shipped")
+    ap.add_argument("--json", default="")
+    args = ap.parse_args(argv)
+
+    from sgalign_client.geometry import invert
+    from sgalign_client.modalities import parse_modalities
+    from sgalign_server import evaluate as E
+    from sgalign_server.data.protocol import set_seed
+    from sgalign_server.evaluate_merge import _scans, _uncut, make_scenarios, place_of
+    from sgalign_server.matching.box_registration import _MatchTerms, _score, node_geometry
+    from sgalign_server.matching.global_map import MergeConfig
+    from sgalign_server.matching.metrics import REGISTRATION_SUCCESS_RMSE_M
+    from sgalign_server.matching.similarity import cosine_similarity
+    from sgalign_server.matching.verify import dual_softmax, verify_pair
+    from sgalign_server.process_tuning import keep_freed_memory
+
+    keep_freed_memory()
+    set_seed(args.seed)
+    opts = E.EvalOptions(dataset=args.dataset, split=args.split, n_pairs=args.scenarios, seed=args.seed)
+    scans = _scans(args.dataset, opts)
+    scenarios = make_scenarios(scans, args.scenarios, args.seed, parse_modalities(E.DEFAULT_MODALITIES[args.dataset]),
+                               args.dataset)
+    encoder = E.load_matcher(args.model)
+    base = MergeConfig().verify
+    merge_cfg = replace(base, registration=replace(base.registration, seed=args.seed))
+    thr = merge_cfg.registration.inlier_threshold
+    vectors = {(i, k): np.asarray(encoder.encode(f), dtype=np.float32)
+               for i, sc in enumerate(scenarios) for k, f in enumerate(sc.fragments)}
+
+    def verify(i: int, a: int, j: int, b: int):  # noqa: ANN202
+        fa, fb = scenarios[i].fragments[a], scenarios[j].fragments[b]
+        ga, gb = node_geometry(fa), node_geometry(fb)
+        va, vb = vectors[(i, a)], vectors[(j, b)]
+        sim = cosine_similarity(va, vb)
+        v = verify_pair(fa, fb, sim, merge_cfg, src_embeddings=va, ref_embeddings=vb, src_geometry=ga, ref_geometry=gb)
+        return v, ga, gb, sim
+
+    table: Counter = Counter()
+    failures: Counter = Counter()
+    for i, sc in enumerate(scenarios):
+        full = {n.id: np.asarray(n.box.size, dtype=np.float64) for n in scans[i % len(scans)].nodes if n.box is not None}
+        for a, b in combinations(range(len(sc.fragments)), 2):
+            fa, fb = sc.fragments[a], sc.fragments[b]
+            A, B = {n.id: n for n in fa.nodes}, {n.id: n for n in fb.nodes}
+            shared = set(A) & set(B)
+            if not shared:
+                continue
+            kept = [(_uncut(A[o], full.get(o)), _uncut(B[o], full.get(o))) for o in shared]
+            if len(shared) < 3:
+                kind = "shares 1-2 objects"
+            elif any(x and y for x, y in kept):
+                kind = ">= 3, one uncut in both"
+            elif any(x or y for x, y in kept):
+                kind = ">= 3, one uncut in one"
+            else:
+                kind = ">= 3, all cut in both"
+            v, ga, gb, sim = verify(i, a, i, b)
+            if v.registration is None:
+                table[(kind, "none", v.overlaps)] += 1
+                continue
+            T, Tt = np.asarray(v.registration.T), invert(sc.T_scan_from_fragment[b]) @ sc.T_scan_from_fragment[a]
+            rows = [k for k, n in enumerate(fa.nodes) if n.id in shared and ga.placed[k]]
+            c = ga.centres[rows]
+            err = float(np.sqrt(np.mean(np.sum((c @ (T - Tt)[:3, :3].T + (T - Tt)[:3, 3]) ** 2, axis=1))))
+            right = err < REGISTRATION_SUCCESS_RMSE_M
+            table[(kind, "right" if right else "wrong", v.overlaps)] += 1
+            if not right and len(shared) >= 3:
+                cands = v.candidates
+                mt = np.array([[m.source, m.reference] for m in cands], dtype=np.int64)
+                w = np.maximum(dual_softmax(sim, merge_cfg.temperature)[mt[:, 0], mt[:, 1]], 1e-3)
+                terms = _MatchTerms(ga, gb, mt)
+
+                def score(X: np.ndarray) -> float:
+                    res, _, cert = terms.residuals(X[None, :3, :3], X[None, :3, 3], True, False)
+                    return float(_score(res, cert, mt, w, thr)[0])
+
+                failures["search (truth scores higher)" if score(Tt) > score(T) + 1e-9 else "score (truth scores lower)"] += 1
+    rng = np.random.default_rng(args.seed)
+    cross = Counter()
+    for i, sc in enumerate(scenarios):
+        for j in rng.choice(len(scenarios), min(3, len(scenarios)), replace=False):
+            if place_of(scenarios[j].scan_id) == place_of(sc.scan_id):
+                continue
+            for a in range(len(sc.fragments)):
+                v, *_ = verify(i, a, int(j), int(rng.integers(len(scenarios[j].fragments))))
+                cross["accepted" if v.overlaps else "refused"] += 1
+
+    kinds = ("shares 1-2 objects", ">= 3, one uncut in both", ">= 3, one uncut in one", ">= 3, all cut in both")
+    print(f"{args.dataset} {args.split}, {len(scenarios)} scenarios, seed {args.seed}, model {encoder.version}: "
+          "fragment pairs of one scan, by what they share")
+    print(f"{'pair shares':<26} {'pairs':>6} {'right T':>8} {'wrong T':>8} {'none':>6} {'accepted right':>15} {'accepted wrong':>15}")
+    out_rows = []
+    for kind in kinds:
+        got = {o: sum(table[(kind, o, acc)] for acc in (True, False)) for o in ("right", "wrong", "none")}
+        acc_r, acc_w = table[(kind, "right", True)], table[(kind, "wrong", True)]
+        print(f"{kind:<26} {sum(got.values()):>6} {got['right']:>8} {got['wrong']:>8} {got['none']:>6} {acc_r:>15} {acc_w:>15}")
+        out_rows.append({"shares": kind, **got, "accepted_right": acc_r, "accepted_wrong": acc_w})
+    print("wrong transforms of pairs sharing >= 3 objects:", dict(failures))
+    print("pairs of different places:", dict(cross))
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump({"args": vars(args), "model": encoder.version, "pairs": out_rows, "wrong_transform_causes": dict(failures),
+                       "cross_place_pairs": dict(cross)}, f, indent=2)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
