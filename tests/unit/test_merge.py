@@ -235,3 +235,29 @@ def test_reachable_recall_links_only_pairs_that_keep_a_common_box_face():
     assert r["face_kept"] == 3 / 7
     assert r["uncut_in_both"] == 0.0
     assert reachable_recall([sc], [scan], min_shared=4)["shared"] == 0.0
+
+
+def test_merge_pair_audit_counts_every_pair_of_the_scenarios_once(tmp_path):
+    import importlib.util
+    import json
+
+    from shared_data import REPO
+
+    spec = importlib.util.spec_from_file_location("merge_pair_audit", REPO / "scripts" / "merge_pair_audit.py")
+    audit = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(audit)
+    out = tmp_path / "audit.json"
+    assert audit.main(["--dataset", "synthetic", "--scenarios", "2", "--model", "baseline", "--json", str(out)]) == 0
+    report = json.loads(out.read_text())
+    from sgalign_server.evaluate import EvalOptions
+    from sgalign_server.evaluate_merge import _scans, make_scenarios
+    from sgalign_client.modalities import parse_modalities
+
+    scen = make_scenarios(_scans("synthetic", EvalOptions(dataset="synthetic", n_pairs=2, seed=0)), 2, 0,
+                          parse_modalities("PMSTR"), "synthetic")
+    sharing = sum(1 for sc in scen for i, a in enumerate(sc.fragments) for b in sc.fragments[i + 1:]
+                  if {n.id for n in a.nodes} & {n.id for n in b.nodes})
+    rows = report["pairs"]
+    assert sum(r["right"] + r["wrong"] + r["none"] for r in rows) == sharing
+    assert all(r["accepted_right"] <= r["right"] and r["accepted_wrong"] <= r["wrong"] for r in rows)
+    assert sum(report["cross_place_pairs"].values()) > 0
