@@ -34,9 +34,9 @@ def keep_freed_memory() -> bool:
     freed) with their own ``mmap``, unmaps them on free and trims free memory off the heap top
     beyond twice that threshold, so the same sizes allocated again come back as fresh pages. The
     encoder's per-point tensors are 1-4 MB each (30 objects x 512 points x 32-64 channels,
-    float32) and numpy's sampling buffers as large: a 30-node P+M+S encode took about 2,900 minor
-    page faults and 4.3 ms of system time per call, 32 faults and 0.3 ms with this
-    (docs/BENCHMARKS.md, Allocator). What is held stays bounded: a heap keeps at most 128 MB free
+    float32) and numpy's sampling buffers as large: a 30-node P+M+S encode took about 2,000 minor
+    page faults and 4 ms of system time per call, a dozen faults and 0.2 ms with this
+    (benchmarks/bench_allocator.py; docs/BENCHMARKS.md, Allocator). What is held stays bounded: a heap keeps at most 128 MB free
     at its top, and blocks of 32 MB and more (FAISS indexes, large uploads) are still mapped and
     unmapped.
 
