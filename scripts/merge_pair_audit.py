@@ -45,10 +45,10 @@ def main(argv: list[str] | None = None) -> int:
     from sgalign_client.modalities import parse_modalities
     from sgalign_server import evaluate as E
     from sgalign_server.data.protocol import set_seed
-    from sgalign_server.evaluate_merge import _scans, _uncut, make_scenarios, place_of
+    from sgalign_server.evaluate_merge import _scans, make_scenarios, place_of, scan_box_sizes, uncut_in
     from sgalign_server.matching.box_registration import _MatchTerms, _score, node_geometry
     from sgalign_server.matching.global_map import MergeConfig
-    from sgalign_server.matching.metrics import REGISTRATION_SUCCESS_RMSE_M
+    from sgalign_server.matching.metrics import registration_error
     from sgalign_server.matching.similarity import cosine_similarity
     from sgalign_server.matching.verify import dual_softmax, verify_pair
     from sgalign_server.process_tuning import keep_freed_memory
@@ -77,14 +77,14 @@ def main(argv: list[str] | None = None) -> int:
     table: Counter = Counter()
     failures: Counter = Counter()
     for i, sc in enumerate(scenarios):
-        full = {n.id: np.asarray(n.box.size, dtype=np.float64) for n in scans[i % len(scans)].nodes if n.box is not None}
+        full = scan_box_sizes(scans[i % len(scans)])
         for a, b in combinations(range(len(sc.fragments)), 2):
             fa, fb = sc.fragments[a], sc.fragments[b]
             A, B = {n.id: n for n in fa.nodes}, {n.id: n for n in fb.nodes}
             shared = set(A) & set(B)
             if not shared:
                 continue
-            kept = [(_uncut(A[o], full.get(o)), _uncut(B[o], full.get(o))) for o in shared]
+            kept = uncut_in(full, A, B, shared)
             if len(shared) < 3:
                 kind = "shares 1-2 objects"
             elif any(x and y for x, y in kept):
@@ -99,9 +99,7 @@ def main(argv: list[str] | None = None) -> int:
                 continue
             T, Tt = np.asarray(v.registration.T), invert(sc.T_scan_from_fragment[b]) @ sc.T_scan_from_fragment[a]
             rows = [k for k, n in enumerate(fa.nodes) if n.id in shared and ga.placed[k]]
-            c = ga.centres[rows]
-            err = float(np.sqrt(np.mean(np.sum((c @ (T - Tt)[:3, :3].T + (T - Tt)[:3, 3]) ** 2, axis=1))))
-            right = err < REGISTRATION_SUCCESS_RMSE_M
+            right = registration_error(T, Tt, ga.centres[rows]).success
             table[(kind, "right" if right else "wrong", v.overlaps)] += 1
             if not right and len(shared) >= 3:
                 cands = v.candidates

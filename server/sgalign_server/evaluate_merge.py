@@ -146,6 +146,17 @@ def _uncut(node, full_size: np.ndarray | None) -> bool:
                 and abs(size[2] - full_size[2]) <= UNCUT_TOLERANCE_M)
 
 
+def scan_box_sizes(scan: Fragment) -> dict[str, np.ndarray]:
+    """Object id -> float64 (3,) box size in the whole scan (what an uncut crop keeps)."""
+    return {n.id: np.asarray(n.box.size, dtype=np.float64) for n in scan.nodes if n.box is not None}
+
+
+def uncut_in(full: dict[str, np.ndarray], a: dict, b: dict, shared) -> list[tuple[bool, bool]]:  # noqa: ANN001
+    """Per shared object id (of the nodes by id ``a`` and ``b`` of two fragments): whether its box
+    is uncut in the first and in the second fragment."""
+    return [(_uncut(a[j], full.get(j)), _uncut(b[j], full.get(j))) for j in shared]
+
+
 def reachable_recall(scenarios: Sequence[Scenario], scans: Sequence[Fragment], min_shared: int = 3) -> dict:
     """The pairwise merge recall of ``scenarios`` (scenario i cut from ``scans[i % len(scans)]``,
     as :func:`make_scenarios` does) that a merger would reach by linking, with the true transform,
@@ -168,7 +179,7 @@ def reachable_recall(scenarios: Sequence[Scenario], scans: Sequence[Fragment], m
     hit = dict.fromkeys(names, 0)
     total = 0
     for i, sc in enumerate(scenarios):
-        full = {n.id: np.asarray(n.box.size, dtype=np.float64) for n in scans[i % len(scans)].nodes if n.box is not None}
+        full = scan_box_sizes(scans[i % len(scans)])
         frags = [{n.id: n for n in f.nodes} for f in sc.fragments]
         m = len(frags)
         pairs = [(a, b, set(frags[a]) & set(frags[b])) for a, b in combinations(range(m), 2)]
@@ -185,7 +196,7 @@ def reachable_recall(scenarios: Sequence[Scenario], scans: Sequence[Fragment], m
                 if len(sh) < min_shared:
                     continue
                 if need is not None:
-                    kept = [(_uncut(frags[a][j], full.get(j)), _uncut(frags[b][j], full.get(j))) for j in sh]
+                    kept = uncut_in(full, frags[a], frags[b], sh)
                     if not any((x and y) if need == "both" else (x or y) for x, y in kept):
                         continue
                 parent[root(a)] = root(b)

@@ -31,6 +31,7 @@ from sgalign_server.service.child import Child, serve_child
 
 log = logging.getLogger(__name__)
 
+
 def _init(setup: dict):  # noqa: ANN202 - the child's side (service/child.py)
     """Load the model; requests are serialized protobuf fragments, replies float32 (N, dim)."""
     from sgalign_server.process_tuning import one_blas_thread
