@@ -13,7 +13,10 @@ threshold calibrated on validation with it) takes :class:`VerifyConfig`'s defaul
 checks off; a merge link (:data:`MERGE_VERIFY`, the default of ``MergeConfig.verify``) needs more
 evidence and both checks, since one false link merges two places. ``MERGE_VERIFY``'s
 ``min_evidence``, ``max_conflict_share`` and ``max_unseen_share`` were chosen on the merge scenarios
-of ScanNet layouts validation and synthetic (docs/RESULTS.md, section 7).
+of ScanNet layouts validation and synthetic (docs/RESULTS.md, section 7). A learned verdict
+(:mod:`sgalign_server.matching.verdict`, fitted per encoder by ``sgalign-server fit-verdict``) can
+take the place of those three thresholds (``VerifyConfig.verdict``); the server and ``evaluate
+--task merge`` use the one the model's checkpoint carries.
 
 Candidates are each source node's ``top_k`` most similar reference nodes (not only the mutual
 nearest neighbours, so a node whose best match is a look-alike still contributes its true
@@ -25,7 +28,7 @@ similarity) among all node pairs that the transform puts together and whose simi
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Sequence
 
 import numpy as np
@@ -38,6 +41,7 @@ from sgalign_server.matching.box_registration import (
 from sgalign_server.matching.metrics import alignment_score
 from sgalign_server.matching.registration import Registration, RegistrationConfig, register_matches
 from sgalign_server.matching.similarity import Match, top_k_matches
+from sgalign_server.matching.verdict import VerdictModel, verdict_features
 
 
 @dataclass(frozen=True)
@@ -71,6 +75,10 @@ class VerifyConfig:
     weak_verified: int = 4
     unseen_margin: float = 0.3
     max_unseen_share: float = 1.0
+    # A learned verdict (matching/verdict.py) in place of min_evidence and the two checks' shares:
+    # min_verified and min_alignment_score still apply; it needs the embeddings (without them the
+    # rules above decide).
+    verdict: VerdictModel | None = None
 
 
 #: The verification a merge link needs (``MergeConfig.verify``): more evidence, and both checks.
@@ -224,6 +232,11 @@ def verify_pair(source: Fragment, reference: Fragment, sim: np.ndarray, config: 
     verified = tuple(verified_assignment(np.asarray(reg.T), src, ref, sim, reg_cfg.inlier_threshold,
                                          config.min_similarity))
     evidence = float(sum(distinct[m.source, m.reference] for m in verified))
+    if config.verdict is not None and src_embeddings is not None:
+        v = Verification(cands, verified, reg, score, evidence, False)
+        x, overlay = verdict_measurements(v, source, reference, src, ref, sim,
+                                          alignment_score(ref_embeddings, src_embeddings), config)
+        return replace(v, overlaps=len(verified) >= config.min_verified and config.verdict.accepts(x), overlay=overlay)
     overlaps = (len(verified) >= config.min_verified and evidence >= config.min_evidence
                 and not gate < config.min_alignment_score)  # NaN score (no embeddings): geometry decides
     overlay = (0, 0)
@@ -237,6 +250,31 @@ def verify_pair(source: Fragment, reference: Fragment, sim: np.ndarray, config: 
                                                  unseen_boxes(np.linalg.inv(T), ref, src, config.unseen_margin)))
         overlaps = unseen < config.max_unseen_share * max(inside, 1)
     return Verification(cands, verified, reg, score, evidence, overlaps, overlay)
+
+
+def verdict_measurements(v: Verification, source: Fragment, reference: Fragment, src: NodeGeometry,
+                         ref: NodeGeometry, sim: np.ndarray, reverse_score: float,
+                         config: VerifyConfig = VerifyConfig()) -> tuple[np.ndarray, tuple[int, int]]:
+    """The learned verdict's features of a verification ``v`` with a registration (both checks
+    measured under its transform, whatever ``v``'s verdict), and the overlay (alike, conflicting);
+    ``reverse_score`` is the alignment score from ``reference`` to ``source``."""
+    reg = v.registration
+    if reg is None:
+        raise ValueError("verdict_measurements: the verification has no registration")
+    T = np.asarray(reg.T)
+    overlay = overlay_conflicts(T, src, ref, sim, [n.label for n in source.nodes], [n.label for n in reference.nodes],
+                                config)
+    inside, unseen = (a + b for a, b in zip(unseen_boxes(T, src, ref, config.unseen_margin),
+                                             unseen_boxes(np.linalg.inv(T), ref, src, config.unseen_margin)))
+    with_points = sum(1 for m in v.verified if src.points[m.source] is not None and len(src.points[m.source])
+                      and ref.points[m.reference] is not None and len(ref.points[m.reference]))
+    x = verdict_features(verified_similarities=[m.similarity for m in v.verified], evidence=v.evidence,
+                         scores=(v.alignment_score, reverse_score), overlay=overlay, inside=inside, unseen=unseen,
+                         registration_confidence=reg.confidence, registration_rmse=reg.rmse,
+                         inliers=len(reg.inliers), candidates=len(v.candidates),
+                         placed=(int(src.placed.sum()), int(ref.placed.sum())),
+                         points_share=with_points / max(len(v.verified), 1))
+    return x, overlay
 
 
 def unseen_boxes(T: np.ndarray, src: NodeGeometry, ref: NodeGeometry, margin: float) -> tuple[int, int]:

@@ -1,0 +1,176 @@
+"""A learned merge verdict: logistic regression on what a verification measured (numpy, scipy).
+
+The hand-set merge verdict (:data:`~sgalign_server.matching.verify.MERGE_VERIFY`: enough verified
+matches, enough distinctive evidence, few overlay conflicts, little unseen space) weighs its
+measurements by thresholds chosen one at a time. :class:`VerdictModel` weighs the same
+measurements, and a few more (the registration's confidence and residual, how alike the verified
+matches are, how much of the smaller fragment they cover), jointly: the probability that the
+transform is right (RMSE of the shared objects' centres < 0.2 m, ``evaluate``'s registration
+success), fitted on verified fragment pairs of merge scenarios cut from training scans and on
+pairs of fragments of different places (``sgalign-server fit-verdict``). It is stored in the
+encoder checkpoint's meta (key ``merge_verdict``), since the similarities it reads depend on the
+embedding, and records the model version it was fitted with.
+
+A pair is linked when the probability reaches the model's ``threshold`` (chosen on the merge
+scenarios of ScanNet layouts validation scans) and at least ``VerifyConfig.min_verified`` matches
+were verified.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Mapping, Sequence
+
+import numpy as np
+
+#: The measurements, in order; the model reads them, the share of verified matches with points on
+#: both sides (``points_share``: 0 for box-only maps such as ScanNet layouts, 1 where every object
+#: has a point cloud), and each measurement times that share (:data:`FEATURES`), so the weights
+#: can differ between fragments registered on boxes alone and those refined on points.
+MEASUREMENTS = (
+    "log1p_verified",  # log(1 + verified matches)
+    "evidence",  # their summed dual-softmax weight (look-alikes count fractionally)
+    "score_max",  # the larger alignment score of the two directions
+    "score_min",  # the smaller one
+    "similarity_mean",  # mean similarity of the verified matches
+    "similarity_min",  # their smallest similarity
+    "conflict_share",  # overlay conflicts / overlapping source boxes (0 when none overlap)
+    "log1p_alike",  # log(1 + source boxes laid onto an alike reference box)
+    "log1p_conflicts",  # log(1 + source boxes laid only onto unlike ones)
+    "unseen_share",  # boxes put inside the other's extent onto nothing / those put inside (both ways)
+    "log1p_inside",  # log(1 + boxes put inside the other's extent, both ways)
+    "registration_confidence",  # Registration.confidence
+    "registration_rmse",  # metres
+    "log1p_inliers",  # log(1 + the registration's inlier candidates)
+    "verified_share",  # verified matches / placed nodes of the smaller fragment
+    "evidence_per_match",  # evidence / verified matches
+    "log1p_candidates",  # log(1 + candidate matches tried)
+)
+FEATURES = MEASUREMENTS + ("points_share",) + tuple(f"{m}*points_share" for m in MEASUREMENTS)
+
+FORMAT = 1
+
+
+def verdict_features(*, verified_similarities: Sequence[float], evidence: float, scores: tuple[float, float],
+                     overlay: tuple[int, int], inside: int, unseen: int, registration_confidence: float,
+                     registration_rmse: float, inliers: int, candidates: int, placed: tuple[int, int],
+                     points_share: float) -> np.ndarray:
+    """float64 (len(FEATURES),): the features of one verification, in :data:`FEATURES` order."""
+    sims = np.asarray(verified_similarities, dtype=np.float64)
+    n = len(sims)
+    alike, conflicts = overlay
+    overlapping = alike + conflicts
+    m = np.array([
+        math.log1p(n), evidence, max(scores), min(scores),
+        float(sims.mean()) if n else 0.0, float(sims.min()) if n else 0.0,
+        conflicts / overlapping if overlapping else 0.0, math.log1p(alike), math.log1p(conflicts),
+        unseen / max(inside, 1), math.log1p(inside),
+        registration_confidence, registration_rmse, math.log1p(inliers),
+        n / max(min(placed), 1), evidence / max(n, 1), math.log1p(candidates),
+    ], dtype=np.float64)
+    return np.concatenate([m, [points_share], m * points_share])
+
+
+@dataclass(frozen=True)
+class VerdictModel:
+    """Standardised-feature logistic regression: ``p = sigmoid(w . (x - mean) / scale + bias)``."""
+
+    mean: tuple[float, ...]
+    scale: tuple[float, ...]
+    weights: tuple[float, ...]
+    bias: float
+    threshold: float
+    model_version: str = ""  # the encoder version whose embeddings it was fitted on
+    features: tuple[str, ...] = FEATURES
+
+    def __post_init__(self) -> None:
+        if self.features != FEATURES:
+            raise ValueError(f"merge verdict: features {list(self.features)} are not this code's {list(FEATURES)}")
+        if not (len(self.mean) == len(self.scale) == len(self.weights) == len(FEATURES)):
+            raise ValueError(f"merge verdict: expected {len(FEATURES)} means, scales and weights")
+        if not 0.0 < self.threshold < 1.0:
+            raise ValueError(f"merge verdict: threshold must lie in (0, 1), got {self.threshold}")
+
+    def probability(self, x: np.ndarray) -> np.ndarray:
+        """The probability that the transform is right, per row of ``x`` (..., len(FEATURES))."""
+        z = (np.asarray(x, dtype=np.float64) - np.asarray(self.mean)) / np.asarray(self.scale)
+        return 1.0 / (1.0 + np.exp(-(z @ np.asarray(self.weights) + self.bias)))
+
+    def accepts(self, x: np.ndarray) -> bool:
+        return bool(self.probability(x) >= self.threshold)
+
+    def with_threshold(self, threshold: float) -> "VerdictModel":
+        return VerdictModel(self.mean, self.scale, self.weights, self.bias, float(threshold), self.model_version)
+
+    def to_dict(self) -> dict:
+        return {"format": FORMAT, "features": list(self.features), "mean": list(self.mean), "scale": list(self.scale),
+                "weights": list(self.weights), "bias": self.bias, "threshold": self.threshold,
+                "model_version": self.model_version}
+
+    @classmethod
+    def from_dict(cls, d: Mapping) -> "VerdictModel":
+        if d.get("format") != FORMAT:
+            raise ValueError(f"merge verdict: format {d.get('format')!r}, this code reads {FORMAT}")
+        return cls(tuple(map(float, d["mean"])), tuple(map(float, d["scale"])), tuple(map(float, d["weights"])),
+                   float(d["bias"]), float(d["threshold"]), str(d.get("model_version", "")), tuple(d["features"]))
+
+
+def fit_verdict(X: np.ndarray, y: np.ndarray, *, l2: float = 1e-2, threshold: float = 0.5,
+                model_version: str = "") -> VerdictModel:
+    """Fit on features ``X`` (n, len(FEATURES)) and labels ``y`` (n,) in {0, 1}: L2-regularised
+    (``l2`` times the squared weights, bias free) mean log loss, minimised by scipy's L-BFGS-B.
+    Deterministic for the same data."""
+    from scipy.optimize import minimize
+
+    X, y = np.asarray(X, dtype=np.float64), np.asarray(y, dtype=np.float64)
+    if X.ndim != 2 or X.shape[1] != len(FEATURES) or len(X) != len(y):
+        raise ValueError(f"fit_verdict: X must be (n, {len(FEATURES)}) with one label per row; got {X.shape}, {y.shape}")
+    if not (0 < y.sum() < len(y)):
+        raise ValueError("fit_verdict: needs both right and wrong transforms among the examples")
+    mean, scale = X.mean(axis=0), X.std(axis=0)
+    scale = np.where(scale > 1e-9, scale, 1.0)
+    Z = (X - mean) / scale
+    n, d = Z.shape
+
+    def loss(theta: np.ndarray) -> tuple[float, np.ndarray]:
+        w, b = theta[:d], theta[d]
+        z = Z @ w + b
+        # log(1 + e^z) - y z, stably
+        value = float(np.mean(np.logaddexp(0.0, z) - y * z) + l2 * w @ w)
+        p = 1.0 / (1.0 + np.exp(-z))
+        grad = np.concatenate([Z.T @ (p - y) / n + 2 * l2 * w, [np.mean(p - y)]])
+        return value, grad
+
+    res = minimize(loss, np.zeros(d + 1), jac=True, method="L-BFGS-B", options={"maxiter": 1000, "gtol": 1e-10})
+    if not res.success:
+        raise RuntimeError(f"fit_verdict: the optimiser did not converge ({res.message})")
+    w = res.x
+    return VerdictModel(tuple(map(float, mean)), tuple(map(float, scale)), tuple(map(float, w[:d])), float(w[d]),
+                        float(threshold), model_version)
+
+
+#: The L2 weights :func:`choose_l2` tries.
+L2_GRID = (1e-2, 1e-3, 1e-4, 1e-5, 1e-6)
+
+
+def choose_l2(X: np.ndarray, y: np.ndarray, groups: np.ndarray, grid: Sequence[float] = L2_GRID,
+              folds: int = 5) -> tuple[float, dict[float, float]]:
+    """The L2 weight of ``grid`` with the lowest mean held-out log loss over ``folds`` folds of
+    the examples, split by group (``groups`` (n,) ints: the scenario of each example, so pairs of
+    one scenario are never on both sides); and the loss per weight."""
+    groups = np.asarray(groups)
+    fold_of = np.unique(groups, return_inverse=True)[1] % folds
+    losses = {}
+    for l2 in grid:
+        ll = []
+        for k in range(folds):
+            held = fold_of == k
+            y_train = np.asarray(y)[~held]
+            if not held.any() or not (0 < y_train.sum() < len(y_train)):
+                continue
+            p = np.clip(fit_verdict(X[~held], y_train, l2=l2).probability(X[held]), 1e-12, 1 - 1e-12)
+            yh = np.asarray(y)[held]
+            ll.append(float(-np.mean(yh * np.log(p) + (1 - yh) * np.log1p(-p))))
+        losses[l2] = float(np.mean(ll)) if ll else float("inf")
+    return min(grid, key=lambda l2: (losses[l2], -l2)), losses
