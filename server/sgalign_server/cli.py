@@ -17,6 +17,7 @@ COMMAND_MODULES: list[str] = [
     "sgalign_server.commands.evaluate",
     "sgalign_server.commands.train",
     "sgalign_server.commands.calibrate",
+    "sgalign_server.commands.fit_verdict",
     "sgalign_server.commands.bench",
     "sgalign_server.commands.token",
     "sgalign_server.commands.backup",

@@ -36,3 +36,22 @@ def calibrated_threshold(encoder: FragmentEncoder) -> float | None:
     meta = getattr(encoder, "meta", None) or {}
     value = getattr(encoder, "overlap_threshold", None) or meta.get("overlap_threshold")
     return float(value) if value is not None else None
+
+
+def merge_verdict(encoder: FragmentEncoder):  # -> sgalign_server.matching.verdict.VerdictModel | None
+    """The learned merge verdict fitted for ``encoder`` (``sgalign-server fit-verdict`` writes it
+    into the checkpoint's meta), or None when it carries none. One fitted on another model version
+    (the checkpoint's weights replaced since) is not used."""
+    from sgalign_server.matching.verdict import VerdictModel
+
+    d = (getattr(encoder, "meta", None) or {}).get("merge_verdict")
+    if not d:
+        return None
+    model = VerdictModel.from_dict(d)
+    if model.model_version and model.model_version != encoder.version:
+        import logging
+
+        logging.getLogger(__name__).warning("the merge verdict in the checkpoint was fitted for model %s, not %s: "
+                                            "using the evidence verdict", model.model_version, encoder.version)
+        return None
+    return model

@@ -76,6 +76,7 @@ class EvalOptions:
     split: str = "validation"  # scannet-layouts scans: train, validation, test or all
     task: str = "match"
     points: int | None = None  # P points per object fed to the PointNet (default: the model's, 512)
+    merge_verdict: str = "model"  # merge task: "model" (the model's learned verdict when it has one) or "evidence"
 
 
 @dataclass

@@ -32,7 +32,7 @@ from sgalign_client.fragment import Fragment
 from sgalign_client.geometry import invert, rotation_error_deg
 from sgalign_client.modalities import parse_modalities
 from sgalign_server.data.scenarios import Scenario, cut_scenario
-from sgalign_server.encoding import FragmentEncoder
+from sgalign_server.encoding import FragmentEncoder, merge_verdict
 from sgalign_server.matching.global_map import MapState, MergeConfig
 
 MERGE_DATASETS = ("synthetic", "scannet-layouts", "scannet-points")
@@ -298,11 +298,15 @@ def run_merge_evaluation(opts, command: str = "") -> dict:
     scenarios = make_scenarios(scans, opts.n_pairs, opts.seed, letters, opts.dataset, opts.transform)
     mode = "se3" if opts.transform == "so3" else "yaw"
     base = MergeConfig()
-    config = replace(base, verify=replace(base.verify, registration=replace(base.verify.registration, mode=mode,
-                                                                            seed=opts.seed)))
+    if opts.merge_verdict not in ("model", "evidence"):
+        raise ValueError(f"--merge-verdict: {opts.merge_verdict!r}; choose model or evidence")
+    verdict = merge_verdict(encoder) if opts.merge_verdict == "model" else None
+    config = replace(base, verify=replace(base.verify, verdict=verdict,
+                                          registration=replace(base.verify.registration, mode=mode, seed=opts.seed)))
     result = evaluate_scenarios(scenarios, encoder, config)
     result["reachable_recall"] = reachable_recall(scenarios, scans)
     head = {"dataset": opts.dataset, "task": "merge", "modalities": "".join(sorted(letters, key="PMSTR".index)),
             "model": {"name": encoder.name, "version": encoder.version}, "seed": opts.seed,
+            "merge_verdict": f"learned (threshold {verdict.threshold})" if verdict else "evidence",
             "transform": opts.transform, "scans": len(scans), "command": command}
     return {**head, **result, "seconds": round(time.perf_counter() - t0, 3)}

@@ -3,11 +3,13 @@
 from __future__ import annotations
 
 import dataclasses
+import logging
 
 import numpy as np
 import pytest
 
 from sgalign_client.geometry import transform_fragment, yaw_transform
+from sgalign_server.encoding import merge_verdict
 from sgalign_server.matching.similarity import cosine_similarity
 from sgalign_server.matching.verdict import (
     FEATURES, MEASUREMENTS, VerdictModel, choose_l2, fit_verdict, verdict_features,
@@ -118,3 +120,17 @@ def test_verify_pair_with_a_learned_verdict_decides_by_its_probability():
     assert not verify_pair(src, ref, sim, strict, src_embeddings=es, ref_embeddings=er).overlaps
     too_few = dataclasses.replace(MERGE_VERIFY, verdict=model, min_verified=8)  # min_verified still applies
     assert not verify_pair(src, ref, sim, too_few, src_embeddings=es, ref_embeddings=er).overlaps
+
+
+class _Encoder:
+    def __init__(self, version: str, meta: dict):
+        self.version, self.meta = version, meta
+
+
+def test_merge_verdict_is_read_from_the_checkpoint_meta_for_its_model_version_only(caplog):
+    model = fit_verdict(*examples(), threshold=0.3, model_version="abc")
+    assert merge_verdict(_Encoder("abc", {"merge_verdict": model.to_dict()})) == model
+    assert merge_verdict(_Encoder("abc", {})) is None
+    with caplog.at_level(logging.WARNING):
+        assert merge_verdict(_Encoder("other", {"merge_verdict": model.to_dict()})) is None
+    assert "fitted for model abc" in caplog.text

@@ -40,6 +40,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--task", default="match", choices=("match", "merge"),
                    help="match: source/reference pairs; merge: multi-robot scenarios of 3-5 fragments per scan "
                         "(--pairs = scenarios)")
+    p.add_argument("--merge-verdict", default="model", choices=("model", "evidence"),
+                   help="merge task: the model's learned merge verdict (`sgalign-server fit-verdict`; the "
+                        "evidence rules for a model without one) or the evidence rules (default %(default)s)")
     p.add_argument("--json", type=Path, help="write the results here")
     p.set_defaults(func=run)
 
@@ -58,6 +61,8 @@ def _command_line(args: argparse.Namespace) -> str:
         parts += ["--threshold", str(args.threshold)]
     if args.points is not None:
         parts += ["--points", str(args.points)]
+    if args.task == "merge":
+        parts += ["--merge-verdict", args.merge_verdict]
     return shlex.join(parts)
 
 
@@ -114,7 +119,8 @@ def print_merge_table(result: dict) -> None:
     table.add_column("metric")
     table.add_column("value", justify="right")
     mixed = result["mixed_map"]
-    rows = [("modalities", result["modalities"]), ("fragments", result["fragments"]),
+    rows = [("modalities", result["modalities"]), ("merge verdict", result.get("merge_verdict", "-")),
+            ("fragments", result["fragments"]),
             ("merge precision / recall", f"{_fmt(result['merge_precision'], 3)} / {_fmt(result['merge_recall'], 3)}"),
             ("recall linking the pairs of >= 3 shared objects",
              _fmt(result["reachable_recall"]["shared"], 3) if "reachable_recall" in result else "-"),
@@ -139,7 +145,7 @@ def run(args: argparse.Namespace) -> int:
                        text=tuple(args.text), n_pairs=args.pairs, seed=args.seed, transform=args.transform,
                        modalities=args.modalities, ref_modalities=args.ref_modalities, model=args.model,
                        threshold=args.threshold, split=args.split, task=args.task,
-                       points=args.points)
+                       points=args.points, merge_verdict=args.merge_verdict)
     result = run_evaluation(opts, command=_command_line(args))
     (print_merge_table if args.task == "merge" else print_table)(result)
     if args.json is not None:

@@ -10,6 +10,7 @@ from __future__ import annotations
 import logging
 import threading
 from concurrent import futures
+from dataclasses import replace
 from typing import Sequence
 
 import grpc
@@ -17,8 +18,10 @@ from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection
 
 from sgalign.v1 import map_service_pb2, map_service_pb2_grpc
-from sgalign_server.encoding import FragmentEncoder, calibrated_threshold
+from sgalign_server.encoding import FragmentEncoder, calibrated_threshold, merge_verdict
 from sgalign_server.maps import Maps, MapsConfig
+from sgalign_server.matching.global_map import MergeConfig
+from sgalign_server.matching.verify import MERGE_VERIFY
 from sgalign_server.process_tuning import one_blas_thread
 from sgalign_server.service.servicer import MapServicer, ServiceLimits
 from sgalign_server.service.settings import Settings
@@ -57,6 +60,14 @@ def overlap_threshold_of(encoder: FragmentEncoder, configured: float | None) -> 
         return float(configured)
     value = calibrated_threshold(encoder)
     return value if value is not None else DEFAULT_OVERLAP_THRESHOLD
+
+
+def merge_config_of(encoder: FragmentEncoder) -> MergeConfig:
+    """The merge configuration: the learned merge verdict fitted for ``encoder`` when its
+    checkpoint carries one (``sgalign-server fit-verdict``), else the evidence rules."""
+    verdict = merge_verdict(encoder)
+    log.info("merge verdict: %s", f"learned (threshold {verdict.threshold})" if verdict else "evidence rules")
+    return MergeConfig(verify=replace(MERGE_VERIFY, verdict=verdict))
 
 
 def check_model_versions(store, encoder: FragmentEncoder) -> None:  # noqa: ANN001 - a store.Store
@@ -177,7 +188,8 @@ def _create_server(settings: Settings, encoder: FragmentEncoder,
         store.close()
         raise
     maps = Maps(store, index, encoder, MapsConfig(overlap_threshold=overlap_threshold_of(encoder, settings.overlap_threshold),
-                                                  max_top_k=settings.request_limits.max_top_k))
+                                                  max_top_k=settings.request_limits.max_top_k,
+                                                  merge=merge_config_of(encoder)))
     if settings.merge_process:  # the merge state in a child process on the same database
         from sgalign_server.merge_process import ProcessMerger
 

@@ -1,0 +1,95 @@
+"""``sgalign-server fit-verdict``: fit the learned merge verdict of an encoder checkpoint.
+
+Examples from merge scenarios of ScanNet layouts train scans and synthetic rooms; the threshold
+chosen on ScanNet layouts validation scenarios (see sgalign_server.fit_verdict). The verdict is
+written into the checkpoint's meta (key merge_verdict; the weights and the model version are
+unchanged) and into the summary JSON beside it; the server and ``evaluate --task merge`` use it by
+default for that model.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shlex
+import sys
+import time
+from pathlib import Path
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("fit-verdict", help="fit an encoder's learned merge verdict (merge scenarios of train scans)",
+                       description=__doc__.split("\n\n")[1])
+    p.add_argument("--model", type=Path, required=True, help="the weights file (its meta is rewritten in place)")
+    p.add_argument("--scenarios", type=int, default=400, help="ScanNet layouts train-scan scenarios (default %(default)s)")
+    p.add_argument("--synthetic", type=int, default=200, help="synthetic scenarios (default %(default)s)")
+    p.add_argument("--validation", type=int, default=50,
+                   help="ScanNet layouts validation scenarios for the threshold (default %(default)s)")
+    p.add_argument("--data", type=Path, help="the ScanNet layouts folder (default: under ../shared/data or $SGALIGN_DATA)")
+    p.add_argument("--seed", type=int, default=11, help="scenario seed of the examples (default %(default)s; "
+                                                        "evaluate's scenarios use seed 0)")
+    p.add_argument("--min-precision", type=float, default=0.98, help="merge precision the threshold must keep "
+                                                                    "on validation (default %(default)s)")
+    p.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1),
+                   help="processes collecting examples (default %(default)s)")
+    p.add_argument("--dry-run", action="store_true", help="print the verdict, write nothing")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from sgalign_server.commands.train import HASH_SEED
+
+    if os.environ.get("PYTHONHASHSEED") != HASH_SEED:  # the derived referrals follow the hash seed (train.py)
+        env = dict(os.environ, PYTHONHASHSEED=HASH_SEED)
+        os.execve(sys.executable, [sys.executable, "-m", "sgalign_server.cli", *sys.argv[1:]], env)
+    from sgalign_server import evaluate as E
+    from sgalign_server import fit_verdict as F
+    from sgalign_server.matching.verdict import choose_l2, fit_verdict
+    from sgalign_server.model.checkpoint import update_meta
+
+    if not args.model.exists():
+        raise FileNotFoundError(f"--model: {args.model} does not exist")
+    for name in ("scenarios", "synthetic", "validation", "workers"):
+        if getattr(args, name) < (1 if name in ("validation", "workers") else 0):
+            raise ValueError(f"--{name}: must be positive, got {getattr(args, name)}")
+    command = (f"PYTHONHASHSEED={HASH_SEED} sgalign-server fit-verdict --model {shlex.quote(str(args.model))} "
+               f"--scenarios {args.scenarios} --synthetic {args.synthetic} --validation {args.validation} "
+               f"--seed {args.seed} --min-precision {args.min_precision}"
+               + (f" --data {shlex.quote(str(args.data))}" if args.data else ""))
+    t0 = time.perf_counter()
+    encoder = E.load_matcher(str(args.model))
+    sources = [(d, s, n) for d, s, n in (("scannet-layouts", "train", args.scenarios), ("synthetic", "all", args.synthetic))
+               if n]
+    if not sources:
+        raise ValueError("--scenarios and --synthetic are both 0: no examples")
+    print(f"collecting examples ({', '.join(f'{n} {d} scenarios' for d, _, n in sources)}, seed {args.seed}, "
+          f"{args.workers} worker(s))", flush=True)
+    ex = F.collect(sources, args.seed, str(args.model), args.workers, progress=lambda m: print(m, flush=True),
+                   data=args.data)
+    l2, losses = choose_l2(ex.X, ex.y, ex.groups)
+    model = fit_verdict(ex.X, ex.y, l2=l2, model_version=encoder.version)
+    print(f"fitted on {len(ex.y)} registered pairs ({int(ex.y.sum())} right transforms), L2 weight {l2:g} by 5-fold "
+          f"cross-validation over scenarios (held-out log loss "
+          f"{', '.join(f'{k:g}: {v:.4f}' for k, v in losses.items())}); choosing the threshold on "
+          f"{args.validation} validation scenarios", flush=True)
+    val = F.merge_scenarios("scannet-layouts", "validation", args.validation, 0, args.data)
+    threshold, table = F.choose_threshold(model, val, encoder, 0, args.min_precision,
+                                          progress=lambda m: print(m, flush=True))
+    model = model.with_threshold(threshold)
+    counts = {" / ".join(k) if isinstance(k, tuple) else k: v for k, v in sorted(ex.counts.items(), key=str)}
+    record = {**model.to_dict(), "examples": counts, "l2": l2, "cross_validation_log_loss": {str(k): v for k, v in losses.items()},
+              "validation": table, "command": command,
+              "seconds": round(time.perf_counter() - t0, 1)}
+    print(f"threshold {threshold} ({time.perf_counter() - t0:.0f} s)")
+    if args.dry_run:
+        print(json.dumps(record, indent=2))
+        return 0
+    update_meta(args.model, {"merge_verdict": record})
+    summary = args.model.with_suffix(".json")
+    if summary.exists():
+        data = json.loads(summary.read_text())
+        data["merge_verdict"] = record
+        summary.write_text(json.dumps(data, indent=2, sort_keys=True))
+    print(f"wrote the merge verdict into {args.model}" + (f" and {summary}" if summary.exists() else ""))
+    return 0

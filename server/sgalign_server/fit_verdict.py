@@ -1,0 +1,214 @@
+"""``sgalign-server fit-verdict``: fit the learned merge verdict (matching/verdict.py) for an encoder.
+
+Examples: merge scenarios (:func:`sgalign_server.evaluate_merge.make_scenarios`) cut from the
+ScanNet layouts *train* split (never validation or test scans) and from synthetic rooms of another
+seed than ``evaluate``'s. Every pair of fragments of one scenario, and each fragment against one
+fragment of each of three other places, is verified with the merge's verification; every pair the
+registration puts into one frame is an example, labelled right when the transform is right (RMSE of
+the shared objects' centres < 0.2 m; fragments of different places are never right). The L2 weight of the logistic regression is
+chosen by 5-fold cross-validation over the training scenarios (:func:`~sgalign_server.matching.verdict.choose_l2`).
+
+The decision threshold is chosen on the merge scenarios of ScanNet layouts validation scans: among
+:data:`THRESHOLDS`, the one with the highest pairwise merge recall whose precision is at least
+``min_precision`` and whose mixed map of distinct places has no false merge (the highest precision
+when none qualifies). The test split is not looked at.
+"""
+
+from __future__ import annotations
+
+import time
+from collections import Counter
+from dataclasses import dataclass, replace
+from itertools import combinations
+from typing import Callable, Sequence
+
+import numpy as np
+
+from sgalign_client.geometry import invert
+from sgalign_server.data.scenarios import Scenario
+from sgalign_server.encoding import FragmentEncoder
+from sgalign_server.matching.box_registration import node_geometry
+from sgalign_server.matching.global_map import MergeConfig
+from sgalign_server.matching.metrics import alignment_score, registration_error
+from sgalign_server.matching.similarity import cosine_similarity
+from sgalign_server.matching.verdict import VerdictModel, fit_verdict
+from sgalign_server.matching.verify import MERGE_VERIFY, VerifyConfig, verdict_measurements, verify_pair
+
+THRESHOLDS = (0.05, 0.1, 0.15, 0.2, 0.25, 0.3, 0.35, 0.4, 0.5, 0.6)
+#: Other places each scenario's fragments are verified against (negatives).
+CROSS_PLACES = 3
+
+
+@dataclass(frozen=True)
+class Examples:
+    X: np.ndarray  # float64 (n, len(FEATURES))
+    y: np.ndarray  # float64 (n,) 1 = right transform
+    groups: np.ndarray  # int64 (n,) the scenario of each example (distinct across collect()'s sources)
+    counts: Counter  # ("same place" | "other place", "right" | "wrong") -> examples; "unregistered" pairs
+
+
+def measuring_config(config: VerifyConfig = MERGE_VERIFY, seed: int = 0) -> VerifyConfig:
+    """``config`` with every hand-set verdict knob off (the registration and candidates unchanged),
+    so every registered pair is measured."""
+    return replace(config, verdict=None, min_verified=0, min_evidence=0.0, max_conflict_share=1.0,
+                   max_unseen_share=1.0, registration=replace(config.registration, seed=seed))
+
+
+def pair_examples(scenarios: Sequence[Scenario], vectors: Callable[[int, int], np.ndarray],
+                  config: VerifyConfig, seed: int, which: Sequence[int] | None = None,
+                  progress: Callable[[int, int], None] | None = None) -> Examples:
+    """The examples of the scenarios ``which`` (default all); ``vectors(i, k)`` gives the node
+    embeddings of fragment ``k`` of scenario ``i``; ``progress(done, total)`` after each scenario."""
+    from sgalign_server.evaluate_merge import place_of
+
+    cfg = measuring_config(config, seed)
+    geometry: dict[tuple[int, int], object] = {}
+
+    def geom(i: int, k: int):  # noqa: ANN202
+        if (i, k) not in geometry:
+            geometry[(i, k)] = node_geometry(scenarios[i].fragments[k])
+        return geometry[(i, k)]
+
+    X, y, groups, counts = [], [], [], Counter()
+
+    def add(i: int, a: int, j: int, b: int) -> None:
+        fa, fb = scenarios[i].fragments[a], scenarios[j].fragments[b]
+        ga, gb = geom(i, a), geom(j, b)
+        va, vb = vectors(i, a), vectors(j, b)
+        sim = cosine_similarity(va, vb)
+        v = verify_pair(fa, fb, sim, cfg, src_embeddings=va, ref_embeddings=vb, src_geometry=ga, ref_geometry=gb)
+        if v.registration is None:
+            counts["unregistered"] += 1
+            return
+        x, _ = verdict_measurements(v, fa, fb, ga, gb, sim, alignment_score(vb, va), cfg)
+        right = False
+        if i == j:
+            rows = {n.id: r for r, n in enumerate(fa.nodes)}
+            shared = [rows[n.id] for n in fb.nodes if n.id in rows and ga.placed[rows[n.id]]]
+            if shared:
+                sc = scenarios[i]
+                truth = invert(sc.T_scan_from_fragment[b]) @ sc.T_scan_from_fragment[a]
+                right = registration_error(np.asarray(v.registration.T), truth, ga.centres[shared]).success
+        X.append(x)
+        y.append(float(right))
+        groups.append(i)
+        counts[("same place" if i == j else "other place", "right" if right else "wrong")] += 1
+
+    todo = list(range(len(scenarios)) if which is None else which)
+    for done, i in enumerate(todo, 1):
+        rng = np.random.default_rng([seed, i])
+        sc = scenarios[i]
+        for a, b in combinations(range(len(sc.fragments)), 2):
+            add(i, a, i, b)
+        for j in rng.choice(len(scenarios), min(CROSS_PLACES, len(scenarios)), replace=False):
+            j = int(j)
+            if place_of(scenarios[j].scan_id) == place_of(sc.scan_id):
+                continue
+            for a in range(len(sc.fragments)):
+                add(i, a, j, int(rng.integers(len(scenarios[j].fragments))))
+        if progress is not None:
+            progress(done, len(todo))
+    n = len(X)
+    return Examples(np.asarray(X, dtype=np.float64).reshape(n, -1), np.asarray(y), np.asarray(groups, dtype=np.int64),
+                    counts)
+
+
+def merge_scenarios(dataset: str, split: str, n: int, seed: int, data=None) -> list[Scenario]:  # noqa: ANN001 - a Path
+    from sgalign_client.modalities import parse_modalities
+    from sgalign_server import evaluate as E
+    from sgalign_server.evaluate_merge import _scans, make_scenarios
+
+    opts = E.EvalOptions(dataset=dataset, split=split, n_pairs=n, seed=seed, data=data if dataset != "synthetic" else None)
+    return make_scenarios(_scans(dataset, opts), n, seed, parse_modalities(E.DEFAULT_MODALITIES[dataset]), dataset)
+
+
+class _Vectors:
+    """Node embeddings of the scenarios' fragments, encoded once."""
+
+    def __init__(self, scenarios: Sequence[Scenario], encoder: FragmentEncoder):
+        self.scenarios, self.encoder, self.cache = scenarios, encoder, {}
+
+    def __call__(self, i: int, k: int) -> np.ndarray:
+        if (i, k) not in self.cache:
+            self.cache[(i, k)] = np.asarray(self.encoder.encode(self.scenarios[i].fragments[k]), dtype=np.float32)
+        return self.cache[(i, k)]
+
+
+def _examples_job(job: tuple) -> Examples:
+    """One worker's share: (dataset, split, n, seed, model, part, parts, data folder)."""
+    from sgalign_server import evaluate as E
+    from sgalign_server.process_tuning import keep_freed_memory, one_blas_thread
+
+    dataset, split, n, seed, model, part, parts, data = job
+    keep_freed_memory()
+    one_blas_thread()
+    scenarios = merge_scenarios(dataset, split, n, seed, data)
+    vectors = _Vectors(scenarios, E.load_matcher(model))
+    def report(done: int, total: int) -> None:
+        if done % 25 == 0 or done == total:
+            print(f"  {dataset} part {part + 1}/{parts}: {done}/{total} scenarios", flush=True)
+
+    return pair_examples(scenarios, vectors, MERGE_VERIFY, seed, which=range(part, len(scenarios), parts),
+                         progress=report)
+
+
+def collect(sources: Sequence[tuple[str, str, int]], seed: int, model: str, workers: int = 1,
+            progress: Callable[[str], None] = print, data=None) -> Examples:  # noqa: ANN001 - a Path
+    """The examples of every (dataset, split, scenarios) in ``sources``, in ``workers`` processes
+    (``data``: the layouts folder, default the shared data's)."""
+    jobs = [(d, s, n, seed, model, part, workers, data) for d, s, n in sources for part in range(workers)]
+    t0 = time.perf_counter()
+    if workers <= 1:
+        parts = []
+        for job in jobs:
+            parts.append(_examples_job(job))
+            progress(f"  {job[0]} {job[1]}: {len(parts[-1].y)} examples ({time.perf_counter() - t0:.0f} s)")
+    else:
+        import multiprocessing
+
+        with multiprocessing.get_context("spawn").Pool(workers) as pool:
+            parts = []
+            for job, ex in zip(jobs, pool.imap(_examples_job, jobs)):
+                parts.append(ex)
+                progress(f"  {job[0]} {job[1]} part {job[5] + 1}/{workers}: {len(ex.y)} examples "
+                         f"({time.perf_counter() - t0:.0f} s)")
+            pool.close()
+            pool.join()
+    counts = Counter()
+    for p in parts:
+        counts.update(p.counts)
+    source_of = [next(k for k, src in enumerate(sources) if src[:2] == job[:2]) for job in jobs]
+    offset = 1 + max(n for _, _, n in sources)  # scenario i of source k -> group k * offset + i
+    return Examples(np.concatenate([p.X for p in parts]), np.concatenate([p.y for p in parts]),
+                    np.concatenate([p.groups + k * offset for p, k in zip(parts, source_of)]), counts)
+
+
+def choose_threshold(model: VerdictModel, scenarios: Sequence[Scenario], encoder: FragmentEncoder, seed: int,
+                     min_precision: float = 0.98, thresholds: Sequence[float] = THRESHOLDS,
+                     progress: Callable[[str], None] = print) -> tuple[float, list[dict]]:
+    """The threshold by the merge figures of ``scenarios`` (see the module doc) and the table."""
+    from sgalign_server.evaluate_merge import evaluate_scenarios
+
+    cache: dict[int, np.ndarray] = {}
+
+    class Cached:  # the scenarios are encoded once for every threshold
+        name, version, dim = encoder.name, encoder.version, encoder.dim
+
+        def encode(self, fragment):  # noqa: ANN001, ANN202
+            if id(fragment) not in cache:
+                cache[id(fragment)] = encoder.encode(fragment)
+            return cache[id(fragment)]
+
+    base = MergeConfig()
+    verify = replace(base.verify, registration=replace(base.verify.registration, seed=seed))
+    table = []
+    for t in thresholds:
+        r = evaluate_scenarios(scenarios, Cached(), replace(base, verify=replace(verify, verdict=model.with_threshold(t))))
+        row = {"threshold": t, "precision": r["merge_precision"], "recall": r["merge_recall"],
+               "false_merges_mixed_map": r["mixed_map"]["false_merges_across_scans"]}
+        table.append(row)
+        progress(f"  threshold {t:.2f}: merge precision {row['precision']:.4f} recall {row['recall']:.4f}, "
+                 f"false merges in the mixed map {row['false_merges_mixed_map']}")
+    ok = [r for r in table if r["precision"] >= min_precision and r["false_merges_mixed_map"] == 0]
+    best = max(ok, key=lambda r: (r["recall"], r["threshold"])) if ok else max(table, key=lambda r: r["precision"])
+    return float(best["threshold"]), table

@@ -1,0 +1,71 @@
+"""`sgalign-server fit-verdict`: examples from train-scan scenarios, the threshold on validation
+scenarios, the verdict written into the checkpoint's meta (version unchanged) and used by
+`evaluate --task merge`; the examples' labels."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import numpy as np
+
+from sgalign_server.cli import main
+from sgalign_server.encoding import merge_verdict
+from sgalign_server.fit_verdict import _Vectors, merge_scenarios, pair_examples
+from sgalign_server.matching.baseline import BaselineEncoder
+from sgalign_server.matching.verdict import FEATURES
+from sgalign_server.matching.verify import MERGE_VERIFY
+from sgalign_server.model.encoder import load_encoder, shipped_weights_path
+
+from layout_files import write_layouts
+
+
+def test_examples_label_right_transforms_and_never_pairs_of_other_places():
+    scenarios = merge_scenarios("synthetic", "all", 4, 3)
+    seen = []
+    ex = pair_examples(scenarios, _Vectors(scenarios, BaselineEncoder()), MERGE_VERIFY, 3,
+                       progress=lambda done, total: seen.append((done, total)))
+    assert seen[-1] == (4, 4) and len(seen) == 4
+    assert ex.X.shape == (len(ex.y), len(FEATURES)) and np.isfinite(ex.X).all()
+    assert ex.counts[("same place", "right")] == int(ex.y.sum()) > 0
+    assert ex.counts[("other place", "right")] == 0 and ex.counts[("other place", "wrong")] > 0
+
+
+def test_fit_verdict_writes_the_verdict_and_evaluate_uses_it(tmp_path, capsys, monkeypatch):
+    monkeypatch.setenv("PYTHONHASHSEED", "0")  # else the command re-executes itself with it (as train does)
+    weights = tmp_path / "model.pt"
+    shutil.copy(shipped_weights_path(), weights)
+    before = load_encoder(weights)
+    layouts = tmp_path / "layouts"
+    write_layouts(layouts, n_scans=4, n_objects=20, first_scene=9900, scene_step=1, seed=1)  # 9900-9902 train, 9903 test
+    write_layouts(layouts, n_scans=2, n_objects=20, first_scene=9907, scene_step=10, seed=2)  # validation
+    assert main(["fit-verdict", "--model", str(weights), "--data", str(layouts), "--scenarios", "3", "--synthetic", "2",
+                 "--validation", "2", "--workers", "1"]) == 0
+    out = capsys.readouterr().out
+    assert "threshold 0." in out and "wrote the merge verdict" in out
+    after = load_encoder(weights)
+    assert after.version == before.version
+    verdict = merge_verdict(after)
+    assert verdict is not None and verdict.model_version == after.version
+    record = after.meta["merge_verdict"]
+    assert len(record["validation"]) >= 2 and "--scenarios 3" in record["command"]
+    assert record["examples"]["same place / right"] > 0
+
+    result = tmp_path / "merge.json"
+    assert main(["evaluate", "--task", "merge", "--dataset", "scannet-layouts", "--data", str(layouts), "--split",
+                 "validation", "--pairs", "2", "--model", str(weights), "--json", str(result)]) == 0
+    assert json.loads(result.read_text())["merge_verdict"] == f"learned (threshold {verdict.threshold})"
+    assert main(["evaluate", "--task", "merge", "--dataset", "scannet-layouts", "--data", str(layouts), "--split",
+                 "validation", "--pairs", "2", "--model", str(weights), "--merge-verdict", "evidence",
+                 "--json", str(result)]) == 0
+    assert json.loads(result.read_text())["merge_verdict"] == "evidence"
+
+
+def test_fit_verdict_refuses_bad_arguments(tmp_path, capsys, monkeypatch):
+    monkeypatch.setenv("PYTHONHASHSEED", "0")
+    assert main(["fit-verdict", "--model", str(tmp_path / "missing.pt")]) == 2
+    assert "does not exist" in capsys.readouterr().err
+    weights = tmp_path / "model.pt"
+    shutil.copy(shipped_weights_path(), weights)
+    assert main(["fit-verdict", "--model", str(weights), "--validation", "0"]) == 2
+    assert "--validation: must be positive" in capsys.readouterr().err
