@@ -62,6 +62,17 @@ def test_shipped_weights_load_by_default_with_their_version(encoder, record):
     assert WEIGHTS.stat().st_size < 16 * 2**20  # a few MB
 
 
+def test_shipped_weights_carry_a_merge_verdict_for_their_version_and_the_server_uses_it(encoder, record):
+    from sgalign_server.encoding import merge_verdict
+    from sgalign_server.service.app import merge_config_of
+
+    verdict = merge_verdict(encoder)
+    assert verdict is not None and verdict.model_version == encoder.version
+    assert record["merge_verdict"]["threshold"] == verdict.threshold
+    assert record["merge_verdict"]["command"].startswith("PYTHONHASHSEED=0 sgalign-server fit-verdict")
+    assert merge_config_of(encoder).verify.verdict == verdict
+
+
 @pytest.mark.parametrize("name", ["synthetic", "scannet-layouts"])
 def test_shipped_weights_reproduce_the_recorded_figures(figures, record, name):
     if name == "scannet-layouts":
