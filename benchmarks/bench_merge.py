@@ -6,9 +6,12 @@ to date; and at the end the full unified graph with fused geometry. Wall-clock l
 process's CPU time per upload are both reported (on a shared machine the wall clock includes time
 spent waiting for a core). Rooms are generated here (no
 real data): 50 rooms of 45 objects, each cut into 4 overlapping windows of 30 objects seen from
-their own random frame; baseline encoder.
+their own random frame; the non-learned baseline encoder by default, or ``--model shipped`` (the
+shipped SGAligner++ and, as the server, its learned merge verdict; ``--merge-verdict evidence``
+for the evidence rules).
 
-    .venv/bin/python benchmarks/bench_merge.py [--rooms 50] [--json out.json]
+    .venv/bin/python benchmarks/bench_merge.py [--rooms 50] [--model baseline|shipped]
+        [--merge-verdict model|evidence] [--json out.json]
 """
 
 from __future__ import annotations
@@ -22,7 +25,7 @@ import numpy as np
 from sgalign_client.fragment import Box, Edge, Fragment, Node
 from sgalign_client.geometry import transform_fragment, yaw_transform
 from sgalign_server.matching.baseline import BaselineEncoder
-from sgalign_server.matching.global_map import MapState
+from sgalign_server.matching.global_map import MapState, MergeConfig
 
 LABELS = ("chair", "table", "sofa", "lamp", "bed", "desk", "shelf", "plant", "cabinet", "monitor", "door", "window",
           "rug", "stool", "bin", "box", "tv", "sink", "toilet", "mirror")
@@ -60,12 +63,24 @@ def fragments(rooms: int, seed: int = 0) -> list[tuple[str, Fragment]]:
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--rooms", type=int, default=50)
+    ap.add_argument("--model", default="baseline", choices=("baseline", "shipped"))
+    ap.add_argument("--merge-verdict", default="model", choices=("model", "evidence"),
+                    help="with --model shipped: its learned merge verdict (as the server) or the evidence rules")
     ap.add_argument("--json")
     args = ap.parse_args()
     frags = fragments(args.rooms)
-    enc = BaselineEncoder()
+    config = MergeConfig()
+    if args.model == "shipped":
+        from sgalign_server.model.encoder import load_encoder
+        from sgalign_server.service.app import merge_config_of
+
+        enc = load_encoder()
+        if args.merge_verdict == "model":
+            config = merge_config_of(enc)
+    else:
+        enc = BaselineEncoder()
     vectors = [enc.encode(f) for _, f in frags]
-    state = MapState()
+    state = MapState(config)
     lat, cpu = [], []
     for (name, frag), vec in zip(frags, vectors):
         t0, c0 = time.perf_counter(), time.process_time()
@@ -83,7 +98,8 @@ def main() -> None:
         "p50_last50_ms": float(np.median(ms[-50:])), "unified_graph_s": fuse_s,
         # CPU time of this process per upload: what the merge costs, whatever else the machine runs
         "cpu_p50_ms": float(np.median(1000 * np.asarray(cpu))), "cpu_p99_ms": float(np.percentile(1000 * np.asarray(cpu), 99)),
-        "components": len(state.poses().anchors),
+        "components": len(state.poses().anchors), "model": args.model,
+        "merge_verdict": "learned" if config.verify.verdict is not None else "evidence",
     }
     print(json.dumps(result, indent=1))
     if args.json:

@@ -2,8 +2,8 @@
 
 ``sgalign-server evaluate --task merge`` reports what the map makes of the scenarios; this says
 why, pair by pair. For the same scenarios (same dataset, split, count and seed) it verifies every
-pair of fragments of one scan with the merge's verification (``MergeConfig().verify``, the checks
-computed as the merge does) and counts:
+pair of fragments of one scan with the merge's verification (``MergeConfig().verify`` with the
+model's learned verdict when it has one, the checks computed as the merge does) and counts:
 
 * by what the pair shares (fewer than 3 objects; 3 or more, one of them uncut in both fragments;
   ... uncut in one fragment only; ... all cut in both): how many got the right transform (RMSE of
@@ -16,7 +16,7 @@ computed as the merge does) and counts:
   three other scenarios): how many the verdict accepts.
 
     .venv/bin/python scripts/merge_pair_audit.py [--dataset scannet-layouts] [--split validation]
-        [--scenarios 50] [--seed 0] [--model shipped] [--json FILE]
+        [--scenarios 50] [--seed 0] [--model shipped] [--merge-verdict model|evidence] [--json FILE]
 """
 
 from __future__ import annotations
@@ -38,6 +38,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--scenarios", type=int, default=50)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--model", default="shipped")
+    ap.add_argument("--merge-verdict", default="model", choices=("model", "evidence"),
+                    help="the model's learned merge verdict (when it has one) or the evidence rules")
     ap.add_argument("--json", default="")
     args = ap.parse_args(argv)
 
@@ -45,6 +47,7 @@ def main(argv: list[str] | None = None) -> int:
     from sgalign_client.modalities import parse_modalities
     from sgalign_server import evaluate as E
     from sgalign_server.data.protocol import set_seed
+    from sgalign_server.encoding import merge_verdict
     from sgalign_server.evaluate_merge import _scans, make_scenarios, place_of, scan_box_sizes, uncut_in
     from sgalign_server.matching.box_registration import _MatchTerms, _score, node_geometry
     from sgalign_server.matching.global_map import MergeConfig
@@ -61,7 +64,8 @@ def main(argv: list[str] | None = None) -> int:
                                args.dataset)
     encoder = E.load_matcher(args.model)
     base = MergeConfig().verify
-    merge_cfg = replace(base, registration=replace(base.registration, seed=args.seed))
+    verdict = merge_verdict(encoder) if args.merge_verdict == "model" else None
+    merge_cfg = replace(base, verdict=verdict, registration=replace(base.registration, seed=args.seed))
     thr = merge_cfg.registration.inlier_threshold
     vectors = {(i, k): np.asarray(encoder.encode(f), dtype=np.float32)
                for i, sc in enumerate(scenarios) for k, f in enumerate(sc.fragments)}
@@ -123,7 +127,8 @@ def main(argv: list[str] | None = None) -> int:
                 cross["accepted" if v.overlaps else "refused"] += 1
 
     kinds = ("shares 1-2 objects", ">= 3, one uncut in both", ">= 3, one uncut in one", ">= 3, all cut in both")
-    print(f"{args.dataset} {args.split}, {len(scenarios)} scenarios, seed {args.seed}, model {encoder.version}: "
+    print(f"{args.dataset} {args.split}, {len(scenarios)} scenarios, seed {args.seed}, model {encoder.version}, "
+          f"verdict {'learned' if verdict else 'evidence'}: "
           "fragment pairs of one scan, by what they share")
     print(f"{'pair shares':<26} {'pairs':>6} {'right T':>8} {'wrong T':>8} {'none':>6} {'accepted right':>15} {'accepted wrong':>15}")
     out_rows = []
