@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from sgalign_client.fragment import Box, Fragment, Node
 from sgalign_client.geometry import invert, rotation_error_deg, transform_fragment, yaw_transform
@@ -65,7 +66,8 @@ def test_long_boxes_cut_on_both_ends_are_loose_along_their_length_only():
     exact, _, cert_exact = face_residuals(T[None, :3, :3], T[None, :3, 3], src, ref, m, long_slack=False)
     assert exact[0, 0] > 0.15 and res[0, 0] < 0.2  # the wall: 1 m off, slack 0.6 * (2.0 - 0.5) = 0.9
     assert res[0, 1] == exact[0, 1] == 0.0 and cert[0, 1] == 1.0  # the small cup is untouched
-    assert cert[0, 0] < 0.5 * cert_exact[0, 0]  # a loose agreement proves less
+    # a loose agreement proves less: the wall's long axis votes at exp(-0.9 / 0.4), its thin axis fully
+    assert cert[0, 0] == pytest.approx(0.5 * (1.0 + np.exp(-0.9 / 0.4))) and cert[0, 0] < cert_exact[0, 0] == 1.0
     across = yaw_transform(0.4, (1.0, 2.0, 0.0)) @ yaw_transform(0.0, (0.0, 0.5, 0.0))  # 0.5 m across the wall
     res_x, _, _ = face_residuals(across[None, :3, :3], across[None, :3, 3], src, ref, m)
     assert res_x[0, 0] > 0.4  # no slack across a wall's thickness

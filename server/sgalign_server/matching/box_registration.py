@@ -45,6 +45,11 @@ CROP_SCALE = 0.4
 LONG_SHARE = 0.6
 LONG_MIN = 0.5
 POLISH = True
+#: A box match's vote certainty per axis: the mean of the two horizontal axes' certainties (each
+#: discounting only that axis's half-size difference and long-axis slack) times the vertical one's,
+#: so the crop of a wall keeps half a vote for its thin axis, which a crop does not blur. False: one
+#: certainty from the summed differences and slacks of all three axes (the earlier score).
+PER_AXIS = True
 #: Spread (radians, weighted std) within which the inlier boxes' yaw differences are trusted.
 YAW_AGREEMENT = math.radians(2.0)
 #: ICP correspondence distances (metres), coarse to fine.
@@ -97,9 +102,11 @@ def face_residuals(R: np.ndarray, t: np.ndarray, src: NodeGeometry, ref: NodeGeo
 
     Returns (float64 (H, M) residual metres, float64 (H, M, 3) the per-axis offset, in the
     reference box's axes, that the chosen features leave between the mapped source centre and the
-    reference centre (the refit moves the target by it), float64 (H, M) certainty in (0, 1]:
-    ``exp(-sum |half-size differences| / CROP_SCALE)``, 1 for two boxes of one size; a face agreement
-    of boxes whose sizes differ a lot (walls, floors cropped on both sides) proves little).
+    reference centre (the refit moves the target by it), float64 (H, M) certainty in (0, 1]: with
+    ``g_k`` = |half-size difference| (+ the long-axis slack) along axis k,
+    ``(exp(-g_x / CROP_SCALE) + exp(-g_y / CROP_SCALE)) / 2 * exp(-g_z / CROP_SCALE)`` (:data:`PER_AXIS`;
+    else ``exp(-sum g_k / CROP_SCALE)``), 1 for two boxes of one size; a face agreement along an axis
+    where the sizes differ a lot (the long axis of walls, floors cropped on both sides) proves little).
     Matches without a box on either side use the centre distance (certainty 1).
     """
     return _MatchTerms(src, ref, matches).residuals(R, t, long_slack)
@@ -155,7 +162,7 @@ def _face_core(ch, sh, ang, tx, ty, tz, px, py, pz, qx, qy, qz, cr, sr, dyaw, hs
     c, si = np.abs(np.cos(phi)), np.abs(np.sin(phi))
     hs0, hs1 = hs[..., 0], hs[..., 1]
     half_mapped = (c * hs0 + si * hs1, si * hs0 + c * hs1, hs[..., 2])
-    scored, size_gap, slack_sum = [], 0.0, 0.0
+    scored, size_gap, slack_sum, axis_gaps = [], 0.0, 0.0, []
     for k in range(3):
         lk, hm, hr_k = local[k], half_mapped[k], hr[..., k]
         lo_gap = lk - hm + hr_k  # low faces' disagreement
@@ -165,13 +172,20 @@ def _face_core(ch, sh, ang, tx, ty, tz, px, py, pz, qx, qy, qz, cr, sr, dyaw, hs
         off = np.where(a_lo < a_c, lo_gap, lk)
         off = np.where(a_hi < np.minimum(a_c, a_lo), hi_gap, off)
         off = np.where(boxed, off, lk)
-        size_gap = size_gap + np.abs(hm - hr_k)
+        gap_k = np.abs(hm - hr_k)
+        size_gap = size_gap + gap_k
         if k < 2 and long_slack and LONG_SHARE > 0:  # long axes: a slack of LONG_SHARE * (extent - LONG_MIN)
             slack = np.where(boxed, LONG_SHARE * np.maximum(2.0 * np.maximum(hm, hr_k) - LONG_MIN, 0.0), 0.0)
             slack_sum = slack_sum + slack
+            gap_k = gap_k + slack
             off = np.sign(off) * np.maximum(np.abs(off) - slack, 0.0)
+        axis_gaps.append(gap_k)
         scored.append(off)
-    certainty = np.where(boxed, np.exp(-(size_gap + slack_sum) / CROP_SCALE), 1.0)
+    if PER_AXIS:
+        certainty = np.where(boxed, 0.5 * (np.exp(-axis_gaps[0] / CROP_SCALE) + np.exp(-axis_gaps[1] / CROP_SCALE))
+                             * np.exp(-axis_gaps[2] / CROP_SCALE), 1.0)
+    else:
+        certainty = np.where(boxed, np.exp(-(size_gap + slack_sum) / CROP_SCALE), 1.0)
     scored_arr = np.stack(scored, axis=-1) if offsets else None  # (all three have the output's shape)
     return np.sqrt(scored[0] ** 2 + scored[1] ** 2 + scored[2] ** 2), scored_arr, certainty
 
@@ -328,12 +342,19 @@ def _score_bounds(R: np.ndarray, t: np.ndarray, terms: _MatchTerms, mt: np.ndarr
     slack_max = LONG_SHARE * np.maximum(2.0 * big - LONG_MIN, 0.0) if LONG_SHARE > 0 else 0.0
     reach = np.where(boxed, math.sqrt(2.0) * (big + slack_max), 0.0) + _BOUND_SLACK  # (M,), with a rounding margin
     z_gap = np.where(boxed, np.abs(hs[:, 2] - hr[:, 2]), 0.0) + _BOUND_SLACK
-    gap_min = np.where(boxed, np.abs(hs[:, 2] - hr[:, 2]), 0.0)  # the smallest size gap + slack any yaw gives
+    z_min = np.where(boxed, np.abs(hs[:, 2] - hr[:, 2]), 0.0)  # the smallest size gap + slack any yaw gives
+    axis_min = []
     for k in range(2):
-        gap_min = gap_min + np.maximum(0.0, np.maximum(lo_h - hr[:, k], hr[:, k] - hi_h))
+        g = np.maximum(0.0, np.maximum(lo_h - hr[:, k], hr[:, k] - hi_h))
         if LONG_SHARE > 0:
-            gap_min = gap_min + LONG_SHARE * np.maximum(2.0 * np.maximum(lo_h, hr[:, k]) - LONG_MIN, 0.0)
-    wc = (w * np.where(boxed, np.exp(-gap_min / CROP_SCALE), 1.0)).astype(np.float32)
+            g = g + LONG_SHARE * np.maximum(2.0 * np.maximum(lo_h, hr[:, k]) - LONG_MIN, 0.0)
+        axis_min.append(g)
+    if PER_AXIS:
+        cert_max = (0.5 * (np.exp(-axis_min[0] / CROP_SCALE) + np.exp(-axis_min[1] / CROP_SCALE))
+                    * np.exp(-z_min / CROP_SCALE))
+    else:
+        cert_max = np.exp(-(z_min + axis_min[0] + axis_min[1]) / CROP_SCALE)
+    wc = (w * np.where(boxed, cert_max, 1.0)).astype(np.float32)
     # float32 (a bound, with margins far above its rounding): half the memory traffic
     f = np.float32
     ch, sh = R[:, 0, 0, None].astype(f), R[:, 1, 0, None].astype(f)
