@@ -47,10 +47,15 @@ def merge_verdict(encoder: FragmentEncoder):  # -> sgalign_server.matching.verdi
     d = (getattr(encoder, "meta", None) or {}).get("merge_verdict")
     if not d:
         return None
-    model = VerdictModel.from_dict(d)
-    if model.model_version and model.model_version != encoder.version:
-        import logging
+    import logging
 
+    try:
+        model = VerdictModel.from_dict(d)
+    except (ValueError, KeyError, TypeError) as e:  # fitted by another version of this code
+        logging.getLogger(__name__).warning("the merge verdict in the checkpoint cannot be used (%s): using the "
+                                            "evidence verdict; refit it with `sgalign-server fit-verdict`", e)
+        return None
+    if model.model_version and model.model_version != encoder.version:
         logging.getLogger(__name__).warning("the merge verdict in the checkpoint was fitted for model %s, not %s: "
                                             "using the evidence verdict", model.model_version, encoder.version)
         return None

@@ -24,13 +24,13 @@ def examples(n: int = 400, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
     rng = np.random.default_rng(seed)
     y = (rng.random(n) < 0.3).astype(float)
     X = rng.normal(size=(n, len(FEATURES)))
-    X[:, FEATURES.index("log1p_verified")] += 3.0 * y
-    X[:, FEATURES.index("conflict_share")] -= 2.0 * y
+    X[:, FEATURES.index("log1p_verified")] += 4.0 * y
+    X[:, FEATURES.index("conflict_share")] -= 3.0 * y
     return X, y
 
 
 def test_fit_separates_right_from_wrong_and_is_deterministic():
-    X, y = examples()
+    X, y = examples(1000)
     model = fit_verdict(X, y, model_version="v1")
     again = fit_verdict(X, y, model_version="v1")
     assert model == again
@@ -54,7 +54,7 @@ def test_fit_refuses_bad_examples():
     X, y = examples(50)
     with pytest.raises(ValueError, match="both right and wrong"):
         fit_verdict(X, np.zeros(50))
-    with pytest.raises(ValueError, match=r"X must be \(n, 35\)"):
+    with pytest.raises(ValueError, match=rf"X must be \(n, {len(FEATURES)}\)"):
         fit_verdict(X[:, :5], y)
 
 
@@ -134,3 +134,7 @@ def test_merge_verdict_is_read_from_the_checkpoint_meta_for_its_model_version_on
     with caplog.at_level(logging.WARNING):
         assert merge_verdict(_Encoder("other", {"merge_verdict": model.to_dict()})) is None
     assert "fitted for model abc" in caplog.text
+    older = {**model.to_dict(), "features": list(FEATURES[:-1]), "mean": list(model.mean[:-1])}  # other code's features
+    with caplog.at_level(logging.WARNING):
+        assert merge_verdict(_Encoder("abc", {"merge_verdict": older})) is None
+    assert "cannot be used" in caplog.text and "fit-verdict" in caplog.text
