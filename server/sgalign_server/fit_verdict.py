@@ -5,8 +5,9 @@ ScanNet layouts *train* split (never validation or test scans) and from syntheti
 seed than ``evaluate``'s. Every pair of fragments of one scenario, and each fragment against one
 fragment of each of three other places, is verified with the merge's verification; every pair the
 registration puts into one frame is an example, labelled right when the transform is right (RMSE of
-the shared objects' centres < 0.2 m; fragments of different places are never right). The L2 weight of the logistic regression is
-chosen by 5-fold cross-validation over the training scenarios (:func:`~sgalign_server.matching.verdict.choose_l2`).
+the shared objects' centres < 0.2 m; fragments of different places are never right). The L2
+weight of the logistic regression is chosen by 5-fold cross-validation over the training
+scenarios (:func:`~sgalign_server.matching.verdict.choose_l2`).
 
 The decision threshold is chosen on the merge scenarios of ScanNet layouts validation scans: among
 :data:`THRESHOLDS`, the one with the highest pairwise merge recall whose precision is at least
@@ -31,7 +32,7 @@ from sgalign_server.matching.box_registration import node_geometry
 from sgalign_server.matching.global_map import MergeConfig
 from sgalign_server.matching.metrics import alignment_score, registration_error
 from sgalign_server.matching.similarity import cosine_similarity
-from sgalign_server.matching.verdict import VerdictModel, fit_verdict
+from sgalign_server.matching.verdict import VerdictModel
 from sgalign_server.matching.verify import MERGE_VERIFY, VerifyConfig, verdict_measurements, verify_pair
 
 THRESHOLDS = (0.05, 0.1, 0.15, 0.2, 0.25, 0.3, 0.35, 0.4, 0.5, 0.6)
@@ -118,7 +119,8 @@ def merge_scenarios(dataset: str, split: str, n: int, seed: int, data=None) -> l
     from sgalign_server import evaluate as E
     from sgalign_server.evaluate_merge import _scans, make_scenarios
 
-    opts = E.EvalOptions(dataset=dataset, split=split, n_pairs=n, seed=seed, data=data if dataset != "synthetic" else None)
+    opts = E.EvalOptions(dataset=dataset, split=split, n_pairs=n, seed=seed,
+                         data=data if dataset != "synthetic" else None)
     return make_scenarios(_scans(dataset, opts), n, seed, parse_modalities(E.DEFAULT_MODALITIES[dataset]), dataset)
 
 
@@ -203,7 +205,8 @@ def choose_threshold(model: VerdictModel, scenarios: Sequence[Scenario], encoder
     verify = replace(base.verify, registration=replace(base.verify.registration, seed=seed))
     table = []
     for t in thresholds:
-        r = evaluate_scenarios(scenarios, Cached(), replace(base, verify=replace(verify, verdict=model.with_threshold(t))))
+        config = replace(base, verify=replace(verify, verdict=model.with_threshold(t)))
+        r = evaluate_scenarios(scenarios, Cached(), config)
         row = {"threshold": t, "precision": r["merge_precision"], "recall": r["merge_recall"],
                "false_merges_mixed_map": r["mixed_map"]["false_merges_across_scans"]}
         table.append(row)

@@ -37,7 +37,7 @@ def test_fit_verdict_writes_the_verdict_and_evaluate_uses_it(tmp_path, capsys, m
     shutil.copy(shipped_weights_path(), weights)
     before = load_encoder(weights)
     layouts = tmp_path / "layouts"
-    write_layouts(layouts, n_scans=4, n_objects=20, first_scene=9900, scene_step=1, seed=1)  # 9900-9902 train, 9903 test
+    write_layouts(layouts, n_scans=4, n_objects=20, first_scene=9900, scene_step=1, seed=1)  # 9900-02 train, 03 test
     write_layouts(layouts, n_scans=2, n_objects=20, first_scene=9907, scene_step=10, seed=2)  # validation
     assert main(["fit-verdict", "--model", str(weights), "--data", str(layouts), "--scenarios", "3", "--synthetic", "2",
                  "--validation", "2", "--workers", "1"]) == 0
@@ -69,3 +69,5 @@ def test_fit_verdict_refuses_bad_arguments(tmp_path, capsys, monkeypatch):
     shutil.copy(shipped_weights_path(), weights)
     assert main(["fit-verdict", "--model", str(weights), "--validation", "0"]) == 2
     assert "--validation: must be positive" in capsys.readouterr().err
+    assert main(["fit-verdict", "--model", str(weights), "--min-precision", "1.5"]) == 2
+    assert "--min-precision: must lie in (0, 1]" in capsys.readouterr().err

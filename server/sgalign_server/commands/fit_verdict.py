@@ -22,11 +22,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("fit-verdict", help="fit an encoder's learned merge verdict (merge scenarios of train scans)",
                        description=__doc__.split("\n\n")[1])
     p.add_argument("--model", type=Path, required=True, help="the weights file (its meta is rewritten in place)")
-    p.add_argument("--scenarios", type=int, default=400, help="ScanNet layouts train-scan scenarios (default %(default)s)")
+    p.add_argument("--scenarios", type=int, default=400,
+                   help="ScanNet layouts train-scan scenarios (default %(default)s)")
     p.add_argument("--synthetic", type=int, default=200, help="synthetic scenarios (default %(default)s)")
     p.add_argument("--validation", type=int, default=50,
                    help="ScanNet layouts validation scenarios for the threshold (default %(default)s)")
-    p.add_argument("--data", type=Path, help="the ScanNet layouts folder (default: under ../shared/data or $SGALIGN_DATA)")
+    p.add_argument("--data", type=Path,
+                   help="the ScanNet layouts folder (default: under ../shared/data or $SGALIGN_DATA)")
     p.add_argument("--seed", type=int, default=11, help="scenario seed of the examples (default %(default)s; "
                                                         "evaluate's scenarios use seed 0)")
     p.add_argument("--min-precision", type=float, default=0.98, help="merge precision the threshold must keep "
@@ -53,14 +55,16 @@ def run(args: argparse.Namespace) -> int:
     for name in ("scenarios", "synthetic", "validation", "workers"):
         if getattr(args, name) < (1 if name in ("validation", "workers") else 0):
             raise ValueError(f"--{name}: must be positive, got {getattr(args, name)}")
+    if not 0.0 < args.min_precision <= 1.0:
+        raise ValueError(f"--min-precision: must lie in (0, 1], got {args.min_precision}")
     command = (f"PYTHONHASHSEED={HASH_SEED} sgalign-server fit-verdict --model {shlex.quote(str(args.model))} "
                f"--scenarios {args.scenarios} --synthetic {args.synthetic} --validation {args.validation} "
                f"--seed {args.seed} --min-precision {args.min_precision}"
                + (f" --data {shlex.quote(str(args.data))}" if args.data else ""))
     t0 = time.perf_counter()
     encoder = E.load_matcher(str(args.model))
-    sources = [(d, s, n) for d, s, n in (("scannet-layouts", "train", args.scenarios), ("synthetic", "all", args.synthetic))
-               if n]
+    sources = [(d, s, n) for d, s, n in (("scannet-layouts", "train", args.scenarios),
+                                         ("synthetic", "all", args.synthetic)) if n]
     if not sources:
         raise ValueError("--scenarios and --synthetic are both 0: no examples")
     print(f"collecting examples ({', '.join(f'{n} {d} scenarios' for d, _, n in sources)}, seed {args.seed}, "
@@ -78,9 +82,9 @@ def run(args: argparse.Namespace) -> int:
                                           progress=lambda m: print(m, flush=True))
     model = model.with_threshold(threshold)
     counts = {" / ".join(k) if isinstance(k, tuple) else k: v for k, v in sorted(ex.counts.items(), key=str)}
-    record = {**model.to_dict(), "examples": counts, "l2": l2, "cross_validation_log_loss": {str(k): v for k, v in losses.items()},
-              "validation": table, "command": command,
-              "seconds": round(time.perf_counter() - t0, 1)}
+    record = {**model.to_dict(), "examples": counts, "l2": l2,
+              "cross_validation_log_loss": {str(k): v for k, v in losses.items()}, "validation": table,
+              "command": command, "seconds": round(time.perf_counter() - t0, 1)}
     print(f"threshold {threshold} ({time.perf_counter() - t0:.0f} s)")
     if args.dry_run:
         print(json.dumps(record, indent=2))

@@ -125,7 +125,8 @@ def fit_verdict(X: np.ndarray, y: np.ndarray, *, l2: float = 1e-2, threshold: fl
 
     X, y = np.asarray(X, dtype=np.float64), np.asarray(y, dtype=np.float64)
     if X.ndim != 2 or X.shape[1] != len(FEATURES) or len(X) != len(y):
-        raise ValueError(f"fit_verdict: X must be (n, {len(FEATURES)}) with one label per row; got {X.shape}, {y.shape}")
+        raise ValueError(f"fit_verdict: X must be (n, {len(FEATURES)}) with one label per row; "
+                         f"got {X.shape}, {y.shape}")
     if not (0 < y.sum() < len(y)):
         raise ValueError("fit_verdict: needs both right and wrong transforms among the examples")
     mean, scale = X.mean(axis=0), X.std(axis=0)
