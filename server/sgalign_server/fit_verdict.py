@@ -124,16 +124,24 @@ def merge_scenarios(dataset: str, split: str, n: int, seed: int, data=None) -> l
     return make_scenarios(_scans(dataset, opts), n, seed, parse_modalities(E.DEFAULT_MODALITIES[dataset]), dataset)
 
 
-class _Vectors:
-    """Node embeddings of the scenarios' fragments, encoded once."""
+class _Encoded:
+    """An encoder's node embeddings, each fragment encoded once (an encoder itself: ``encode``),
+    kept with the fragment object they belong to."""
 
-    def __init__(self, scenarios: Sequence[Scenario], encoder: FragmentEncoder):
-        self.scenarios, self.encoder, self.cache = scenarios, encoder, {}
+    def __init__(self, encoder: FragmentEncoder):
+        self.encoder, self.name, self.version, self.dim = encoder, encoder.name, encoder.version, encoder.dim
+        self._cache: dict[int, tuple[object, np.ndarray]] = {}
 
-    def __call__(self, i: int, k: int) -> np.ndarray:
-        if (i, k) not in self.cache:
-            self.cache[(i, k)] = np.asarray(self.encoder.encode(self.scenarios[i].fragments[k]), dtype=np.float32)
-        return self.cache[(i, k)]
+    def encode(self, fragment) -> np.ndarray:  # noqa: ANN001 - a Fragment
+        hit = self._cache.get(id(fragment))
+        if hit is None or hit[0] is not fragment:
+            hit = (fragment, np.asarray(self.encoder.encode(fragment), dtype=np.float32))
+            self._cache[id(fragment)] = hit
+        return hit[1]
+
+    def of(self, scenarios: Sequence[Scenario]) -> Callable[[int, int], np.ndarray]:
+        """``vectors(i, k)`` for :func:`pair_examples`: fragment ``k`` of scenario ``i``."""
+        return lambda i, k: self.encode(scenarios[i].fragments[k])
 
 
 def _examples_job(job: tuple) -> Examples:
@@ -145,7 +153,7 @@ def _examples_job(job: tuple) -> Examples:
     keep_freed_memory()
     one_blas_thread()
     scenarios = merge_scenarios(dataset, split, n, seed, data)
-    vectors = _Vectors(scenarios, E.load_matcher(model))
+    vectors = _Encoded(E.load_matcher(model)).of(scenarios)
     def report(done: int, total: int) -> None:
         if done % 25 == 0 or done == total:
             print(f"  {dataset} part {part + 1}/{parts}: {done}/{total} scenarios", flush=True)
@@ -191,22 +199,13 @@ def choose_threshold(model: VerdictModel, scenarios: Sequence[Scenario], encoder
     """The threshold by the merge figures of ``scenarios`` (see the module doc) and the table."""
     from sgalign_server.evaluate_merge import evaluate_scenarios
 
-    cache: dict[int, np.ndarray] = {}
-
-    class Cached:  # the scenarios are encoded once for every threshold
-        name, version, dim = encoder.name, encoder.version, encoder.dim
-
-        def encode(self, fragment):  # noqa: ANN001, ANN202
-            if id(fragment) not in cache:
-                cache[id(fragment)] = encoder.encode(fragment)
-            return cache[id(fragment)]
-
+    encoded = _Encoded(encoder)  # the scenarios are encoded once for every threshold
     base = MergeConfig()
     verify = replace(base.verify, registration=replace(base.verify.registration, seed=seed))
     table = []
     for t in thresholds:
         config = replace(base, verify=replace(verify, verdict=model.with_threshold(t)))
-        r = evaluate_scenarios(scenarios, Cached(), config)
+        r = evaluate_scenarios(scenarios, encoded, config)
         row = {"threshold": t, "precision": r["merge_precision"], "recall": r["merge_recall"],
                "false_merges_mixed_map": r["mixed_map"]["false_merges_across_scans"]}
         table.append(row)

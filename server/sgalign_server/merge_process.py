@@ -43,9 +43,8 @@ def _init(setup: dict):  # noqa: ANN202 - the child's side (service/child.py)
     from sgalign_server.process_tuning import one_blas_thread
 
     one_blas_thread()
-    from sgalign_server.store.repository import Store
-
     from sgalign_server.model.lru import LRU
+    from sgalign_server.store.repository import Store
 
     store = Store.open(setup["db_url"], create=False, group_commit=False)
     version = setup["model_version"]

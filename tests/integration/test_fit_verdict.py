@@ -11,7 +11,7 @@ import numpy as np
 
 from sgalign_server.cli import main
 from sgalign_server.encoding import merge_verdict
-from sgalign_server.fit_verdict import _Vectors, merge_scenarios, pair_examples
+from sgalign_server.fit_verdict import _Encoded, merge_scenarios, pair_examples
 from sgalign_server.matching.baseline import BaselineEncoder
 from sgalign_server.matching.verdict import FEATURES
 from sgalign_server.matching.verify import MERGE_VERIFY
@@ -23,7 +23,7 @@ from layout_files import write_layouts
 def test_examples_label_right_transforms_and_never_pairs_of_other_places():
     scenarios = merge_scenarios("synthetic", "all", 4, 3)
     seen = []
-    ex = pair_examples(scenarios, _Vectors(scenarios, BaselineEncoder()), MERGE_VERIFY, 3,
+    ex = pair_examples(scenarios, _Encoded(BaselineEncoder()).of(scenarios), MERGE_VERIFY, 3,
                        progress=lambda done, total: seen.append((done, total)))
     assert seen[-1] == (4, 4) and len(seen) == 4
     assert ex.X.shape == (len(ex.y), len(FEATURES)) and np.isfinite(ex.X).all()

@@ -162,7 +162,7 @@ def _face_core(ch, sh, ang, tx, ty, tz, px, py, pz, qx, qy, qz, cr, sr, dyaw, hs
     c, si = np.abs(np.cos(phi)), np.abs(np.sin(phi))
     hs0, hs1 = hs[..., 0], hs[..., 1]
     half_mapped = (c * hs0 + si * hs1, si * hs0 + c * hs1, hs[..., 2])
-    scored, size_gap, slack_sum, axis_gaps = [], 0.0, 0.0, []
+    scored, gaps = [], []  # per axis: the offset left, |half-size difference| + slack
     for k in range(3):
         lk, hm, hr_k = local[k], half_mapped[k], hr[..., k]
         lo_gap = lk - hm + hr_k  # low faces' disagreement
@@ -172,20 +172,18 @@ def _face_core(ch, sh, ang, tx, ty, tz, px, py, pz, qx, qy, qz, cr, sr, dyaw, hs
         off = np.where(a_lo < a_c, lo_gap, lk)
         off = np.where(a_hi < np.minimum(a_c, a_lo), hi_gap, off)
         off = np.where(boxed, off, lk)
-        gap_k = np.abs(hm - hr_k)
-        size_gap = size_gap + gap_k
+        gap = np.abs(hm - hr_k)
         if k < 2 and long_slack and LONG_SHARE > 0:  # long axes: a slack of LONG_SHARE * (extent - LONG_MIN)
             slack = np.where(boxed, LONG_SHARE * np.maximum(2.0 * np.maximum(hm, hr_k) - LONG_MIN, 0.0), 0.0)
-            slack_sum = slack_sum + slack
-            gap_k = gap_k + slack
+            gap = gap + slack
             off = np.sign(off) * np.maximum(np.abs(off) - slack, 0.0)
-        axis_gaps.append(gap_k)
+        gaps.append(gap)
         scored.append(off)
     if PER_AXIS:
-        certainty = np.where(boxed, 0.5 * (np.exp(-axis_gaps[0] / CROP_SCALE) + np.exp(-axis_gaps[1] / CROP_SCALE))
-                             * np.exp(-axis_gaps[2] / CROP_SCALE), 1.0)
+        certainty = np.where(boxed, 0.5 * (np.exp(-gaps[0] / CROP_SCALE) + np.exp(-gaps[1] / CROP_SCALE))
+                             * np.exp(-gaps[2] / CROP_SCALE), 1.0)
     else:
-        certainty = np.where(boxed, np.exp(-(size_gap + slack_sum) / CROP_SCALE), 1.0)
+        certainty = np.where(boxed, np.exp(-(gaps[0] + gaps[1] + gaps[2]) / CROP_SCALE), 1.0)
     scored_arr = np.stack(scored, axis=-1) if offsets else None  # (all three have the output's shape)
     return np.sqrt(scored[0] ** 2 + scored[1] ** 2 + scored[2] ** 2), scored_arr, certainty
 

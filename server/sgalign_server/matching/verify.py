@@ -211,8 +211,12 @@ def verify_pair(source: Fragment, reference: Fragment, sim: np.ndarray, config: 
     sim = np.asarray(sim, dtype=np.float64)
     src = src_geometry or node_geometry(source)
     ref = ref_geometry or node_geometry(reference)
-    score = alignment_score(src_embeddings, ref_embeddings) if src_embeddings is not None else float("nan")
-    gate = max(score, alignment_score(ref_embeddings, src_embeddings)) if config.symmetric_score and src_embeddings is not None else score
+    score = reverse = float("nan")
+    if src_embeddings is not None:
+        score = alignment_score(src_embeddings, ref_embeddings)
+        if config.symmetric_score or config.verdict is not None:
+            reverse = alignment_score(ref_embeddings, src_embeddings)
+    gate = max(score, reverse) if config.symmetric_score and src_embeddings is not None else score
     src_placed, ref_placed = src.placed, ref.placed
     cands = tuple(m for m in top_k_matches(sim, config.top_k, config.min_candidate_similarity)
                   if src_placed[m.source] and ref_placed[m.reference])
@@ -234,8 +238,7 @@ def verify_pair(source: Fragment, reference: Fragment, sim: np.ndarray, config: 
     evidence = float(sum(distinct[m.source, m.reference] for m in verified))
     if config.verdict is not None and src_embeddings is not None:
         v = Verification(cands, verified, reg, score, evidence, False)
-        x, overlay = verdict_measurements(v, source, reference, src, ref, sim,
-                                          alignment_score(ref_embeddings, src_embeddings), config)
+        x, overlay = verdict_measurements(v, source, reference, src, ref, sim, reverse, config)
         return replace(v, overlaps=len(verified) >= config.min_verified and config.verdict.accepts(x), overlay=overlay)
     overlaps = (len(verified) >= config.min_verified and evidence >= config.min_evidence
                 and not gate < config.min_alignment_score)  # NaN score (no embeddings): geometry decides
