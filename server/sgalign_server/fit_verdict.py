@@ -4,15 +4,17 @@ Examples: merge scenarios (:func:`sgalign_server.evaluate_merge.make_scenarios`)
 ScanNet layouts *train* split (never validation or test scans) and from synthetic rooms of another
 seed than ``evaluate``'s. Every pair of fragments of one scenario, and each fragment against one
 fragment of each of three other places, is verified with the merge's verification; every pair the
-registration puts into one frame is an example, labelled right when the transform is right (RMSE of
-the shared objects' centres < 0.2 m; fragments of different places are never right). The L2
-weight of the logistic regression is chosen by 5-fold cross-validation over the training
-scenarios (:func:`~sgalign_server.matching.verdict.choose_l2`).
+registration puts into one frame is an example, labelled (``label="links"``, the default) right
+when the transform is right (RMSE of the shared objects' centres < 0.2 m) or when the node links
+the merge would draw under it are right (:data:`LABELS`); fragments of different places are never
+right. The L2 weight of the logistic regression is chosen by 5-fold cross-validation over the
+training scenarios (:func:`~sgalign_server.matching.verdict.choose_l2`).
 
 The decision threshold is chosen on the merge scenarios of ScanNet layouts validation scans: among
 :data:`THRESHOLDS`, the one with the highest pairwise merge recall whose precision is at least
 ``min_precision`` and whose mixed map of distinct places has no false merge (the highest precision
-when none qualifies). The test split is not looked at.
+when none qualifies), with the model's ``min_verified`` (``--min-verified``, default 2). The test
+split is not looked at.
 """
 
 from __future__ import annotations
@@ -33,8 +35,20 @@ from sgalign_server.matching.global_map import MergeConfig
 from sgalign_server.matching.metrics import alignment_score, registration_error
 from sgalign_server.matching.similarity import cosine_similarity
 from sgalign_server.matching.verdict import VerdictModel
-from sgalign_server.matching.verify import MERGE_VERIFY, VerifyConfig, verdict_measurements, verify_pair
+from sgalign_server.matching.verify import (
+    MERGE_VERIFY, VerifyConfig, geometric_assignment, verdict_measurements, verify_pair,
+)
 
+#: How an example is labelled right: "transform", the transform's RMSE over the shared objects'
+#: centres < 0.2 m (the registration success of ``evaluate``); "links", that, or an RMSE < 1 m
+#: under which the merge's geometric association (``MergeConfig().associate``, seeded with the
+#: verified matches) draws at least 3 node links of which at least 90 % join the same object: what
+#: pairwise merge precision and recall count, even where a pair of box-only crops leaves the shift
+#: along the cut undetermined.
+LABELS = ("transform", "links")
+LINKS_MIN = 3
+LINKS_PRECISION = 0.9
+LINKS_MAX_RMSE = 1.0
 THRESHOLDS = (0.05, 0.1, 0.15, 0.2, 0.25, 0.3, 0.35, 0.4, 0.5, 0.6)
 #: Other places each scenario's fragments are verified against (negatives).
 CROSS_PLACES = 3
@@ -57,10 +71,15 @@ def measuring_config(config: VerifyConfig = MERGE_VERIFY, seed: int = 0) -> Veri
 
 def pair_examples(scenarios: Sequence[Scenario], vectors: Callable[[int, int], np.ndarray],
                   config: VerifyConfig, seed: int, which: Sequence[int] | None = None,
-                  progress: Callable[[int, int], None] | None = None) -> Examples:
+                  progress: Callable[[int, int], None] | None = None, label: str = "links") -> Examples:
     """The examples of the scenarios ``which`` (default all); ``vectors(i, k)`` gives the node
-    embeddings of fragment ``k`` of scenario ``i``; ``progress(done, total)`` after each scenario."""
+    embeddings of fragment ``k`` of scenario ``i``; ``progress(done, total)`` after each scenario;
+    ``label`` one of :data:`LABELS`."""
     from sgalign_server.evaluate_merge import place_of
+
+    if label not in LABELS:
+        raise ValueError(f"label must be one of {', '.join(LABELS)}, got {label!r}")
+    associate = MergeConfig().associate
 
     cfg = measuring_config(config, seed)
     geometry: dict[tuple[int, int], object] = {}
@@ -89,7 +108,14 @@ def pair_examples(scenarios: Sequence[Scenario], vectors: Callable[[int, int], n
             if shared:
                 sc = scenarios[i]
                 truth = invert(sc.T_scan_from_fragment[b]) @ sc.T_scan_from_fragment[a]
-                right = registration_error(np.asarray(v.registration.T), truth, ga.centres[shared]).success
+                T = np.asarray(v.registration.T)
+                err = registration_error(T, truth, ga.centres[shared])
+                right = err.success
+                if not right and label == "links" and err.rmse < LINKS_MAX_RMSE:
+                    links = geometric_assignment(T, ga, gb, sim, [n.label for n in fa.nodes],
+                                                 [n.label for n in fb.nodes], associate, preferred=v.verified)
+                    good = sum(fa.nodes[m.source].id == fb.nodes[m.reference].id for m in links)
+                    right = len(links) >= LINKS_MIN and good >= LINKS_PRECISION * len(links)
         X.append(x)
         y.append(float(right))
         groups.append(i)
@@ -145,11 +171,11 @@ class _Encoded:
 
 
 def _examples_job(job: tuple) -> Examples:
-    """One worker's share: (dataset, split, n, seed, model, part, parts, data folder)."""
+    """One worker's share: (dataset, split, n, seed, model, part, parts, data folder, label)."""
     from sgalign_server import evaluate as E
     from sgalign_server.process_tuning import keep_freed_memory, one_blas_thread
 
-    dataset, split, n, seed, model, part, parts, data = job
+    dataset, split, n, seed, model, part, parts, data, label = job
     keep_freed_memory()
     one_blas_thread()
     scenarios = merge_scenarios(dataset, split, n, seed, data)
@@ -159,14 +185,15 @@ def _examples_job(job: tuple) -> Examples:
             print(f"  {dataset} part {part + 1}/{parts}: {done}/{total} scenarios", flush=True)
 
     return pair_examples(scenarios, vectors, MERGE_VERIFY, seed, which=range(part, len(scenarios), parts),
-                         progress=report)
+                         progress=report, label=label)
 
 
 def collect(sources: Sequence[tuple[str, str, int]], seed: int, model: str, workers: int = 1,
-            progress: Callable[[str], None] = print, data=None) -> Examples:  # noqa: ANN001 - a Path
+            progress: Callable[[str], None] = print, data=None,  # noqa: ANN001 - a Path
+            label: str = "links") -> Examples:
     """The examples of every (dataset, split, scenarios) in ``sources``, in ``workers`` processes
-    (``data``: the layouts folder, default the shared data's)."""
-    jobs = [(d, s, n, seed, model, part, workers, data) for d, s, n in sources for part in range(workers)]
+    (``data``: the layouts folder, default the shared data's; ``label``: see :data:`LABELS`)."""
+    jobs = [(d, s, n, seed, model, part, workers, data, label) for d, s, n in sources for part in range(workers)]
     t0 = time.perf_counter()
     if workers <= 1:
         parts = []
@@ -196,7 +223,8 @@ def collect(sources: Sequence[tuple[str, str, int]], seed: int, model: str, work
 def choose_threshold(model: VerdictModel, scenarios: Sequence[Scenario], encoder: FragmentEncoder, seed: int,
                      min_precision: float = 0.98, thresholds: Sequence[float] = THRESHOLDS,
                      progress: Callable[[str], None] = print) -> tuple[float, list[dict]]:
-    """The threshold by the merge figures of ``scenarios`` (see the module doc) and the table."""
+    """The threshold by the merge figures of ``scenarios`` (see the module doc) and the table;
+    ``model.min_verified`` applies throughout."""
     from sgalign_server.evaluate_merge import evaluate_scenarios
 
     encoded = _Encoded(encoder)  # the scenarios are encoded once for every threshold

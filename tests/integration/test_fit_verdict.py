@@ -8,6 +8,7 @@ import json
 import shutil
 
 import numpy as np
+import pytest
 
 from sgalign_server.cli import main
 from sgalign_server.encoding import merge_verdict
@@ -23,12 +24,27 @@ from layout_files import write_layouts
 def test_examples_label_right_transforms_and_never_pairs_of_other_places():
     scenarios = merge_scenarios("synthetic", "all", 4, 3)
     seen = []
-    ex = pair_examples(scenarios, _Encoded(BaselineEncoder()).of(scenarios), MERGE_VERIFY, 3,
+    ex = pair_examples(scenarios, _Encoded(BaselineEncoder()).of(scenarios), MERGE_VERIFY, 3, label="transform",
                        progress=lambda done, total: seen.append((done, total)))
     assert seen[-1] == (4, 4) and len(seen) == 4
     assert ex.X.shape == (len(ex.y), len(FEATURES)) and np.isfinite(ex.X).all()
     assert ex.counts[("same place", "right")] == int(ex.y.sum()) > 0
     assert ex.counts[("other place", "right")] == 0 and ex.counts[("other place", "wrong")] > 0
+
+
+def test_links_label_adds_pairs_whose_node_links_are_right():
+    """label="links": the same examples (features, order); every right transform stays right, pairs of
+    other places stay wrong, and pairs whose transform misses 0.2 m but whose merge links join the
+    same objects become right (here 9 -> 14)."""
+    scenarios = merge_scenarios("synthetic", "all", 4, 3)
+    encoded = _Encoded(BaselineEncoder())
+    by_transform = pair_examples(scenarios, encoded.of(scenarios), MERGE_VERIFY, 3, label="transform")
+    by_links = pair_examples(scenarios, encoded.of(scenarios), MERGE_VERIFY, 3, label="links")
+    np.testing.assert_array_equal(by_links.X, by_transform.X)
+    assert (by_links.y >= by_transform.y).all() and by_links.y.sum() > by_transform.y.sum()
+    assert by_links.counts[("other place", "right")] == 0
+    with pytest.raises(ValueError, match="label must be one of"):
+        pair_examples(scenarios[:1], encoded.of(scenarios), MERGE_VERIFY, 3, label="pose")
 
 
 def test_fit_verdict_writes_the_verdict_and_evaluate_uses_it(tmp_path, capsys, monkeypatch):
@@ -49,6 +65,7 @@ def test_fit_verdict_writes_the_verdict_and_evaluate_uses_it(tmp_path, capsys, m
     assert verdict is not None and verdict.model_version == after.version
     record = after.meta["merge_verdict"]
     assert len(record["validation"]) >= 2 and "--scenarios 3" in record["command"]
+    assert "--min-verified 2 --label links" in record["command"] and verdict.min_verified == 2
     assert record["examples"]["same place / right"] > 0
 
     result = tmp_path / "merge.json"
@@ -71,3 +88,5 @@ def test_fit_verdict_refuses_bad_arguments(tmp_path, capsys, monkeypatch):
     assert "--validation: must be positive" in capsys.readouterr().err
     assert main(["fit-verdict", "--model", str(weights), "--min-precision", "1.5"]) == 2
     assert "--min-precision: must lie in (0, 1]" in capsys.readouterr().err
+    assert main(["fit-verdict", "--model", str(weights), "--min-verified", "0"]) == 2
+    assert "--min-verified: must be >= 1" in capsys.readouterr().err

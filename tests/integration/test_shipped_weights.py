@@ -69,6 +69,7 @@ def test_shipped_weights_carry_a_merge_verdict_for_their_version_and_the_server_
     verdict = merge_verdict(encoder)
     assert verdict is not None and verdict.model_version == encoder.version
     assert record["merge_verdict"]["threshold"] == verdict.threshold
+    assert record["merge_verdict"]["min_verified"] == verdict.min_verified
     assert record["merge_verdict"]["command"].startswith("PYTHONHASHSEED=0 sgalign-server fit-verdict")
     assert merge_config_of(encoder).verify.verdict == verdict
 

@@ -39,7 +39,9 @@ def test_fit_separates_right_from_wrong_and_is_deterministic():
     assert p[yt == 1].mean() > 0.8 and p[yt == 0].mean() < 0.2
     w = dict(zip(FEATURES, model.weights))
     assert w["log1p_verified"] > 0 > w["conflict_share"]
-    assert model.probability(Xt[:1]).shape == (1,) and model.accepts(Xt[0]) == bool(p[0] >= model.threshold)
+    assert model.probability(Xt[:1]).shape == (1,) and model.accepts(Xt[0], 3) == bool(p[0] >= model.threshold)
+    assert model.min_verified == 3 and not model.accepts(Xt[0], 2)
+    assert model.with_threshold(0.3, min_verified=2).accepts(Xt[0], 2) == bool(p[0] >= 0.3)
 
 
 def test_choose_l2_picks_the_lowest_held_out_loss_over_scenario_folds():
@@ -62,6 +64,12 @@ def test_a_model_round_trips_and_refuses_what_this_code_cannot_read():
     model = fit_verdict(*examples(), threshold=0.3, model_version="abc")
     assert VerdictModel.from_dict(model.to_dict()) == model
     assert model.with_threshold(0.7).threshold == 0.7 and model.with_threshold(0.7).weights == model.weights
+    two = model.with_threshold(0.3, min_verified=2)
+    assert VerdictModel.from_dict(two.to_dict()) == two and two.min_verified == 2
+    old = {k: v for k, v in model.to_dict().items() if k != "min_verified"}  # written before it had one
+    assert VerdictModel.from_dict(old).min_verified == 3
+    with pytest.raises(ValueError, match="min_verified"):
+        model.with_threshold(0.3, min_verified=0)
     with pytest.raises(ValueError, match="format"):
         VerdictModel.from_dict({**model.to_dict(), "format": 99})
     with pytest.raises(ValueError, match="features"):
@@ -118,8 +126,10 @@ def test_verify_pair_with_a_learned_verdict_decides_by_its_probability():
     assert float(model.probability(x)) > 0.99
     strict = dataclasses.replace(MERGE_VERIFY, verdict=model.with_threshold(0.999999))
     assert not verify_pair(src, ref, sim, strict, src_embeddings=es, ref_embeddings=er).overlaps
-    too_few = dataclasses.replace(MERGE_VERIFY, verdict=model, min_verified=8)  # min_verified still applies
+    too_few = dataclasses.replace(MERGE_VERIFY, verdict=model.with_threshold(0.5, min_verified=8))  # its own minimum
     assert not verify_pair(src, ref, sim, too_few, src_embeddings=es, ref_embeddings=er).overlaps
+    rules_minimum = dataclasses.replace(MERGE_VERIFY, verdict=model, min_verified=8)  # the rules' knob: not its
+    assert verify_pair(src, ref, sim, rules_minimum, src_embeddings=es, ref_embeddings=er).overlaps
 
 
 class _Encoder:

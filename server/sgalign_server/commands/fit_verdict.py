@@ -35,6 +35,11 @@ def register(sub: argparse._SubParsersAction) -> None:
                                                                     "on validation (default %(default)s)")
     p.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1),
                    help="processes collecting examples (default %(default)s)")
+    p.add_argument("--min-verified", type=int, default=2,
+                   help="verified matches a pair the verdict links needs (default %(default)s)")
+    p.add_argument("--label", choices=("transform", "links"), default="links",
+                   help="what makes an example right: 'transform' (RMSE < 0.2 m) or 'links' (that, or the merge's "
+                        "node links under it right; see fit_verdict.LABELS) (default %(default)s)")
     p.add_argument("--dry-run", action="store_true", help="print the verdict, write nothing")
     p.set_defaults(func=run)
 
@@ -55,11 +60,13 @@ def run(args: argparse.Namespace) -> int:
     for name in ("scenarios", "synthetic", "validation", "workers"):
         if getattr(args, name) < (1 if name in ("validation", "workers") else 0):
             raise ValueError(f"--{name}: must be positive, got {getattr(args, name)}")
+    if args.min_verified < 1:
+        raise ValueError(f"--min-verified: must be >= 1, got {args.min_verified}")
     if not 0.0 < args.min_precision <= 1.0:
         raise ValueError(f"--min-precision: must lie in (0, 1], got {args.min_precision}")
     command = (f"PYTHONHASHSEED={HASH_SEED} sgalign-server fit-verdict --model {shlex.quote(str(args.model))} "
                f"--scenarios {args.scenarios} --synthetic {args.synthetic} --validation {args.validation} "
-               f"--seed {args.seed} --min-precision {args.min_precision}"
+               f"--seed {args.seed} --min-precision {args.min_precision} --min-verified {args.min_verified} --label {args.label}"
                + (f" --data {shlex.quote(str(args.data))}" if args.data else ""))
     t0 = time.perf_counter()
     encoder = E.load_matcher(str(args.model))
@@ -70,10 +77,10 @@ def run(args: argparse.Namespace) -> int:
     print(f"collecting examples ({', '.join(f'{n} {d} scenarios' for d, _, n in sources)}, seed {args.seed}, "
           f"{args.workers} worker(s))", flush=True)
     ex = F.collect(sources, args.seed, str(args.model), args.workers, progress=lambda m: print(m, flush=True),
-                   data=args.data)
+                   data=args.data, label=args.label)
     l2, losses = choose_l2(ex.X, ex.y, ex.groups)
-    model = fit_verdict(ex.X, ex.y, l2=l2, model_version=encoder.version)
-    print(f"fitted on {len(ex.y)} registered pairs ({int(ex.y.sum())} right transforms), L2 weight {l2:g} by 5-fold "
+    model = fit_verdict(ex.X, ex.y, l2=l2, model_version=encoder.version, min_verified=args.min_verified)
+    print(f"fitted on {len(ex.y)} registered pairs ({int(ex.y.sum())} right by '{args.label}'), L2 weight {l2:g} by 5-fold "
           f"cross-validation over scenarios (held-out log loss "
           f"{', '.join(f'{k:g}: {v:.4f}' for k, v in losses.items())}); choosing the threshold on "
           f"{args.validation} validation scenarios", flush=True)

@@ -5,21 +5,22 @@ matches, enough distinctive evidence, few overlay conflicts, little unseen space
 measurements by thresholds chosen one at a time. :class:`VerdictModel` weighs the same
 measurements, and a few more (the registration's confidence and residual, how alike the verified
 matches are, how much of the smaller fragment they cover), jointly: the probability that the
-transform is right (RMSE of the shared objects' centres < 0.2 m, ``evaluate``'s registration
-success), fitted on verified fragment pairs of merge scenarios cut from training scans and on
-pairs of fragments of different places (``sgalign-server fit-verdict``). It is stored in the
+link is right (by default: the transform is right, RMSE of the shared objects' centres < 0.2 m,
+or the node links the merge draws under it join the same objects; ``fit_verdict.LABELS``), fitted
+on verified fragment pairs of merge scenarios cut from training scans and on pairs of fragments of
+different places (``sgalign-server fit-verdict``). It is stored in the
 encoder checkpoint's meta (key ``merge_verdict``), since the similarities it reads depend on the
 embedding, and records the model version it was fitted with.
 
 A pair is linked when the probability reaches the model's ``threshold`` (chosen on the merge
-scenarios of ScanNet layouts validation scans) and at least ``VerifyConfig.min_verified`` matches
-were verified.
+scenarios of ScanNet layouts validation scans) and at least the model's ``min_verified`` matches
+were verified (the evidence rules' ``VerifyConfig.min_verified`` does not apply to it).
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Mapping, Sequence
 
 import numpy as np
@@ -83,6 +84,7 @@ class VerdictModel:
     threshold: float
     model_version: str = ""  # the encoder version whose embeddings it was fitted on
     features: tuple[str, ...] = FEATURES
+    min_verified: int = 3  # verified matches a linked pair needs (chosen with the threshold)
 
     def __post_init__(self) -> None:
         if self.features != FEATURES:
@@ -91,33 +93,38 @@ class VerdictModel:
             raise ValueError(f"merge verdict: expected {len(FEATURES)} means, scales and weights")
         if not 0.0 < self.threshold < 1.0:
             raise ValueError(f"merge verdict: threshold must lie in (0, 1), got {self.threshold}")
+        if self.min_verified < 1:
+            raise ValueError(f"merge verdict: min_verified must be >= 1, got {self.min_verified}")
 
     def probability(self, x: np.ndarray) -> np.ndarray:
-        """The probability that the transform is right, per row of ``x`` (..., len(FEATURES))."""
+        """The probability that the link is right, per row of ``x`` (..., len(FEATURES))."""
         z = (np.asarray(x, dtype=np.float64) - np.asarray(self.mean)) / np.asarray(self.scale)
         return 1.0 / (1.0 + np.exp(-(z @ np.asarray(self.weights) + self.bias)))
 
-    def accepts(self, x: np.ndarray) -> bool:
-        return bool(self.probability(x) >= self.threshold)
+    def accepts(self, x: np.ndarray, verified: int) -> bool:
+        """Whether a pair with measurements ``x`` and ``verified`` verified matches is linked."""
+        return verified >= self.min_verified and bool(self.probability(x) >= self.threshold)
 
-    def with_threshold(self, threshold: float) -> "VerdictModel":
-        return VerdictModel(self.mean, self.scale, self.weights, self.bias, float(threshold), self.model_version)
+    def with_threshold(self, threshold: float, min_verified: int | None = None) -> "VerdictModel":
+        return replace(self, threshold=float(threshold),
+                       min_verified=self.min_verified if min_verified is None else int(min_verified))
 
     def to_dict(self) -> dict:
         return {"format": FORMAT, "features": list(self.features), "mean": list(self.mean), "scale": list(self.scale),
                 "weights": list(self.weights), "bias": self.bias, "threshold": self.threshold,
-                "model_version": self.model_version}
+                "model_version": self.model_version, "min_verified": self.min_verified}
 
     @classmethod
     def from_dict(cls, d: Mapping) -> "VerdictModel":
         if d.get("format") != FORMAT:
             raise ValueError(f"merge verdict: format {d.get('format')!r}, this code reads {FORMAT}")
         return cls(tuple(map(float, d["mean"])), tuple(map(float, d["scale"])), tuple(map(float, d["weights"])),
-                   float(d["bias"]), float(d["threshold"]), str(d.get("model_version", "")), tuple(d["features"]))
+                   float(d["bias"]), float(d["threshold"]), str(d.get("model_version", "")), tuple(d["features"]),
+                   int(d.get("min_verified", 3)))  # 3: the fixed minimum of the verdicts written before it
 
 
 def fit_verdict(X: np.ndarray, y: np.ndarray, *, l2: float = 1e-2, threshold: float = 0.5,
-                model_version: str = "") -> VerdictModel:
+                model_version: str = "", min_verified: int = 3) -> VerdictModel:
     """Fit on features ``X`` (n, len(FEATURES)) and labels ``y`` (n,) in {0, 1}: L2-regularised
     (``l2`` times the squared weights, bias free) mean log loss, minimised by scipy's L-BFGS-B.
     Deterministic for the same data."""
@@ -128,7 +135,7 @@ def fit_verdict(X: np.ndarray, y: np.ndarray, *, l2: float = 1e-2, threshold: fl
         raise ValueError(f"fit_verdict: X must be (n, {len(FEATURES)}) with one label per row; "
                          f"got {X.shape}, {y.shape}")
     if not (0 < y.sum() < len(y)):
-        raise ValueError("fit_verdict: needs both right and wrong transforms among the examples")
+        raise ValueError("fit_verdict: needs both right and wrong examples")
     mean, scale = X.mean(axis=0), X.std(axis=0)
     scale = np.where(scale > 1e-9, scale, 1.0)
     Z = (X - mean) / scale
@@ -148,7 +155,7 @@ def fit_verdict(X: np.ndarray, y: np.ndarray, *, l2: float = 1e-2, threshold: fl
         raise RuntimeError(f"fit_verdict: the optimiser did not converge ({res.message})")
     w = res.x
     return VerdictModel(tuple(map(float, mean)), tuple(map(float, scale)), tuple(map(float, w[:d])), float(w[d]),
-                        float(threshold), model_version)
+                        float(threshold), model_version, min_verified=int(min_verified))
 
 
 #: The L2 weights :func:`choose_l2` tries.

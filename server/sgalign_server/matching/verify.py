@@ -76,7 +76,7 @@ class VerifyConfig:
     unseen_margin: float = 0.3
     max_unseen_share: float = 1.0
     # A learned verdict (matching/verdict.py) in place of min_evidence and the two checks' shares:
-    # min_verified and min_alignment_score still apply; it needs the embeddings (without them the
+    # its own min_verified (not the one above) and min_alignment_score apply; it needs the embeddings (without them the
     # rules above decide).
     verdict: VerdictModel | None = None
 
@@ -239,7 +239,7 @@ def verify_pair(source: Fragment, reference: Fragment, sim: np.ndarray, config: 
     if config.verdict is not None and src_embeddings is not None:
         v = Verification(cands, verified, reg, score, evidence, False)
         x, overlay = verdict_measurements(v, source, reference, src, ref, sim, reverse, config)
-        return replace(v, overlaps=len(verified) >= config.min_verified and config.verdict.accepts(x), overlay=overlay)
+        return replace(v, overlaps=config.verdict.accepts(x, len(verified)), overlay=overlay)
     overlaps = (len(verified) >= config.min_verified and evidence >= config.min_evidence
                 and not gate < config.min_alignment_score)  # NaN score (no embeddings): geometry decides
     overlay = (0, 0)
