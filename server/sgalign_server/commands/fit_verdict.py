@@ -66,7 +66,8 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError(f"--min-precision: must lie in (0, 1], got {args.min_precision}")
     command = (f"PYTHONHASHSEED={HASH_SEED} sgalign-server fit-verdict --model {shlex.quote(str(args.model))} "
                f"--scenarios {args.scenarios} --synthetic {args.synthetic} --validation {args.validation} "
-               f"--seed {args.seed} --min-precision {args.min_precision} --min-verified {args.min_verified} --label {args.label}"
+               f"--seed {args.seed} --min-precision {args.min_precision} --min-verified {args.min_verified} "
+               f"--label {args.label}"
                + (f" --data {shlex.quote(str(args.data))}" if args.data else ""))
     t0 = time.perf_counter()
     encoder = E.load_matcher(str(args.model))
@@ -80,8 +81,8 @@ def run(args: argparse.Namespace) -> int:
                    data=args.data, label=args.label)
     l2, losses = choose_l2(ex.X, ex.y, ex.groups)
     model = fit_verdict(ex.X, ex.y, l2=l2, model_version=encoder.version, min_verified=args.min_verified)
-    print(f"fitted on {len(ex.y)} registered pairs ({int(ex.y.sum())} right by '{args.label}'), L2 weight {l2:g} by 5-fold "
-          f"cross-validation over scenarios (held-out log loss "
+    print(f"fitted on {len(ex.y)} registered pairs ({int(ex.y.sum())} right by '{args.label}'), L2 weight {l2:g} "
+          f"by 5-fold cross-validation over scenarios (held-out log loss "
           f"{', '.join(f'{k:g}: {v:.4f}' for k, v in losses.items())}); choosing the threshold on "
           f"{args.validation} validation scenarios", flush=True)
     val = F.merge_scenarios("scannet-layouts", "validation", args.validation, 0, args.data)

@@ -75,9 +75,9 @@ class VerifyConfig:
     weak_verified: int = 4
     unseen_margin: float = 0.3
     max_unseen_share: float = 1.0
-    # A learned verdict (matching/verdict.py) in place of min_evidence and the two checks' shares:
-    # its own min_verified (not the one above) and min_alignment_score apply; it needs the embeddings (without them the
-    # rules above decide).
+    # A learned verdict (matching/verdict.py) in place of min_verified, min_evidence and the two
+    # checks' shares: its own min_verified and min_alignment_score apply; it needs the embeddings
+    # (without them the rules above decide).
     verdict: VerdictModel | None = None
 
 
