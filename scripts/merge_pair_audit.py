@@ -8,7 +8,8 @@ model's learned verdict when it has one, the checks computed as the merge does) 
 * by what the pair shares (fewer than 3 objects; 3 or more, one of them uncut in both fragments;
   ... uncut in one fragment only; ... all cut in both): how many got the right transform (RMSE of
   the shared objects' box centres under the estimate against the truth < 0.2 m, the registration
-  success of ``evaluate``), a wrong one, or none, and how many of each the merge verdict accepts;
+  success of ``evaluate``), a wrong one, or none, and how many of each the merge verdict accepts
+  (and, of the wrong ones accepted, how many still draw right node links: ``fit_verdict.links_right``);
 * for the wrong transforms of pairs that share 3 or more objects: whether the registration's own
   hypothesis score ranks the true transform above the estimate (then the search missed it) or
   below (then the score prefers the wrong one);
@@ -49,6 +50,7 @@ def main(argv: list[str] | None = None) -> int:
     from sgalign_server.data.protocol import set_seed
     from sgalign_server.encoding import merge_verdict
     from sgalign_server.evaluate_merge import _scans, make_scenarios, place_of, scan_box_sizes, uncut_in
+    from sgalign_server.fit_verdict import links_right
     from sgalign_server.matching.box_registration import _MatchTerms, _score, node_geometry
     from sgalign_server.matching.global_map import MergeConfig
     from sgalign_server.matching.metrics import registration_error
@@ -103,8 +105,11 @@ def main(argv: list[str] | None = None) -> int:
                 continue
             T, Tt = np.asarray(v.registration.T), invert(sc.T_scan_from_fragment[b]) @ sc.T_scan_from_fragment[a]
             rows = [k for k, n in enumerate(fa.nodes) if n.id in shared and ga.placed[k]]
-            right = registration_error(T, Tt, ga.centres[rows]).success
+            err = registration_error(T, Tt, ga.centres[rows])
+            right = err.success
             table[(kind, "right" if right else "wrong", v.overlaps)] += 1
+            if not right and v.overlaps and links_right(T, err.rmse, fa, fb, ga, gb, sim, v.verified):
+                table[(kind, "wrong, links right", True)] += 1
             if not right and len(shared) >= 3:
                 cands = v.candidates
                 mt = np.array([[m.source, m.reference] for m in cands], dtype=np.int64)
@@ -130,13 +135,17 @@ def main(argv: list[str] | None = None) -> int:
     print(f"{args.dataset} {args.split}, {len(scenarios)} scenarios, seed {args.seed}, model {encoder.version}, "
           f"verdict {'learned' if verdict else 'evidence'}: "
           "fragment pairs of one scan, by what they share")
-    print(f"{'pair shares':<26} {'pairs':>6} {'right T':>8} {'wrong T':>8} {'none':>6} {'accepted right':>15} {'accepted wrong':>15}")
+    print(f"{'pair shares':<26} {'pairs':>6} {'right T':>8} {'wrong T':>8} {'none':>6} {'accepted right':>15} "
+          f"{'accepted wrong':>15} {'(links right)':>14}")
     out_rows = []
     for kind in kinds:
         got = {o: sum(table[(kind, o, acc)] for acc in (True, False)) for o in ("right", "wrong", "none")}
         acc_r, acc_w = table[(kind, "right", True)], table[(kind, "wrong", True)]
-        print(f"{kind:<26} {sum(got.values()):>6} {got['right']:>8} {got['wrong']:>8} {got['none']:>6} {acc_r:>15} {acc_w:>15}")
-        out_rows.append({"shares": kind, **got, "accepted_right": acc_r, "accepted_wrong": acc_w})
+        acc_wl = table[(kind, "wrong, links right", True)]
+        print(f"{kind:<26} {sum(got.values()):>6} {got['right']:>8} {got['wrong']:>8} {got['none']:>6} {acc_r:>15} "
+              f"{acc_w:>15} {acc_wl:>14}")
+        out_rows.append({"shares": kind, **got, "accepted_right": acc_r, "accepted_wrong": acc_w,
+                         "accepted_wrong_links_right": acc_wl})
     print("wrong transforms of pairs sharing >= 3 objects:", dict(failures))
     print("pairs of different places:", dict(cross))
     if args.json:

@@ -69,6 +69,19 @@ def measuring_config(config: VerifyConfig = MERGE_VERIFY, seed: int = 0) -> Veri
                    max_unseen_share=1.0, registration=replace(config.registration, seed=seed))
 
 
+def links_right(T: np.ndarray, rmse: float, fa, fb, ga, gb, sim: np.ndarray, verified) -> bool:  # noqa: ANN001
+    """The "links" rule of :data:`LABELS` for a transform ``T`` (4, 4) of fragment ``fa`` onto ``fb``
+    (same scan: node ids name the objects) whose RMSE over the shared objects is ``rmse``: under
+    1 m, and the merge's association (seeded with the ``verified`` matches) draws at least
+    :data:`LINKS_MIN` node links, at least :data:`LINKS_PRECISION` of them between one object."""
+    if not rmse < LINKS_MAX_RMSE:
+        return False
+    links = geometric_assignment(T, ga, gb, sim, [n.label for n in fa.nodes], [n.label for n in fb.nodes],
+                                 MergeConfig().associate, preferred=verified)
+    good = sum(fa.nodes[m.source].id == fb.nodes[m.reference].id for m in links)
+    return len(links) >= LINKS_MIN and good >= LINKS_PRECISION * len(links)
+
+
 def pair_examples(scenarios: Sequence[Scenario], vectors: Callable[[int, int], np.ndarray],
                   config: VerifyConfig, seed: int, which: Sequence[int] | None = None,
                   progress: Callable[[int, int], None] | None = None, label: str = "links") -> Examples:
@@ -79,8 +92,6 @@ def pair_examples(scenarios: Sequence[Scenario], vectors: Callable[[int, int], n
 
     if label not in LABELS:
         raise ValueError(f"label must be one of {', '.join(LABELS)}, got {label!r}")
-    associate = MergeConfig().associate
-
     cfg = measuring_config(config, seed)
     geometry: dict[tuple[int, int], object] = {}
 
@@ -111,11 +122,8 @@ def pair_examples(scenarios: Sequence[Scenario], vectors: Callable[[int, int], n
                 T = np.asarray(v.registration.T)
                 err = registration_error(T, truth, ga.centres[shared])
                 right = err.success
-                if not right and label == "links" and err.rmse < LINKS_MAX_RMSE:
-                    links = geometric_assignment(T, ga, gb, sim, [n.label for n in fa.nodes],
-                                                 [n.label for n in fb.nodes], associate, preferred=v.verified)
-                    good = sum(fa.nodes[m.source].id == fb.nodes[m.reference].id for m in links)
-                    right = len(links) >= LINKS_MIN and good >= LINKS_PRECISION * len(links)
+                if not right and label == "links":
+                    right = links_right(T, err.rmse, fa, fb, ga, gb, sim, v.verified)
         X.append(x)
         y.append(float(right))
         groups.append(i)
