@@ -57,7 +57,7 @@ CROSS_PLACES = 3
 @dataclass(frozen=True)
 class Examples:
     X: np.ndarray  # float64 (n, len(FEATURES))
-    y: np.ndarray  # float64 (n,) 1 = right transform
+    y: np.ndarray  # float64 (n,) 1 = right (by the label: LABELS)
     groups: np.ndarray  # int64 (n,) the scenario of each example (distinct across collect()'s sources)
     counts: Counter  # ("same place" | "other place", "right" | "wrong") -> examples; "unregistered" pairs
 
