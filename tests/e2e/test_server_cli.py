@@ -65,6 +65,30 @@ def test_client_commands(server, tmp_path, capsys) -> None:  # noqa: ANN001
     assert code == 2 and capsys.readouterr().err.strip() == "sgalign delete: error: NOT_FOUND: fragment_id: no fragment 1"
 
 
+def test_client_counts_must_be_positive(server, tmp_path, capsys) -> None:  # noqa: ANN001
+    query = write_fragment(make_fragment(make_room(0), range(0, 3), seed=5, prefix="q"), tmp_path / "q.json")
+    for argv, flag in ((["match", str(query), "--top-k", "0"], "--top-k"),
+                       (["overlap", str(query), "--max-results", "-2"], "--max-results"),
+                       (["graph", "--map", "lab", "--out", str(tmp_path / "g.json"), "--page-size", "x"], "--page-size")):
+        try:
+            sgalign(["--server", server.target, *argv])
+        except SystemExit as e:  # argparse refuses it before any call
+            assert e.code == 2
+        else:
+            raise AssertionError(f"{argv} was accepted")
+        assert f"argument {flag}: " in capsys.readouterr().err
+
+
+def test_client_stops_quietly_when_its_reader_goes_away(server, tmp_path) -> None:  # noqa: ANN001
+    """`sgalign match ... | head -1`: the closed pipe ends the command with status 141 and no error text."""
+    query = write_fragment(make_fragment(make_room(0), range(0, 3), seed=5, prefix="q"), tmp_path / "q.json")
+    proc = subprocess.Popen([sys.executable, "-m", "sgalign_client.cli", "--server", server.target, "match",
+                             str(query), "--map", "lab"], stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    proc.stdout.close()  # before the command writes its first line: every write meets a closed pipe
+    err = proc.stderr.read()
+    assert proc.wait(timeout=60) == 141 and err == b""
+
+
 def test_serve_process_starts_serves_and_drains(tmp_path) -> None:
     env = dict(os.environ, SGALIGN_DATA_DIR=str(tmp_path / "data"), SGALIGN_PORT="0")
     proc = subprocess.Popen([sys.executable, "-m", "sgalign_server.cli", "serve", "--model", "baseline"],

@@ -13,5 +13,16 @@ def connect(args: argparse.Namespace) -> MapClient:
     return MapClient(args.server, token=args.token, timeout=args.timeout, tls=tls)
 
 
+def positive_int(text: str) -> int:
+    """argparse type: an integer >= 1 (a count of results or nodes per page)."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
+    return value
+
+
 def add_json_flag(p: argparse.ArgumentParser) -> None:
     p.add_argument("--json", action="store_true", help="print JSON for scripts instead of a table")

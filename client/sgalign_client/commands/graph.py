@@ -7,7 +7,7 @@ import json
 import os
 from pathlib import Path
 
-from sgalign_client.commands.connection import connect
+from sgalign_client.commands.connection import connect, positive_int
 
 FORMATS = ("json", "spark-dsg", "ply", "png")
 
@@ -21,7 +21,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--map", required=True, dest="map_id")
     p.add_argument("--format", choices=FORMATS, default="json", help="output format (default %(default)s)")
     p.add_argument("--out", type=Path, required=True, help="output file ('-' for stdout)")
-    p.add_argument("--page-size", type=int, default=1000, help="nodes per streamed page (default %(default)s)")
+    p.add_argument("--page-size", type=positive_int, default=1000, help="nodes per streamed page (default %(default)s)")
     p.set_defaults(func=run)
 
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from sgalign_client.commands.connection import add_json_flag, connect
+from sgalign_client.commands.connection import add_json_flag, connect, positive_int
 
 
 def add_query_arguments(p: argparse.ArgumentParser) -> None:
@@ -32,7 +32,7 @@ def query_of(args: argparse.Namespace):  # noqa: ANN201 - Fragment | str
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("match", help="match the nodes of a fragment against stored nodes")
     add_query_arguments(p)
-    p.add_argument("--top-k", type=int, default=5, help="matches per query node (default %(default)s)")
+    p.add_argument("--top-k", type=positive_int, default=5, help="matches per query node (default %(default)s)")
     p.add_argument("--min-similarity", type=float, default=None, help="drop matches below this cosine similarity")
     add_json_flag(p)
     p.set_defaults(func=run)

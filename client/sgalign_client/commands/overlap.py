@@ -4,14 +4,14 @@ from __future__ import annotations
 
 import argparse
 
-from sgalign_client.commands.connection import add_json_flag, connect
+from sgalign_client.commands.connection import add_json_flag, connect, positive_int
 from sgalign_client.commands.match import add_query_arguments, query_of
 
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("overlap", help="score a fragment against the stored fragments")
     add_query_arguments(p)
-    p.add_argument("--max-results", type=int, default=10, help="stored fragments listed (default %(default)s)")
+    p.add_argument("--max-results", type=positive_int, default=10, help="stored fragments listed (default %(default)s)")
     add_json_flag(p)
     p.set_defaults(func=run)
 
