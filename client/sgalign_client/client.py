@@ -14,6 +14,7 @@ uploads are never retried. Fragments whose serialized size exceeds the unary lim
 from __future__ import annotations
 
 import hashlib
+import numbers
 import random
 import time
 from dataclasses import dataclass
@@ -78,6 +79,13 @@ class UnifiedGraph:
     edges: tuple[pb.FusedEdge, ...]
     merged: bool
     poses: tuple[pb.FragmentPose, ...] = ()  # every fragment's pose in the map
+
+
+def _count(name: str, value: int, default: int) -> int:
+    """A request's count field: an integer >= 0 (0 asks for the server's default, ``default``)."""
+    if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < 0:
+        raise ValueError(f"{name}: must be an integer >= 0 (0 = the server's default, {default}), got {value!r}")
+    return int(value)
 
 
 def _scope(map_id: str = "", sessions: Sequence[str] = (), fragment_ids: Sequence[str | int] = ()) -> pb.Scope:
@@ -189,7 +197,8 @@ class MapClient:
               timeout: float | None = None) -> pb.MatchNodesResponse:
         """Per query node the ``top_k`` most similar stored nodes in the scope (query = a Fragment,
         not stored, or a stored fragment's id)."""
-        req = pb.MatchNodesRequest(query=_query(query), scope=_scope(map_id, sessions, fragment_ids), top_k=top_k)
+        req = pb.MatchNodesRequest(query=_query(query), scope=_scope(map_id, sessions, fragment_ids),
+                                   top_k=_count("top_k", top_k, 5))
         if min_similarity is not None:
             req.min_similarity = min_similarity
         return self._call(self._stub.MatchNodes, req, timeout=timeout, idempotent=True)
@@ -199,7 +208,7 @@ class MapClient:
                 timeout: float | None = None) -> pb.ScoreOverlapResponse:
         """The stored fragments in scope scored against the query, best first."""
         req = pb.ScoreOverlapRequest(query=_query(query), scope=_scope(map_id, sessions, fragment_ids),
-                                     max_results=max_results)
+                                     max_results=_count("max_results", max_results, 10))
         return self._call(self._stub.ScoreOverlap, req, timeout=timeout, idempotent=True)
 
     def align(self, source_fragment_id: str | int, reference_fragment_id: str | int, *,
@@ -214,7 +223,8 @@ class MapClient:
                             timeout: float | None = None) -> Iterator[pb.UnifiedGraphPage]:
         """The pages as they arrive (not retried midway: a broken stream raises); ``include_points``
         adds each fused node's points (map frame)."""
-        req = pb.GetUnifiedGraphRequest(map_id=map_id, page_size=page_size, include_points=include_points)
+        req = pb.GetUnifiedGraphRequest(map_id=map_id, page_size=_count("page_size", page_size, 1000),
+                                        include_points=include_points)
         yield from self._stub.GetUnifiedGraph(req, timeout=self.timeout if timeout is None else timeout,
                                               metadata=self._metadata)
 

@@ -89,3 +89,15 @@ def test_large_fragments_are_streamed(tmp_path, baseline_encoder) -> None:  # no
         assert reply.created and [m for m, _ in rec.calls] == ["UploadFragmentStream"]
         client.upload(make_fragment(make_room(1, n=3), range(3)), key="small")
         assert [m for m, _ in rec.calls][-1] == "UploadFragment"
+
+
+def test_bad_counts_are_refused_before_any_call() -> None:
+    client, rec = _client(_dead_target())
+    fragment = make_fragment(make_room(0, n=4), range(4), key="k")
+    for call, name in ((lambda: client.match(fragment, top_k=-1), "top_k"),
+                       (lambda: client.match(fragment, top_k=2.5), "top_k"),
+                       (lambda: client.overlap(fragment, max_results=-3), "max_results"),
+                       (lambda: client.unified_graph("lab", page_size=True), "page_size")):
+        with pytest.raises(ValueError, match=rf"^{name}: must be an integer >= 0"):
+            call()
+    assert rec.calls == []
