@@ -101,8 +101,13 @@ def test_serve_process_starts_serves_and_drains(tmp_path) -> None:
             status = health_pb2_grpc.HealthStub(ch).Check(health_pb2.HealthCheckRequest(), timeout=10).status
             assert status == health_pb2.HealthCheckResponse.SERVING
         proc.send_signal(signal.SIGTERM)
-        assert proc.wait(timeout=30) == 0
-        logs = proc.stderr.read()
+        try:  # read both pipes while waiting: a full pipe can never hold the server up
+            _, logs = proc.communicate(timeout=30)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            _, logs = proc.communicate()
+            raise AssertionError(f"the server did not stop within 30 s of SIGTERM; its log:\n{logs}") from None
+        assert proc.returncode == 0, logs
         assert '"method": "Check"' not in logs  # health checks are not MapService requests
         assert "baseline" in logs and "stopped" in logs
         assert (tmp_path / "data" / "sgalign.db").exists() and (tmp_path / "data" / "index.faiss").exists()

@@ -158,7 +158,9 @@ def test_geometric_association_recovers_the_pairs_embedding_matches_miss_on_real
     folder = data_path("scannet-layouts", "train")
     scans = [load_scannet_layout(folder / f"{s}.json") for s in ("scene0007_00", "scene0017_00", "scene0057_00")]
     enc = BaselineEncoder()
-    off = MergeConfig(associate=AssociationConfig(min_overlap=2.0, max_distance=0.0), associate_posed_pairs=False)
+    # the verified matches alone: nothing passes the overlap gate, and they skip it
+    off = MergeConfig(associate=AssociationConfig(min_overlap=2.0, max_distance=0.0, gate_preferred=False),
+                      associate_posed_pairs=False)
     totals = {}
     for name, config in (("on", MergeConfig()), ("off", off)):
         pred = true = correct = 0

@@ -153,6 +153,39 @@ def test_geometric_assignment_pairs_overlapping_crops_and_leaves_look_alikes_apa
                                 [n.label for n in ref.nodes]) == []
 
 
+def test_a_verified_match_of_walls_meeting_at_a_corner_does_not_beat_the_overlapping_crop():
+    """Two walls meet at a corner: the registration verifies wall a of the source against wall b of
+    the reference (their faces agree at the corner), but their boxes hardly overlap; the crop of
+    wall a in the reference overlaps it. The association gives a its crop, not the verified wall."""
+    from dataclasses import replace
+
+    from sgalign_server.matching.verify import AssociationConfig, geometric_assignment
+
+    T = yaw_transform(0.7, (1.0, 2.0, 0.0))
+    wall_a = Box(center=np.array([0.0, 2.0, 1.2]), size=np.array([0.1, 4.0, 2.4]))  # along y, x = 0
+    wall_b = Box(center=np.array([2.0, 0.0, 1.2]), size=np.array([4.0, 0.1, 2.4]))  # along x: the corner at the origin
+    crop_a = Box(center=np.array([0.0, 1.0, 1.2]), size=np.array([0.1, 2.0, 2.4]))  # the near half of wall a
+    src = Fragment(nodes=(Node("a", box=wall_a, label="wall"),))
+    ref = transform_fragment(T, Fragment(nodes=(Node("b", box=wall_b, label="wall"), Node("a", box=crop_a, label="wall"))))
+    sim = np.array([[0.9, 0.8]])
+    verified = [Match(0, 0, 0.9)]
+    geo_s, geo_r, labels = node_geometry(src), node_geometry(ref), (["wall"], ["wall", "wall"])
+    got = geometric_assignment(T, geo_s, geo_r, sim, *labels, preferred=verified)
+    assert [(m.source, m.reference) for m in got] == [(0, 1)]
+    # without the gate (as before) the verified corner match took the wall
+    old = geometric_assignment(T, geo_s, geo_r, sim, *labels, replace(AssociationConfig(), gate_preferred=False),
+                               preferred=verified)
+    assert [(m.source, m.reference) for m in old] == [(0, 0)]
+    # a verified match whose boxes overlap keeps its preference over a more alike overlapping one
+    far_a = Box(center=np.array([0.0, 3.0, 1.2]), size=np.array([0.1, 2.0, 2.4]))  # the far half of wall a
+    ref3 = transform_fragment(T, Fragment(nodes=(Node("b", box=wall_b), Node("a", box=crop_a), Node("a2", box=far_a))))
+    sim3, labels3 = np.array([[0.9, 0.8, 0.95]]), (["wall"], ["wall"] * 3)
+    assert [(m.source, m.reference) for m in geometric_assignment(T, geo_s, node_geometry(ref3), sim3, *labels3)] \
+        == [(0, 2)]
+    assert [(m.source, m.reference) for m in geometric_assignment(
+        T, geo_s, node_geometry(ref3), sim3, *labels3, preferred=[Match(0, 1, 0.8)])] == [(0, 1)]
+
+
 def test_best_hypothesis_is_the_argmax_of_scoring_every_hypothesis_and_bounds_hold():
     """The branch and bound (score bounds, sparse exact scores, identical hypotheses scored once)
     picks the hypothesis that scoring all of them densely picks, on sub-scan pairs of generated
