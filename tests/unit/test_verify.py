@@ -176,6 +176,17 @@ def test_a_verified_match_of_walls_meeting_at_a_corner_does_not_beat_the_overlap
     old = geometric_assignment(T, geo_s, geo_r, sim, *labels, replace(AssociationConfig(), gate_preferred=False),
                                preferred=verified)
     assert [(m.source, m.reference) for m in old] == [(0, 0)]
+    # without boxes the registration verified the centres: crops of one object whose centres lie
+    # 0.35 m apart (beyond max_distance) stay linked when verified, and only then
+    pts = np.random.default_rng(0).uniform(-0.5, 0.5, (200, 3)).astype(np.float32)
+    src_p = Fragment(nodes=(Node("a", points=pts),))
+    ref_p = transform_fragment(T, Fragment(nodes=(Node("a", points=pts + np.float32([0.35, 0.0, 0.0])),)))
+    geo_ps, geo_pr = node_geometry(src_p), node_geometry(ref_p)
+    assert not geo_ps.has_box.any()
+    one = np.array([[0.9]])
+    assert geometric_assignment(T, geo_ps, geo_pr, one, [None], [None]) == []
+    assert [(m.source, m.reference) for m in geometric_assignment(T, geo_ps, geo_pr, one, [None], [None],
+                                                                   preferred=[Match(0, 0, 0.9)])] == [(0, 0)]
     # a verified match whose boxes overlap keeps its preference over a more alike overlapping one
     far_a = Box(center=np.array([0.0, 3.0, 1.2]), size=np.array([0.1, 2.0, 2.4]))  # the far half of wall a
     ref3 = transform_fragment(T, Fragment(nodes=(Node("b", box=wall_b), Node("a", box=crop_a), Node("a2", box=far_a))))

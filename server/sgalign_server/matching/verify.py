@@ -140,9 +140,10 @@ class AssociationConfig:
     max_distance: float = 0.2  # metres between centres for nodes without a box on either side
     min_similarity: float = 0.7  # embedding similarity every associated pair needs (overlapping look-alikes)
     label_free_similarity: float = 0.8  # ... and this much when the labels differ or are missing
-    #: The verified (preferred) pairs must overlap like every other pair (``min_overlap``, or
-    #: ``max_distance`` without a box): the registration verifies a match by its box faces, and two
-    #: walls meeting at a corner share faces there while their boxes hardly overlap.
+    #: The verified (preferred) pairs of two boxed nodes must overlap like every other pair
+    #: (``min_overlap``): the registration verifies a box match by its faces, and two walls meeting
+    #: at a corner share faces there while their boxes hardly overlap. (Without a box the
+    #: registration already verified the centres' distance, and crops move centres: no gate.)
     gate_preferred: bool = True
 
 
@@ -170,7 +171,7 @@ def geometric_assignment(T: np.ndarray, src: NodeGeometry, ref: NodeGeometry, si
     A pair is allowed when its boxes overlap (:func:`box_overlap` >= ``min_overlap``; centres
     within ``max_distance`` when a side has no box) and it is alike: similarity >= ``min_similarity``
     and either one (non-empty) label on both sides or similarity >= ``label_free_similarity``. The
-    ``preferred`` matches (the verified ones) need the overlap only (``gate_preferred``). Among the allowed pairs the
+    ``preferred`` matches (the verified ones) need the box overlap only (``gate_preferred``). Among the allowed pairs the
     assignment maximises overlap + similarity (+ 1 for a preferred pair), Hungarian
     (``scipy.optimize.linear_sum_assignment``), so a crop is given to the one object it overlaps
     most and two nodes of one fragment never share a partner."""
@@ -180,7 +181,7 @@ def geometric_assignment(T: np.ndarray, src: NodeGeometry, ref: NodeGeometry, si
         return []
     si, ri = np.nonzero(src.placed)[0], np.nonzero(ref.placed)[0]
     gain = np.zeros((ns, nr))
-    placed_near = np.zeros((ns, nr), dtype=bool)  # the overlap (or distance) gate of each pair
+    apart = np.zeros((ns, nr), dtype=bool)  # two boxes that miss the overlap gate
     if len(si) and len(ri):
         pairs = _pair_grid(si, ri)
         a, b = pairs[:, 0], pairs[:, 1]
@@ -188,12 +189,12 @@ def geometric_assignment(T: np.ndarray, src: NodeGeometry, ref: NodeGeometry, si
         over = box_overlap(np.asarray(T, dtype=np.float64), src, ref, pairs)
         dist = np.linalg.norm(src.centres[a] @ np.asarray(T)[:3, :3].T + np.asarray(T)[:3, 3] - ref.centres[b], axis=1)
         near = np.where(boxed, over >= config.min_overlap, dist < config.max_distance)
-        placed_near[a, b] = near
+        apart[a, b] = boxed & (over < config.min_overlap)
         s_ab = sim[a, b]
         ok = near & _alike(a, b, sim, src_labels, ref_labels, config.min_similarity, config.label_free_similarity)
         gain[a[ok], b[ok]] = np.where(boxed[ok], over[ok], 1.0) + s_ab[ok] + 1e-6
     for m in preferred:
-        if config.gate_preferred and not placed_near[m.source, m.reference]:
+        if config.gate_preferred and apart[m.source, m.reference]:
             continue
         gain[m.source, m.reference] = max(gain[m.source, m.reference], 1.0 + sim[m.source, m.reference] + 1e-6) + 1.0
     if not (gain > 0).any():
