@@ -171,8 +171,8 @@ def geometric_assignment(T: np.ndarray, src: NodeGeometry, ref: NodeGeometry, si
     A pair is allowed when its boxes overlap (:func:`box_overlap` >= ``min_overlap``; centres
     within ``max_distance`` when a side has no box) and it is alike: similarity >= ``min_similarity``
     and either one (non-empty) label on both sides or similarity >= ``label_free_similarity``. The
-    ``preferred`` matches (the verified ones) need the box overlap only (``gate_preferred``). Among the allowed pairs the
-    assignment maximises overlap + similarity (+ 1 for a preferred pair), Hungarian
+    ``preferred`` matches (the verified ones) need the box overlap only (``gate_preferred``). Among
+    the allowed pairs the assignment maximises overlap + similarity (+ 1 for a preferred pair), Hungarian
     (``scipy.optimize.linear_sum_assignment``), so a crop is given to the one object it overlaps
     most and two nodes of one fragment never share a partner."""
     sim = np.asarray(sim, dtype=np.float64)
