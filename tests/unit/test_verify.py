@@ -176,9 +176,12 @@ def test_a_verified_match_of_walls_meeting_at_a_corner_does_not_beat_the_overlap
     old = geometric_assignment(T, geo_s, geo_r, sim, *labels, replace(AssociationConfig(), gate_preferred=False),
                                preferred=verified)
     assert [(m.source, m.reference) for m in old] == [(0, 0)]
-    # without boxes the registration verified the centres: crops of one object whose centres lie
-    # 0.35 m apart (beyond max_distance) stay linked when verified, and only then
-    pts = np.random.default_rng(0).uniform(-0.5, 0.5, (200, 3)).astype(np.float32)
+    # without a box (and too few points for one) the registration verified the centres: two views
+    # of one object whose centres lie 0.35 m apart (beyond max_distance) stay linked when verified,
+    # and only then
+    from sgalign_server.matching.box_registration import POINTS_BOX_MIN
+
+    pts = np.random.default_rng(0).uniform(-0.5, 0.5, (POINTS_BOX_MIN - 1, 3)).astype(np.float32)
     src_p = Fragment(nodes=(Node("a", points=pts),))
     ref_p = transform_fragment(T, Fragment(nodes=(Node("a", points=pts + np.float32([0.35, 0.0, 0.0])),)))
     geo_ps, geo_pr = node_geometry(src_p), node_geometry(ref_p)
@@ -195,6 +198,57 @@ def test_a_verified_match_of_walls_meeting_at_a_corner_does_not_beat_the_overlap
         == [(0, 2)]
     assert [(m.source, m.reference) for m in geometric_assignment(
         T, geo_s, node_geometry(ref3), sim3, *labels3, preferred=[Match(0, 1, 0.8)])] == [(0, 1)]
+
+
+def test_points_box_is_the_least_area_footprint_and_moves_with_the_fragment():
+    """A node without a box gets the box of its points: for the points of a rotated table it is the
+    table's box (yaw up to a quarter turn), whatever frame the points are given in; a crop of the
+    points keeps the table's far face; collinear points have no box."""
+    from sgalign_server.matching.box_registration import points_box
+
+    rng = np.random.default_rng(3)
+    local = rng.uniform([-1.0, -0.4, 0.0], [1.0, 0.4, 0.75], (400, 3))
+    local[:8, :2] = [[-1, -0.4], [1, -0.4], [1, 0.4], [-1, 0.4], [-1, 0], [1, 0], [0, -0.4], [0, 0.4]]  # its corners and sides
+    T = yaw_transform(0.6, (2.0, -1.0, 0.3))
+    pts = local @ T[:3, :3].T + T[:3, 3]
+    centre, half, yaw = points_box(pts)
+    np.testing.assert_allclose(centre, [2.0, -1.0, 0.3 + local[:, 2].min() / 2 + local[:, 2].max() / 2], atol=1e-9)
+    np.testing.assert_allclose(sorted(half[:2]), [0.4, 1.0], atol=1e-9)
+    assert abs((yaw - 0.6 + np.pi / 4) % (np.pi / 2) - np.pi / 4) < 1e-9  # 0.6 up to a quarter turn
+    T2 = yaw_transform(2.0, (-3.0, 5.0, 0.0))  # the same points in another robot's frame
+    centre2, half2, yaw2 = points_box(pts @ T2[:3, :3].T + T2[:3, 3])
+    np.testing.assert_allclose(centre2, T2[:3, :3] @ centre + T2[:3, 3], atol=1e-9)
+    np.testing.assert_allclose(sorted(half2), sorted(half), atol=1e-9)
+    # the crop (local x > 0.2) keeps the far end: its box's high face along the table is the table's
+    kept = local[:, 0] > 0.2
+    crop = np.concatenate([local[kept], [[0.2, -0.4, 0.0], [0.2, 0.4, 0.0]]])
+    c3, h3, _ = points_box(crop)
+    np.testing.assert_allclose([c3[0] + max(h3[:2]), min(h3[:2])], [1.0, 0.4], atol=1e-9)
+    assert points_box(np.array([[0.0, 0.0, 0.0], [1.0, 1.0, 0.0], [2.0, 2.0, 1.0]] * 5)) is None
+
+
+def test_point_clouds_without_boxes_register_by_their_points_boxes():
+    """Two robots' fragments of one generated room whose objects carry only their partial point
+    clouds (no box): the registration matches the points' boxes by faces and finds the true
+    transform. (By centroids it could not: partial views of a wall or a bed have centroids metres
+    apart.)"""
+    from sgalign_client.geometry import invert
+    from sgalign_server.evaluate_merge import make_scenarios
+    from sgalign_server.matching.box_registration import node_geometry
+    from sgalign_server.matching.metrics import registration_error
+
+    sc = make_scenarios(generate_scenes(4, 0), 1, 0, frozenset("P"), "synthetic")[0]
+    src, ref = sc.fragments[0], sc.fragments[1]
+    geo = node_geometry(src)
+    assert not any(n.box is not None for n in src.nodes + ref.nodes) and geo.has_box.all()
+    # candidates as a good matcher gives them: the same object alike, the others less so
+    sim = np.array([[0.9 if a.id == b.id else 0.3 for b in ref.nodes] for a in src.nodes])
+    v = verify_pair(src, ref, sim)
+    assert v.registration is not None and len(v.verified) >= 3
+    shared = [i for i, a in enumerate(src.nodes) if any(a.id == b.id for b in ref.nodes)]
+    truth = invert(sc.T_scan_from_fragment[1]) @ sc.T_scan_from_fragment[0]
+    err = registration_error(np.asarray(v.registration.T), truth, geo.centres[shared])
+    assert err.rmse < 0.2, err
 
 
 def test_best_hypothesis_is_the_argmax_of_scoring_every_hypothesis_and_bounds_hold():

@@ -83,17 +83,62 @@ class NodeGeometry:
 
 
 def node_geometry(fragment: Fragment) -> NodeGeometry:
-    """The :class:`NodeGeometry` of every node of ``fragment``."""
+    """The :class:`NodeGeometry` of every node of ``fragment``: its box, or for a node without one
+    but with at least :data:`POINTS_BOX_MIN` points the box of its points (:func:`points_box`)."""
     n = len(fragment.nodes)
     centres, half = np.full((n, 3), np.nan), np.zeros((n, 3))
     yaw, has_box = np.zeros(n), np.zeros(n, dtype=bool)
     for i, node in enumerate(fragment.nodes):
+        if node.box is not None:
+            centres[i], half[i], yaw[i], has_box[i] = node.box.center, node.box.size / 2.0, node.box.yaw, True
+            continue
+        derived = points_box(node.points) if node.points is not None and len(node.points) >= POINTS_BOX_MIN else None
+        if derived is not None:
+            centres[i], half[i], yaw[i] = derived
+            has_box[i] = True
+            continue
         c = node_centroid(node)
         if c is not None:
             centres[i] = c
-        if node.box is not None:
-            half[i], yaw[i], has_box[i] = node.box.size / 2.0, node.box.yaw, True
     return NodeGeometry(centres, half, yaw, has_box, tuple(node.points for node in fragment.nodes))
+
+
+#: A node without a box but with at least this many points is registered and associated by the
+#: box of its points, as a boxed node: the crop of an object's points is the crop of its box.
+POINTS_BOX_MIN = 10
+
+
+def points_box(points: np.ndarray) -> tuple[np.ndarray, np.ndarray, float] | None:
+    """(centre float64 (3,), half sizes (3,), yaw) of the gravity-aligned box of least footprint
+    area around float (N, 3) points, or None when their footprint has no area.
+
+    The footprint rectangle of least area has a side along an edge of the points' convex hull
+    (in the floor plane), so each hull edge's direction is tried (ties: the first); the result
+    depends on the points only, not on the frame they are given in (up to the box's quarter-turn
+    symmetry, which the registration's hypotheses cover). The vertical extent is the points'."""
+    from scipy.spatial import ConvexHull, QhullError
+
+    p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    xy = p[:, :2]
+    try:
+        hull = xy[ConvexHull(xy).vertices]
+    except (QhullError, ValueError):  # collinear or too few distinct points
+        return None
+    edge = np.roll(hull, -1, axis=0) - hull
+    ang = np.mod(np.arctan2(edge[:, 1], edge[:, 0]), math.pi / 2.0)  # (H,) candidate yaws in [0, pi/2)
+    c, si = np.cos(ang)[:, None], np.sin(ang)[:, None]
+    u, v = c * hull[:, 0] + si * hull[:, 1], -si * hull[:, 0] + c * hull[:, 1]  # (H, H) hull in each frame
+    area = (u.max(axis=1) - u.min(axis=1)) * (v.max(axis=1) - v.min(axis=1))
+    k = int(np.argmin(area))
+    if not area[k] > 0:
+        return None
+    lo, hi = np.array([u[k].min(), v[k].min()]), np.array([u[k].max(), v[k].max()])
+    mid = (lo + hi) / 2.0
+    cy, sy = float(c[k, 0]), float(si[k, 0])
+    z_lo, z_hi = float(p[:, 2].min()), float(p[:, 2].max())
+    centre = np.array([cy * mid[0] - sy * mid[1], sy * mid[0] + cy * mid[1], (z_lo + z_hi) / 2.0])
+    half = np.array([(hi[0] - lo[0]) / 2.0, (hi[1] - lo[1]) / 2.0, (z_hi - z_lo) / 2.0])
+    return centre, half, float(ang[k])
 
 
 def face_residuals(R: np.ndarray, t: np.ndarray, src: NodeGeometry, ref: NodeGeometry,

@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from sgalign_client.fragment import Fragment
+from sgalign_client.fragment import Box, Fragment
 from sgalign_client.geometry import invert
 from sgalign_server.matching.box_registration import NodeGeometry, node_geometry
 from sgalign_server.matching.merge import NodeLink, NodeRef, UnifiedGraph, build_unified_graph, cluster_nodes
@@ -79,8 +79,11 @@ class _Entry:
 
 
 def _outline(fragment: Fragment, geometry: NodeGeometry) -> np.ndarray:
-    """float64 (K, 3): the box corners (else centres) of a fragment's nodes, its extent in its frame."""
-    parts = [n.box.corners() for n in fragment.nodes if n.box is not None]
+    """float64 (K, 3): the box corners (else centres) of a fragment's nodes, its extent in its frame
+    (a node without a box but with the box of its points: that box's corners)."""
+    parts = [n.box.corners() if n.box is not None else
+             Box(center=geometry.centres[i], size=2.0 * geometry.half[i], yaw=float(geometry.yaw[i])).corners()
+             for i, n in enumerate(fragment.nodes) if geometry.has_box[i]]
     parts.append(geometry.centres[geometry.placed & ~geometry.has_box])
     return np.concatenate(parts) if parts else np.zeros((0, 3))
 
