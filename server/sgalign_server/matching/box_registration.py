@@ -66,7 +66,7 @@ class NodeGeometry:
         centres: float64 (N, 3) box centre, else mean point / vertex; NaN rows without geometry.
         half: float64 (N, 3) half box sizes (zeros without a box).
         yaw: float64 (N,) box yaw (radians; 0 without a box).
-        has_box: bool (N,).
+        has_box: bool (N,): the node's own box, or the box of its points (:func:`node_geometry`).
         points: per node float32 (n, 3) points or None.
     """
 
