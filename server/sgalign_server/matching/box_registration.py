@@ -25,6 +25,7 @@ from dataclasses import dataclass
 from typing import Sequence
 
 import numpy as np
+from scipy.spatial import ConvexHull, QhullError
 
 from sgalign_client.fragment import Fragment
 from sgalign_client.geometry import node_centroid
@@ -116,8 +117,6 @@ def points_box(points: np.ndarray) -> tuple[np.ndarray, np.ndarray, float] | Non
     (in the floor plane), so each hull edge's direction is tried (ties: the first); the result
     depends on the points only, not on the frame they are given in (up to the box's quarter-turn
     symmetry, which the registration's hypotheses cover). The vertical extent is the points'."""
-    from scipy.spatial import ConvexHull, QhullError
-
     p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
     xy = p[:, :2]
     try:
