@@ -60,6 +60,27 @@ def test_add_remove_search_equals_brute_force():
     np.testing.assert_array_equal(got_ids, np.sort(ids[100:]))
 
 
+def test_exact_search_of_several_queries_takes_the_blas_product_and_agrees_with_one_at_a_time():
+    """FAISS 1.16 scans one query at a time below queries x D = 128,000 (a 30-node query at D = 512
+    6x slower than one BLAS product); the index lowers that switch to BLAS_MIN_QUERIES x D. Both
+    paths give the same neighbours, so a search answers the same whatever its batch size."""
+    import faiss
+
+    from sgalign_server.index.faiss_index import BLAS_MIN_QUERIES
+
+    rng = np.random.default_rng(3)
+    index = FaissIndex(512, model_version="v1")
+    assert faiss.cvar.distance_compute_blas_threshold <= BLAS_MIN_QUERIES * 512
+    ids = np.arange(2_000, dtype=np.int64)
+    vecs = unit(rng, 2_000, 512)
+    index.add("lab", ids, vecs)
+    q = unit(rng, 30, 512)
+    batch = index.search(q, 10, map_ids=["lab"])  # 30 x 512 >= the threshold: BLAS
+    one_by_one = [index.search(q[i:i + 1], 10, map_ids=["lab"]) for i in range(len(q))]  # the scan
+    assert_same_neighbours(batch, brute_force(q, ids, vecs, 10))
+    assert_same_neighbours(batch, (np.concatenate([s for s, _ in one_by_one]), np.concatenate([i for _, i in one_by_one])))
+
+
 def test_unnormalised_input_is_normalised_and_bad_input_refused():
     rng = np.random.default_rng(1)
     index = FaissIndex(D)

@@ -46,6 +46,11 @@ if TYPE_CHECKING:
 log = logging.getLogger(__name__)
 
 SNAPSHOT_FORMAT = "sgalign.faiss/2"
+#: Exact searches of at least this many queries compute their inner products as one BLAS matrix
+#: product. FAISS's own switch (``distance_compute_blas_threshold``, 128,000 in 1.16, compared with
+#: queries x D) sends every search of fewer than 250 queries of 512 dimensions through its
+#: one-query-at-a-time scan: a 30-node query 6x slower on one thread (docs/BENCHMARKS.md, Index).
+BLAS_MIN_QUERIES = 4
 _REPLAY_BATCH = 20_000  # consecutive adds to one map applied together during a replay
 
 
@@ -54,6 +59,14 @@ def _normalised(vectors: np.ndarray, dim: int, what: str) -> np.ndarray:
     arr = checked_vectors(vectors, dim, what)
     faiss.normalize_L2(arr)
     return arr
+
+
+def use_blas_from(queries: int, dim: int) -> None:
+    """Make FAISS's exact search use BLAS for ``queries`` or more queries of ``dim`` dimensions
+    (a process-wide FAISS setting; only ever lowered here, never raised)."""
+    threshold = max(1, int(queries) * int(dim))
+    if faiss.cvar.distance_compute_blas_threshold > threshold:
+        faiss.cvar.distance_compute_blas_threshold = threshold
 
 
 class FaissIndex:
@@ -92,6 +105,7 @@ class FaissIndex:
         self._journals: dict[str, list] = {}  # map id -> writes made while its retrain runs
         self._retrains: dict[str, threading.Thread] = {}
         self._before_swap = None  # tests: called by a retrain thread before it takes the write lock
+        use_blas_from(BLAS_MIN_QUERIES, self.dim)
 
     # -- writes ------------------------------------------------------------------------------
     def add(self, map_id: str, node_ids: np.ndarray, vectors: np.ndarray) -> None:
