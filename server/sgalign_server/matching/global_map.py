@@ -97,7 +97,7 @@ class MapState:
         self._links: dict[tuple[str, str], PairLink] = {}
         self._poses: MapPoses | None = None
         self._touched: set[str] = set()  # fragments added since self._poses was solved
-        self._norm: tuple[np.ndarray, np.ndarray, list[str]] | None = None  # candidate scoring cache
+        self._norm: tuple[np.ndarray, np.ndarray, int, list[str]] | None = None  # candidate scoring cache
         self._assoc: dict[tuple[str, str], tuple[np.ndarray, tuple[Match, ...]]] = {}  # (a, b) -> (T, matches)
         self._cluster_cache: dict[str, tuple[tuple, list]] = {}  # component anchor -> (signature, clusters)
 
@@ -285,24 +285,30 @@ class MapState:
     def _stored_matrix(self, stored: list[tuple[str, _Entry]]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(float32 (Ntot, D) normalised node embeddings of ``stored`` stacked, float32 (Ntot,) each
         node's best similarity to another node of its own fragment (-inf alone), int64 (F + 1,)
-        offsets); extended in place as fragments arrive, rebuilt after a removal."""
+        offsets); extended in place as fragments arrive (rows appended to buffers that double
+        when full, so an upload copies its own rows, not the map's), rebuilt after a removal."""
         names = [n for n, _ in stored]
         cache = self._norm
-        if cache is None or cache[2] != names[:len(cache[2])]:
-            cache = (np.zeros((0, stored[0][1].vectors.shape[1]), dtype=np.float32), np.zeros(0, dtype=np.float32), [])
-        A, best, have = cache
-        parts, bests = [A], [best]
-        for name, e in stored[len(have):]:
+        if cache is None or cache[3] != names[:len(cache[3])]:
+            dim = stored[0][1].vectors.shape[1]
+            cache = (np.zeros((0, dim), dtype=np.float32), np.zeros(0, dtype=np.float32), 0, [])
+        A_buf, best_buf, n, have = cache
+        new = stored[len(have):]
+        rows = n + sum(len(e.vectors) for _, e in new)
+        if rows > len(A_buf):
+            grown = max(rows, 2 * len(A_buf), 256)
+            A_buf = np.concatenate([A_buf[:n], np.zeros((grown - n, A_buf.shape[1]), dtype=np.float32)])
+            best_buf = np.concatenate([best_buf[:n], np.zeros(grown - n, dtype=np.float32)])
+        for _, e in new:
             y = l2_normalise(e.vectors)
             yy = y @ y.T
             np.fill_diagonal(yy, -np.inf)
-            parts.append(y)
-            bests.append(yy.max(axis=1) if len(y) > 1 else np.full(len(y), -np.inf, dtype=np.float32))
-        if len(parts) > 1:
-            A, best = np.concatenate(parts), np.concatenate(bests).astype(np.float32)
-        self._norm = (A, best, names)
+            A_buf[n:n + len(y)] = y
+            best_buf[n:n + len(y)] = yy.max(axis=1) if len(y) > 1 else -np.inf
+            n += len(y)
+        self._norm = (A_buf, best_buf, n, names)
         offsets = np.concatenate([[0], np.cumsum([len(e.vectors) for _, e in stored])]).astype(np.int64)
-        return A, best, offsets
+        return A_buf[:n], best_buf[:n], offsets
 
     def _verify(self, name: str, entry: _Entry, other_name: str) -> PairLink:
         other = self._entries[other_name]
