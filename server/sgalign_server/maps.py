@@ -27,7 +27,7 @@ from sgalign_client.convert import fragment_to_proto
 from sgalign_client.fragment import Fragment, LimitExceeded, ValidationError
 from sgalign_client.geometry import node_centroid
 from sgalign_server.encoding import FragmentEncoder
-from sgalign_server.matching.metrics import alignment_score
+from sgalign_server.matching.metrics import AlignmentQuery
 from sgalign_server.matching.verify import Verification, evidence_verdict, verify_pair
 from sgalign_server.matching.similarity import cosine_similarity, mutual_nearest_neighbours
 from sgalign_server.map_merge import MapMerger
@@ -409,12 +409,13 @@ class Maps:
         ranked = sorted(votes, key=lambda f: (-len(votes[f]), -max(votes[f]), f))
         ranked = ranked[: max(limit, self.config.max_candidates)]
         scored = []
+        query = AlignmentQuery(vectors)  # the query's side of every candidate's score, once
         for fid in ranked:
             try:
                 ref = self._load(fid)
             except NotFound:  # deleted since the search
                 continue
-            score, mutual = self._similarity(vectors, ref, None)
+            score, mutual = self._similarity(vectors, ref, None, query)
             scored.append((score, mutual, ref))
         return scored
 
@@ -442,11 +443,12 @@ class Maps:
         return out
 
     @staticmethod
-    def _similarity(vectors: np.ndarray, ref: _Loaded, min_similarity: float | None) -> tuple[float, list]:
-        """(alignment score, mutual nearest-neighbour matches) of query vectors against a stored fragment."""
-        score = alignment_score(vectors, ref.vectors)
-        mutual = mutual_nearest_neighbours(cosine_similarity(vectors, ref.vectors),
-                                           -np.inf if min_similarity is None else min_similarity)
+    def _similarity(vectors: np.ndarray, ref: _Loaded, min_similarity: float | None,
+                    query: AlignmentQuery | None = None) -> tuple[float, list]:
+        """(alignment score, mutual nearest-neighbour matches) of query vectors against a stored
+        fragment; ``query``: an :class:`AlignmentQuery` of ``vectors`` made already."""
+        score, sim = (query or AlignmentQuery(vectors)).score(ref.vectors)
+        mutual = mutual_nearest_neighbours(sim, -np.inf if min_similarity is None else min_similarity)
         return score, mutual
 
     def _verify(self, fragment: Fragment, vectors: np.ndarray, ref: _Loaded, icp: bool = True) -> Verification:

@@ -82,6 +82,21 @@ def test_alignment_score_is_bounded_and_ties_go_against_overlap():
     assert M.alignment_score(np.zeros((0, 2)), ref) == 0.0
 
 
+def test_one_alignment_query_scores_many_references_as_each_alone():
+    from sgalign_server.matching.similarity import cosine_similarity
+
+    rng = np.random.default_rng(5)
+    src = rng.normal(size=(12, 16)).astype(np.float32)
+    refs = [rng.normal(size=(n, 16)).astype(np.float32) for n in (9, 1, 0, 30)] + [src[:4] * 3.0]
+    query = M.AlignmentQuery(src)
+    for ref in refs + refs[::-1]:  # reused in any order: nothing of one reference stays behind
+        score, sim = query.score(ref)
+        assert score == M.alignment_score(src, ref)
+        np.testing.assert_array_equal(sim, cosine_similarity(src, ref))
+    assert query.score(refs[-1])[0] == pytest.approx(4 / 4)  # its own (scaled) rows: every hit
+    assert M.AlignmentQuery(src[:1]).score(refs[0])[0] == pytest.approx(1 / 9)  # alone: always a hit
+
+
 def brute_force_auc(scores, labels) -> float:
     pos = [s for s, y in zip(scores, labels) if y]
     neg = [s for s, y in zip(scores, labels) if not y]

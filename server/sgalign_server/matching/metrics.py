@@ -120,15 +120,32 @@ def alignment_score(src: np.ndarray, ref: np.ndarray) -> float:
     between the best source and the best reference candidate counts against overlap. No source
     or no reference nodes gives 0.
     """
-    s, r = l2_normalise(src), l2_normalise(ref)
-    if not len(s) or not len(r):
-        return 0.0
-    ss = s @ s.T  # (Ns, Ns)
-    np.fill_diagonal(ss, -np.inf)
-    best_src = ss.max(axis=1) if len(s) > 1 else np.full(len(s), -np.inf)
-    best_ref = (s @ r.T).max(axis=1)
-    hits = int(np.sum(best_ref > best_src))
-    return min(1.0, hits / len(r))
+    return AlignmentQuery(src).score(ref)[0]
+
+
+class AlignmentQuery:
+    """:func:`alignment_score` of one source against many references: the source's rows are
+    normalised and its best similarity to its own other nodes computed once, not per reference.
+    :meth:`score` gives the same number as :func:`alignment_score` (the same operations on the same
+    arrays) and the cosine similarities (Ns, Nr) it was computed from."""
+
+    def __init__(self, src: np.ndarray):
+        self.s = l2_normalise(src)
+        if len(self.s) > 1:
+            ss = self.s @ self.s.T  # (Ns, Ns)
+            np.fill_diagonal(ss, -np.inf)
+            self.best_src = ss.max(axis=1)
+        else:
+            self.best_src = np.full(len(self.s), -np.inf)
+
+    def score(self, ref: np.ndarray) -> tuple[float, np.ndarray]:
+        """(alignment score, float32 (Ns, Nr) cosine similarities) against ``ref`` (Nr, D)."""
+        r = l2_normalise(ref)
+        sim = self.s @ r.T
+        if not len(self.s) or not len(r):
+            return 0.0, sim
+        hits = int(np.sum(sim.max(axis=1) > self.best_src))
+        return min(1.0, hits / len(r)), sim
 
 
 def roc_auc(scores: Sequence[float], labels: Sequence[bool]) -> float | None:
