@@ -84,8 +84,10 @@ def _init(setup: dict):  # noqa: ANN202 - the child's side (service/child.py)
             return list(merger.graph_pages(*args))
         if method == "forget_stale":
             return merger.forget_stale(args)
+        if method == "warm":
+            return merger.warm(args)
         if method == "loaded_maps":
-            return sorted(merger._maps)
+            return merger.loaded_maps()
         raise ValueError(f"unknown merge request {method!r}")
 
     return {"pid": __import__("os").getpid()}, handle
@@ -161,8 +163,12 @@ class ProcessMerger:
             return []
         return self._call("forget_stale", [(str(k), str(m), int(f)) for k, m, f in changes])
 
+    def warm(self, map_ids: Sequence[str]) -> list[str]:
+        """:meth:`MapMerger.warm` in the child (one request: uploads queue behind it)."""
+        return self._call("warm", [str(m) for m in map_ids])
+
     def loaded_maps(self) -> list[str]:
-        """Maps whose merge state the child holds (tests)."""
+        """Maps whose merge state the child holds."""
         return self._call("loaded_maps", None)
 
     def close(self) -> None:

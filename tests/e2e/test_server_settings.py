@@ -28,6 +28,9 @@ def test_flags_override_environment_over_defaults(tmp_path: Path) -> None:
     assert from_env.snapshot_path == tmp_path / "index.faiss"
     flags = _settings(["--port", "0", "--workers", "2", "--db", "sqlite:////x.db", "--max-message-bytes", "1000"], env)
     assert (flags.port, flags.workers, flags.db_url, flags.max_message_bytes) == (0, 2, "sqlite:////x.db", 1000)
+    assert default.warm_merge and not Settings().warm_merge  # serve warms the merge state; code opts in
+    assert not _settings([], {"SGALIGN_WARM_MERGE": "0"}).warm_merge
+    assert _settings(["--warm-merge", "1"], {"SGALIGN_WARM_MERGE": "0"}).warm_merge
 
 
 def test_faiss_idle_threads_reach_the_index(tmp_path: Path) -> None:
@@ -55,7 +58,8 @@ def test_faiss_idle_threads_reach_the_index(tmp_path: Path) -> None:
                                           ({"SGALIGN_WORKERS": "0"}, "--workers"),
                                           ({"SGALIGN_FAISS_IDLE_THREADS": "0"}, "--faiss-idle-threads"),
                                           ({"SGALIGN_NPROBE": "0"}, "--nprobe"), ({"SGALIGN_NPROBE": "x"}, "--nprobe"),
-                                          ({"SGALIGN_TORCH_THREADS": "0"}, "--torch-threads")])
+                                          ({"SGALIGN_TORCH_THREADS": "0"}, "--torch-threads"),
+                                          ({"SGALIGN_WARM_MERGE": "yes"}, "--warm-merge")])
 def test_bad_values_are_named(env: dict[str, str], message: str) -> None:
     with pytest.raises(ValueError, match=message):
         _settings([], env)

@@ -99,3 +99,20 @@ def test_shipped_joint_embedding_is_invariant_to_yaw_and_translation(encoder):
         T = yaw_transform(float(rng.uniform(0, 2 * np.pi)), rng.uniform(-5, 5, 3))
         moved = encoder.encode(transform_fragment(T, f))
         assert float((e * moved).sum(axis=1).min()) >= 0.99
+
+
+def test_warm_up_runs_once_on_a_fresh_encoder_and_leaves_no_trace():
+    """The server warms a freshly loaded encoder (torch's and the text model's lazy set-up) before
+    its first request: afterwards the caches are as empty as before, so the embeddings of a real
+    fragment are those of an encoder that was never warmed, to the bit."""
+    from sgalign_server.data.synthetic import generate_scene
+
+    fragment = generate_scene(7, n_objects=(6, 8))
+    cold = load_encoder()
+    want = cold.encode(fragment)
+    warmed = load_encoder()
+    assert warmed.warm_up()
+    assert len(warmed.text) == 0 and len(warmed.mesh_cache) == 0
+    np.testing.assert_array_equal(warmed.encode(fragment), want)
+    assert not warmed.warm_up()  # it has encoded: its caches are not emptied under it
+    assert len(warmed.text) > 0

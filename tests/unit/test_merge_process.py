@@ -152,3 +152,46 @@ def test_concurrent_uploads_merge_in_the_child_as_one_at_a_time(tmp_path: Path) 
         assert ids
     finally:
         server.stop(0)
+
+
+def test_a_restarted_server_warms_its_maps_merge_state_before_the_first_upload(tmp_path: Path) -> None:
+    """``warm_merge`` (``serve``'s default): after a restart every stored map's merge state is
+    built in the background, in the child or in process, and an upload then merges as into a
+    server that built it on first use (the same pose and overlap summary)."""
+    import shutil
+
+    from sgalign_server.service.app import create_server
+    from sgalign_server.service.settings import Settings
+
+    frags = _fragments(7)
+    server, _ = create_server(Settings(data_dir=tmp_path / "a", port=0, model="baseline"))
+    try:
+        for f in frags[:6]:
+            server.maps.upload(f)
+    finally:
+        server.stop(0)
+    shutil.copytree(tmp_path / "a", tmp_path / "b")
+    shutil.copytree(tmp_path / "a", tmp_path / "c")
+
+    def restart_and_upload(data: Path, merge_process: int, warm: bool) -> tuple:
+        server, _ = create_server(Settings(data_dir=data, port=0, model="baseline", merge_process=merge_process,
+                                           warm_merge=warm))
+        try:
+            server.start()
+            if warm:
+                deadline = time.monotonic() + 60
+                while server.maps.merger.loaded_maps() != ["m"]:
+                    assert time.monotonic() < deadline, "the merge state was not warmed"
+                    time.sleep(0.05)
+                server.warmer.join(60)
+            else:
+                assert server.warmer is None and server.maps.merger.loaded_maps() == []
+            r = server.maps.upload(frags[6])
+            return (r.pose.transform.tobytes(), r.pose.component, r.pose.in_map_frame,
+                    tuple((o.fragment.fragment_id, o.alignment_score, o.overlaps) for o in r.overlaps))
+        finally:
+            server.stop(0)
+
+    cold = restart_and_upload(tmp_path / "a", 0, False)
+    assert restart_and_upload(tmp_path / "b", 1, True) == cold
+    assert restart_and_upload(tmp_path / "c", 0, True) == cold

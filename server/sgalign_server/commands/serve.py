@@ -49,6 +49,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--merge-process", type=int, choices=(0, 1), default=None,
                    help=f"1 = the map merge in a child process, 0 = in the server process "
                         f"(env {ENV['merge_process']}; default 1 with two or more CPUs, else 0)")
+    p.add_argument("--warm-merge", type=int, choices=(0, 1), default=None,
+                   help=f"1 = rebuild every stored map's merge state in the background at start, 0 = on each "
+                        f"map's first use (env {ENV['warm_merge']}; default 1)")
     p.add_argument("--json-logs", action="store_true", help="every log line as JSON (request lines are JSON anyway)")
     p.set_defaults(func=run)
 

@@ -81,6 +81,22 @@ class SGAlignerEncoder:
     def encode(self, fragment: Fragment) -> np.ndarray:
         return self.encode_many([fragment])[0]
 
+    def warm_up(self) -> bool:
+        """Encode a small generated room with every modality once, so that the first real call
+        does not pay the lazy set-up of torch's kernels and the text model (about 0.6 s on this
+        project's CPU, against 0.1 s for the call itself). Only on an encoder that has encoded
+        nothing yet (empty caches), and its caches are emptied again afterwards: no later
+        embedding can depend on it. Returns whether it ran."""
+        if len(self.text) or (self.mesh_cache is not None and len(self.mesh_cache)):
+            return False
+        from sgalign_server.data.synthetic import generate_scene
+
+        self.encode(generate_scene(0, n_objects=(4, 5)))
+        self.text.clear()
+        if self.mesh_cache is not None:
+            self.mesh_cache.clear()
+        return True
+
 
 def load_encoder(path: str | Path | None = None, device: str = "cpu") -> SGAlignerEncoder:
     """The encoder of a checkpoint; ``None`` loads the weights shipped in the package."""

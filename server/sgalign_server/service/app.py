@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import logging
 import threading
+import time
 from concurrent import futures
 from dataclasses import replace
 from typing import Sequence
@@ -91,6 +92,7 @@ class MapServer:
         self.grpc_server, self.health, self.maps, self.settings = server, health_servicer, maps, settings
         self._stopped = threading.Event()
         self.follower = None  # index/follower.py, when settings.follow_interval_s > 0
+        self.warmer: threading.Thread | None = None  # builds the maps' merge state after start (warm_merge)
 
     def start(self) -> None:
         self.grpc_server.start()
@@ -103,6 +105,27 @@ class MapServer:
         for name in ("", SERVICE_NAME):
             self.health.set(name, health_pb2.HealthCheckResponse.SERVING)
         log.info("serving %s", SERVICE_NAME)
+        if self.settings.warm_merge:
+            self.warmer = threading.Thread(target=self._warm_merge_state, name="warm-merge", daemon=True)
+            self.warmer.start()
+
+    def _warm_merge_state(self) -> None:
+        """Build every stored map's merge state, one map at a time (uploads to a map being built
+        wait for it, as they would on its first use; other maps' uploads go between)."""
+        t0 = time.monotonic()
+        try:
+            maps = sorted(m.map_id for m in self.maps.store.list_maps())
+            built = []
+            for map_id in maps:
+                if self._stopped.is_set():
+                    return
+                built += self.maps.merger.warm([map_id])
+        except Exception:  # noqa: BLE001 - best effort: a map not built here is built on first use
+            if not self._stopped.is_set():
+                log.warning("warming the merge state failed; maps are built on first use", exc_info=True)
+            return
+        if built:
+            log.info("merge state of %d map(s) rebuilt from the store in %.1f s", len(built), time.monotonic() - t0)
 
     def stop(self, grace: float | None = None) -> None:
         """Drain (health NOT_SERVING, in-flight calls get ``grace`` seconds), save the index, close."""
@@ -150,7 +173,11 @@ def create_server(settings: Settings, encoder: FragmentEncoder | None = None,
         from sgalign_server.service.encode_process import ProcessEncoder
 
         encoder = owned = ProcessEncoder(settings.model, settings.encode_processes, torch_threads=settings.torch_threads)
-    encoder = encoder if encoder is not None else load_model(settings.model)
+    if encoder is None:
+        encoder = load_model(settings.model)
+        warm_up = getattr(encoder, "warm_up", None)
+        if callable(warm_up):  # torch's and the text model's lazy set-up, before the first request
+            warm_up()
     try:
         map_server, port = _create_server(settings, encoder, interceptors)
     except BaseException:

@@ -44,6 +44,9 @@ def _init(setup: dict):  # noqa: ANN202 - the child's side (service/child.py)
         import torch
 
         torch.set_num_threads(max(1, int(setup["torch_threads"])))
+    warm_up = getattr(encoder, "warm_up", None)
+    if callable(warm_up):  # before the child reports ready: the first upload finds it done
+        warm_up()
     from sgalign_server.maps import deserialized
 
     info = {"name": encoder.name, "version": encoder.version, "dim": int(encoder.dim),

@@ -29,6 +29,7 @@ ENV = {
     "torch_threads": "SGALIGN_TORCH_THREADS",
     "encode_processes": "SGALIGN_ENCODE_PROCESSES",
     "merge_process": "SGALIGN_MERGE_PROCESS",
+    "warm_merge": "SGALIGN_WARM_MERGE",
 }
 
 
@@ -69,6 +70,10 @@ class Settings:
             the same database, so merges run on another core than this process's other work; 0 =
             in this process. 0 for a Settings built in code; ``serve`` defaults to 1 on a machine
             with at least two CPUs, else 0.
+        warm_merge: rebuild every stored map's merge state from the store in the background right
+            after the server starts (map_merge.py ``MapMerger.warm``), instead of on the map's
+            first use: the first upload to a map of 100 fragments after a restart otherwise waits
+            about 5 s for it. False for a Settings built in code; ``serve`` defaults to True.
         nprobe: IVF lists probed per query (maps above the exact size). 16 by default (recall@10
             0.99 on real embeddings); 8 is 1.1-1.5x faster at recall 0.98 (docs/BENCHMARKS.md "Index").
         follow_interval_s: how often the index follower polls the store for other replicas'
@@ -96,6 +101,7 @@ class Settings:
     torch_threads: int = 1
     encode_processes: int = 0
     merge_process: int = 0
+    warm_merge: bool = False
     follow_interval_s: float = 0.15
     index_backend: str = "faiss"
     milvus_uri: str = ""
@@ -168,6 +174,9 @@ class Settings:
         merge_process = str(pick("merge_process", children_default())).strip()
         if merge_process not in ("0", "1"):
             raise ValueError(f"--merge-process: 0 or 1, got {merge_process!r}")
+        warm_merge = str(pick("warm_merge", "1")).strip()
+        if warm_merge not in ("0", "1"):
+            raise ValueError(f"--warm-merge: 0 or 1, got {warm_merge!r}")
         limits, request_limits, sizes = limits_from_args(args, environ)
         max_message = sizes.get("max_message_bytes", cls.max_message_bytes)
         return cls(
@@ -178,7 +187,7 @@ class Settings:
             overlap_threshold=getattr(args, "overlap_threshold", None),
             follow_interval_s=follow_ms / 1000, index_backend=index_backend, milvus_uri=pick("milvus_uri", ""),
             faiss_idle_threads=idle_threads, nprobe=nprobe, torch_threads=torch_threads,
-            encode_processes=encode_processes, merge_process=int(merge_process),
+            encode_processes=encode_processes, merge_process=int(merge_process), warm_merge=warm_merge == "1",
         )
 
 
