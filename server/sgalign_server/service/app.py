@@ -110,8 +110,9 @@ class MapServer:
             self.warmer.start()
 
     def _warm_merge_state(self) -> None:
-        """Build every stored map's merge state, one map at a time (uploads to a map being built
-        wait for it, as they would on its first use; other maps' uploads go between)."""
+        """Build every stored map's merge state, one map at a time: an upload to a map being built
+        waits for it, as it would on the map's first use; in the merge child (one request at a
+        time) an upload to another map waits for the map being built and goes in before the next."""
         t0 = time.monotonic()
         try:
             maps = sorted(m.map_id for m in self.maps.store.list_maps())
