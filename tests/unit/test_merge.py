@@ -263,3 +263,32 @@ def test_merge_pair_audit_counts_every_pair_of_the_scenarios_once(tmp_path):
     assert sum(r["right"] + r["wrong"] + r["none"] for r in rows) == sharing
     assert all(r["accepted_right"] <= r["right"] and r["accepted_wrong"] <= r["wrong"] for r in rows)
     assert sum(report["cross_place_pairs"].values()) > 0
+
+
+def test_candidate_matrix_grows_in_place_and_is_rebuilt_after_a_removal():
+    """MapState's stacked matrix of normalised node embeddings (candidate scoring) grows into
+    doubling buffers as fragments arrive and starts again after a removal: at every step it is the
+    stack of the stored fragments' normalised rows and their best self-similarities."""
+    from types import SimpleNamespace
+
+    from sgalign_server.matching.similarity import l2_normalise
+
+    rng = np.random.default_rng(4)
+    state = MapState()
+    stored = []
+    for i in range(40):  # 40 x 5-40 rows: past the first buffer (256 rows) and one doubling
+        stored.append((f"f{i:02d}", SimpleNamespace(vectors=rng.normal(size=(int(rng.integers(5, 40)), 8)).astype(np.float32))))
+        if i == 25:
+            del stored[3]
+            state._norm = None  # what MapState.remove does
+        if i == 33:
+            del stored[0]  # not told: the cached names are no longer a prefix of the stored ones
+        A, best, offsets = state._stored_matrix(stored)
+        want = np.concatenate([l2_normalise(e.vectors) for _, e in stored])
+        np.testing.assert_array_equal(A, want)
+        for (_, e), lo, hi in zip(stored, offsets[:-1], offsets[1:]):
+            y = l2_normalise(e.vectors)
+            yy = y @ y.T
+            np.fill_diagonal(yy, -np.inf)
+            np.testing.assert_array_equal(best[lo:hi], yy.max(axis=1))
+    assert len(state._norm[0]) > 256 and offsets[-1] == len(A)
