@@ -25,21 +25,20 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from bench_upload import make_fragments, run_level  # noqa: E402
+from bench_upload import make_fragments, run_level, start_server  # noqa: E402
 
 from sgalign_client.client import MapClient  # noqa: E402
 
 
 def start(data_dir: Path, model: str, warm_merge: int) -> tuple[subprocess.Popen, str, float]:
-    cmd = [sys.executable, "-m", "sgalign_server.cli", "--log-level", "WARNING", "serve", "--data-dir", str(data_dir),
-           "--port", "0", "--model", model, "--workers", "16", "--warm-merge", str(warm_merge)]
+    """The server as the upload benchmark starts it (serve's default children), and the seconds
+    until it listened."""
+    from sgalign_server.service.child import children_default
+
     t0 = time.perf_counter()
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
-    line = proc.stdout.readline()
-    if not line.startswith("sgalign-server listening on"):
-        proc.kill()
-        raise RuntimeError(f"the server did not start: {line!r}")
-    return proc, line.split()[-1], time.perf_counter() - t0
+    proc, target = start_server(data_dir, model, 16, children_default(), children_default(),
+                                extra_args=("--warm-merge", str(warm_merge)))
+    return proc, target, time.perf_counter() - t0
 
 
 def stop(proc: subprocess.Popen) -> None:

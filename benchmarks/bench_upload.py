@@ -34,6 +34,7 @@ import tempfile
 import threading
 import time
 from pathlib import Path
+from typing import Sequence
 
 import numpy as np
 
@@ -65,10 +66,12 @@ def make_fragments(n: int, nodes: int = 30, seed: int = 0) -> list[Fragment]:
 
 
 def start_server(data_dir: Path, model: str, workers: int, encode_processes: int,
-                 merge_process: int) -> tuple[subprocess.Popen, str]:
+                 merge_process: int, extra_args: Sequence[str] = ()) -> tuple[subprocess.Popen, str]:
+    """``sgalign-server serve`` as its own process on a free port (``extra_args``: more serve flags);
+    returns it once it listens, and its address."""
     cmd = [sys.executable, "-m", "sgalign_server.cli", "--log-level", "WARNING", "serve", "--data-dir", str(data_dir),
            "--port", "0", "--model", model, "--workers", str(workers), "--encode-processes", str(encode_processes),
-           "--merge-process", str(merge_process)]
+           "--merge-process", str(merge_process), *extra_args]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
     line = proc.stdout.readline()
     if not line.startswith("sgalign-server listening on"):
