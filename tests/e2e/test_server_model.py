@@ -25,6 +25,7 @@ def test_server_with_the_shipped_model(tmp_path) -> None:
 
     encoder = load_model("")  # what `serve` loads by default
     assert encoder.name != "baseline"
+    assert load_model("shipped").version == encoder.version  # `serve --model shipped`, as `evaluate` takes it
     settings = sqlite_settings(tmp_path / "data", model="")
     room = make_room(0)
     with running_server(settings, encoder) as r:

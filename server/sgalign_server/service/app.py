@@ -33,11 +33,17 @@ DEFAULT_OVERLAP_THRESHOLD = 0.4  # SGAligner's code, used when the model carries
 
 
 def load_model(spec: str) -> FragmentEncoder:
-    """``"baseline"``, a checkpoint path, or ``""``: the shipped model when installed, else the baseline."""
+    """``"baseline"``, a checkpoint path, ``"shipped"`` (the weights shipped in the package; an
+    error when they are not installed), or ``""``: the shipped model when installed, else the
+    baseline (with a warning)."""
     from sgalign_server.matching.baseline import BaselineEncoder
 
     if spec == "baseline":
         encoder: FragmentEncoder = BaselineEncoder()
+    elif spec == "shipped":
+        from sgalign_server.model.encoder import load_encoder
+
+        encoder = load_encoder(None)
     elif spec:
         from sgalign_server.model.encoder import load_encoder
 

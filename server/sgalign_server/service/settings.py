@@ -42,7 +42,7 @@ class Settings:
         db: database URL; empty = ``sqlite:///<data_dir>/sgalign.db``.
         host, port: where to listen (port 0 picks a free one).
         workers: request threads (searches run concurrently; writes serialise in the store/index).
-        model: ``"baseline"``, a checkpoint path, or ``""`` for the shipped model when it is
+        model: ``"baseline"``, ``"shipped"``, a checkpoint path, or ``""`` for the shipped model when it is
             installed (else the baseline).
         max_message_bytes: the unary message limit both ways; bigger fragments use the stream.
         max_stream_bytes: the largest serialized fragment a stream may carry.
@@ -124,7 +124,7 @@ class Settings:
         ap.add_argument("--data-dir", default=None, help=f"data folder (env {ENV['data_dir']}; default ./sgalign-data)")
         ap.add_argument("--db", default=None, help=f"database URL, e.g. postgresql+psycopg://user@host/db "
                         f"(env {ENV['db']}; default SQLite in the data folder)")
-        ap.add_argument("--model", default=None, help=f"'baseline' or a checkpoint path (env {ENV['model']}; "
+        ap.add_argument("--model", default=None, help=f"'baseline', 'shipped' or a checkpoint path (env {ENV['model']}; "
                         "default: the shipped model when installed, else the baseline)")
 
     @classmethod
