@@ -3,13 +3,16 @@
 :class:`Maps` (the use cases) calls :meth:`MapMerger.add` after each committed upload and
 :meth:`MapMerger.remove` after deletions; ``GetUnifiedGraph`` reads :meth:`MapMerger.graph_pages`.
 
-Persistence: nothing of the merge is stored. The store is the truth; links, poses and clusters are
-a deterministic function of a map's stored fragments (their content and upload order), so a map's
-state is rebuilt from the store the first time it is needed after a start (fragments added in
-sequence order, the first stored fragment anchoring the map frame). That costs one verification
-pass per map (about 5 s for a map of 100 30-node fragments); ``serve`` runs it for every stored
-map right after it starts (:meth:`MapMerger.warm`, ``--warm-merge``), so the first upload after
-a restart finds it done. Storing the links would remove the pass altogether.
+Persistence: the store is the truth, and what each merge decided is stored beside it as a merge
+record (sgalign_server/merge_records.py: the links the fragment's add made, and its place in the
+map's merge order), written right after the merge. A map's state is built from the store the
+first time it is needed after a start: the fragments with a record valid for this model and
+configuration are added with their recorded links in merge order (no verification: the state the
+server held, deletions and concurrent merge orders included), then any without one (a crash
+between commit and record, another model or configuration) are merged, in sequence order, and
+recorded. ``serve`` builds every stored map right after it starts (:meth:`MapMerger.warm`,
+``--warm-merge``). Without records (``records=None``) every fragment is merged again, which costs
+one verification pass per map (about 5 s for a map of 100 30-node fragments).
 
 Concurrency: each map has its own lock, so uploads to one map serialise their merges while other
 maps proceed. Several server processes on one PostgreSQL database would each hold their own state
@@ -20,6 +23,7 @@ refresh from the store's sequence numbers; one process per database is assumed f
 from __future__ import annotations
 
 import dataclasses
+import logging
 import threading
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Callable, Iterator, Sequence
@@ -28,6 +32,7 @@ import numpy as np
 
 from sgalign_client.fragment import Fragment
 from sgalign_server.map_values import ClusterMember, FragmentPose, FusedEdge, FusedNode, GraphPage
+from sgalign_server.merge_records import RecordBook
 from sgalign_server.matching.global_map import MapState, MergeConfig, PairLink
 from sgalign_server.matching.registration import Registration
 from sgalign_server.matching.similarity import Match
@@ -35,6 +40,8 @@ from sgalign_server.matching.verify import Verification
 
 if TYPE_CHECKING:
     from sgalign_server.store.repository import StoredFragment
+
+log = logging.getLogger(__name__)
 
 #: Loads a stored fragment with its embeddings: fragment id -> (stored, fragment, float32 (N, D)).
 Loader = Callable[[int], "tuple[StoredFragment, Fragment, np.ndarray]"]
@@ -82,15 +89,18 @@ class _MapEntry:
     state: MapState
     lock: threading.Lock
     stored: dict[str, "StoredFragment"]  # fragment id (str) -> its store record
+    next_order: int = 0  # the merge order the next merge of this map records
+    replayed: int = 0  # fragments added from their merge records when the state was built
 
 
 class MapMerger:
     """Per-map merge states, built lazily from the store and updated on every write."""
 
     def __init__(self, load: Loader, list_fragments: Lister, config: MergeConfig = MergeConfig(), *,
-                 checked_candidates: bool = True):
+                 checked_candidates: bool = True, records: RecordBook | None = None):
         self._load, self._list, self.config = load, list_fragments, config
         self.checked_candidates = checked_candidates  # Merged.checked with candidate lists (see oriented)
+        self.records = records  # merge records read on build and written after every merge (None: neither)
         self._maps: dict[str, _MapEntry] = {}
         self._registry = threading.Lock()
 
@@ -105,9 +115,7 @@ class MapMerger:
                 fresh = False
         if fresh:
             try:
-                for s in sorted(self._list(map_id), key=lambda s: s.seq):
-                    stored, fragment, vectors = self._load(s.fragment_id)
-                    self._add_locked(entry, stored, fragment, vectors)
+                self._build_locked(entry, map_id)
             except BaseException:
                 with self._registry:
                     self._maps.pop(map_id, None)
@@ -116,6 +124,25 @@ class MapMerger:
                 entry.lock.release()
         return entry
 
+    def _build_locked(self, entry: _MapEntry, map_id: str) -> None:
+        """A map's state from the store: recorded merges replayed in merge order, then the
+        fragments without a valid record merged (and recorded) in sequence order."""
+        listed = sorted(self._list(map_id), key=lambda s: s.seq)
+        present = {int(s.fragment_id) for s in listed}
+        records = [r for r in self.records.load(map_id) if r.fragment_id in present] if self.records else []
+        for r in records:
+            stored, fragment, vectors = self._load(r.fragment_id)
+            name = str(stored.fragment_id)
+            entry.state.add_known(name, fragment, vectors, r.links, order_key=stored.content_hash)
+            entry.stored[name] = stored
+            entry.next_order = max(entry.next_order, r.order + 1)
+        entry.replayed = len(records)
+        recorded = {r.fragment_id for r in records}
+        for s in listed:
+            if int(s.fragment_id) not in recorded:
+                stored, fragment, vectors = self._load(s.fragment_id)
+                self._add_locked(entry, stored, fragment, vectors)
+
     def _add_locked(self, entry: _MapEntry, stored: "StoredFragment", fragment: Fragment,
                     vectors: np.ndarray) -> dict[int, Verification]:
         name = str(stored.fragment_id)
@@ -123,8 +150,27 @@ class MapMerger:
             return {}
         placement = entry.state.add(name, fragment, vectors, order_key=stored.content_hash)
         entry.stored[name] = stored
+        self._record_locked(entry, stored, placement.links)
         return {int(lk.reference if lk.source == name else lk.source): oriented(lk, name, candidates=self.checked_candidates)
                 for lk in placement.checked}
+
+    def _record_locked(self, entry: _MapEntry, stored: "StoredFragment", links: Sequence[PairLink]) -> None:
+        """Write the merge record of a fragment just merged. A record is a cache of decisions: a
+        failure to write it is logged and costs only that fragment's verification at a start."""
+        order, entry.next_order = entry.next_order, entry.next_order + 1
+        if self.records is None:
+            return
+        try:
+            self.records.save(stored.fragment_id, order, links)
+        except Exception:  # noqa: BLE001 - the merge itself succeeded; never fail the upload for its cache
+            log.warning("could not write the merge record of fragment %s", stored.fragment_id, exc_info=True)
+
+    def replayed(self, map_id: str) -> int | None:
+        """How many of a loaded map's fragments were added from their merge records when its state
+        was built (None when the map is not loaded)."""
+        with self._registry:
+            entry = self._maps.get(map_id)
+        return None if entry is None else entry.replayed
 
     def warm(self, map_ids: Sequence[str]) -> list[str]:
         """Build the merge state of these maps now (each from the store, as on its first use);

@@ -31,6 +31,7 @@ from sgalign_server.matching.metrics import AlignmentQuery
 from sgalign_server.matching.verify import Verification, evidence_verdict, verify_pair
 from sgalign_server.matching.similarity import cosine_similarity, mutual_nearest_neighbours
 from sgalign_server.map_merge import MapMerger
+from sgalign_server.merge_records import RecordBook, fingerprint
 from sgalign_server.model.lru import LRU
 from sgalign_server.map_values import (
     Alignment, Correspondence, GraphPage, MapsConfig, NodeMatch, OverlapScore,
@@ -117,7 +118,8 @@ class Maps:
         # SQLite has one writer at a time and its busy handler polls with growing sleeps, so
         # writers of this process queue here instead (woken at once, no sleeping past the release).
         self._write_lock = threading.Lock() if getattr(store, "dialect", "") == "sqlite" else contextlib.nullcontext()
-        self.merger = MapMerger(self._merge_input, lambda map_id: self.store.list_fragments(map_id=map_id), config.merge)
+        self.merger = MapMerger(self._merge_input, lambda map_id: self.store.list_fragments(map_id=map_id), config.merge,
+                                records=RecordBook(store, fingerprint(config.merge, encoder.version)))
 
     @property
     def _encoder_elsewhere(self) -> bool:

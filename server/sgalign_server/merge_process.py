@@ -12,8 +12,9 @@ What crosses the socket: for ``add`` the stored record, the fragment's protobuf 
 anyway for the content hash) and its embeddings, or only its id (a replay: the child reads the
 committed fragment from the store, bit-identical: store/codec.py); back the
 :class:`~sgalign_server.map_merge.Merged` (pose and verifications, without candidate lists). The child's merge
-state is the same deterministic function of the store as the in-process one (map_merge.py);
-a child that dies is started again on the next call and rebuilds its maps from the store.
+state is built from the store as the in-process one is (map_merge.py: merge records replayed,
+the child writes the record of each merge it makes); a child that dies is started again on the
+next call and rebuilds its maps from the store.
 Per-map serialisation stays with the caller (Maps holds the map's lock around ``add``) and the
 child handles one request at a time.
 """
@@ -59,8 +60,11 @@ def _init(setup: dict):  # noqa: ANN202 - the child's side (service/child.py)
 
     from sgalign_server.maps import deserialized
 
+    from sgalign_server.merge_records import RecordBook, fingerprint
+
+    records = RecordBook(store, fingerprint(setup["config"], version))
     merger = MapMerger(load, lambda map_id: store.list_fragments(map_id=map_id), setup["config"],
-                       checked_candidates=False)
+                       checked_candidates=False, records=records)
 
     def handle(request: tuple):  # noqa: ANN202
         method, args = request
@@ -88,6 +92,8 @@ def _init(setup: dict):  # noqa: ANN202 - the child's side (service/child.py)
             return merger.warm(args)
         if method == "loaded_maps":
             return merger.loaded_maps()
+        if method == "replayed":
+            return merger.replayed(args)
         raise ValueError(f"unknown merge request {method!r}")
 
     return {"pid": __import__("os").getpid()}, handle
@@ -170,6 +176,10 @@ class ProcessMerger:
     def loaded_maps(self) -> list[str]:
         """Maps whose merge state the child holds."""
         return self._call("loaded_maps", None)
+
+    def replayed(self, map_id: str) -> int | None:
+        """:meth:`MapMerger.replayed` in the child."""
+        return self._call("replayed", str(map_id))
 
     def close(self) -> None:
         with self._lock:

@@ -310,3 +310,28 @@ def test_migrations_match_the_models(store):
     diffs = [d for d in diffs if not (isinstance(d, tuple) and d[0] in ("remove_table", "remove_index")
                                       and table_of(d) not in Base.metadata.tables)]
     assert diffs == []
+
+
+def test_merge_records_round_trip_replace_and_go_with_their_fragment(store):
+    rng = np.random.default_rng(7)
+    a = store.add_fragment(full_fragment(rng), vectors(rng, 4), "v1", "h1")
+    b = store.add_fragment(full_fragment(rng, session="robot2"), vectors(rng, 4), "v1", "h2")
+    other = store.add_fragment(full_fragment(rng, map_id="hall"), vectors(rng, 4), "v1", "h3")
+    assert store.put_merge_record(b.fragment_id, 0, "fp", b"second")
+    assert store.put_merge_record(a.fragment_id, 1, "fp", b"first")
+    assert store.put_merge_record(other.fragment_id, 0, "fp", b"hall")
+    assert store.put_merge_record(a.fragment_id, 2, "fp", b"first again")  # replaced, not duplicated
+    assert store.merge_records("lab", "fp") == [(b.fragment_id, 0, b"second"), (a.fragment_id, 2, b"first again")]
+    assert store.merge_records("lab", "other fingerprint") == []
+    assert store.merge_records("nowhere", "fp") == []
+    store.delete_fragment(b.fragment_id)
+    assert store.merge_records("lab", "fp") == [(a.fragment_id, 2, b"first again")]
+    assert not store.put_merge_record(b.fragment_id, 3, "fp", b"too late")  # deleted meanwhile: nothing written
+    assert store.merge_records("lab", "fp") == [(a.fragment_id, 2, b"first again")]
+    store.delete_session("hall", "robot1")
+    assert store.merge_records("hall", "fp") == []
+    # the relaxed commit leaves the connection's durability as it was (SQLite: synchronous=FULL = 2)
+    if store.dialect == "sqlite":
+        with store.engine.connect() as conn:
+            for _ in range(3):
+                assert conn.exec_driver_sql("PRAGMA synchronous").scalar() == 2

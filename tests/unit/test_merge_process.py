@@ -141,6 +141,17 @@ def test_concurrent_uploads_merge_in_the_child_as_one_at_a_time(tmp_path: Path) 
         for s in server.maps.list_fragments("m"):
             key_of.update({int(n): (s.key, k) for n, k in zip(s.node_ids, s.node_keys)})
         got = sorted(tuple(sorted(key_of[n] for n in c)) for c in clusters(server.maps))
+        poses = [(p.fragment_id, p.transform.tobytes(), p.component) for p in next(server.maps.unified_graph("m", 1000)).poses]
+    finally:
+        server.stop(0)
+    # restarted, the child replays the merges in the order they ran (not the commit order): the
+    # same poses to the bit and the same clusters
+    server, _ = create_server(Settings(data_dir=tmp_path / "par", port=0, model="baseline", merge_process=1))
+    try:
+        assert [(p.fragment_id, p.transform.tobytes(), p.component)
+                for p in next(server.maps.unified_graph("m", 1000)).poses] == poses
+        assert server.maps.merger.replayed("m") == len(frags)
+        assert sorted(tuple(sorted(key_of[n] for n in c)) for c in clusters(server.maps)) == got
     finally:
         server.stop(0)
     server, _ = create_server(Settings(data_dir=tmp_path / "seq", port=0, model="baseline"))
@@ -187,6 +198,7 @@ def test_a_restarted_server_warms_its_maps_merge_state_before_the_first_upload(t
             else:
                 assert server.warmer is None and server.maps.merger.loaded_maps() == []
             r = server.maps.upload(frags[6])
+            assert server.maps.merger.replayed("m") == 6  # built from the merge records: nothing verified again
             return (r.pose.transform.tobytes(), r.pose.component, r.pose.in_map_frame,
                     tuple((o.fragment.fragment_id, o.alignment_score, o.overlaps) for o in r.overlaps))
         finally:

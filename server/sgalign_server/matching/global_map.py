@@ -16,6 +16,7 @@ fragment anchors it).
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Sequence
 
 import numpy as np
 
@@ -104,11 +105,7 @@ class MapState:
     # -- writes -------------------------------------------------------------------------------
     def add(self, name: str, fragment: Fragment, vectors: np.ndarray, order_key: str | None = None) -> Placement:
         """Add a fragment with its node embeddings float32 (N, D); verify it against the map."""
-        if name in self._entries:
-            raise ValueError(f"fragment {name!r} is already in the map")
-        geometry = node_geometry(fragment)
-        entry = _Entry(fragment, np.asarray(vectors, dtype=np.float32), geometry, order_key or name,
-                       tuple(n.label for n in fragment.nodes), _outline(fragment, geometry))
+        entry = self._new_entry(name, fragment, vectors, order_key)
         new_links, checked = [], []
         for other in self._candidates(entry):
             link = self._verify(name, entry, other)
@@ -121,6 +118,29 @@ class MapState:
         placed = self.poses()
         return Placement(name, np.asarray(placed.poses[name]), placed.components[name],
                          placed.in_map_frame(name), tuple(new_links), tuple(checked))
+
+    def add_known(self, name: str, fragment: Fragment, vectors: np.ndarray, links: Sequence[PairLink],
+                  order_key: str | None = None) -> None:
+        """Add a fragment with the links an earlier :meth:`add` of it made (``Placement.links``,
+        e.g. read back from a merge record), verifying nothing. Links to fragments not in the map
+        (deleted since) are dropped, as :meth:`remove` drops them; added in the order of the
+        original adds, the state is the one those adds built."""
+        entry = self._new_entry(name, fragment, vectors, order_key)
+        for link in links:
+            if name not in (link.source, link.reference):
+                raise ValueError(f"link {link.source!r} -> {link.reference!r} is not a link of {name!r}")
+            other = link.reference if link.source == name else link.source
+            if other in self._entries and link.verification.overlaps:
+                self._links[(link.source, link.reference)] = link
+        self._entries[name] = entry
+        self._touched.add(name)
+
+    def _new_entry(self, name: str, fragment: Fragment, vectors: np.ndarray, order_key: str | None) -> _Entry:
+        if name in self._entries:
+            raise ValueError(f"fragment {name!r} is already in the map")
+        geometry = node_geometry(fragment)
+        return _Entry(fragment, np.asarray(vectors, dtype=np.float32), geometry, order_key or name,
+                      tuple(n.label for n in fragment.nodes), _outline(fragment, geometry))
 
     def remove(self, names: list[str] | tuple[str, ...]) -> None:
         """Drop fragments and their links (clusters and poses are rebuilt from what is left)."""

@@ -132,7 +132,9 @@ class MapServer:
                 log.warning("warming the merge state failed; maps are built on first use", exc_info=True)
             return
         if built:
-            log.info("merge state of %d map(s) rebuilt from the store in %.1f s", len(built), time.monotonic() - t0)
+            replayed = sum(self.maps.merger.replayed(m) or 0 for m in built)
+            log.info("merge state of %d map(s) rebuilt from the store in %.1f s (%d fragment(s) replayed from "
+                     "their merge records)", len(built), time.monotonic() - t0, replayed)
 
     def stop(self, grace: float | None = None) -> None:
         """Drain (health NOT_SERVING, in-flight calls get ``grace`` seconds), save the index, close."""

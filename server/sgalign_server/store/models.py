@@ -135,3 +135,17 @@ class ChangeRow(Base):
     model_version: Mapped[str | None] = mapped_column(String(200), nullable=True)  # adds only
     node_ids: Mapped[bytes] = mapped_column(LargeBinary)  # int64 (n,)
     created_at: Mapped[float] = mapped_column(Float)
+
+
+class MergeRecordRow(Base):
+    """What merging one fragment into its map decided (sgalign_server/merge_records.py): a cache
+    of decisions, so a restart replays them instead of verifying every pair again. ``order`` is
+    the fragment's place in its map's merge order; a record whose ``fingerprint`` is not the
+    server's is ignored (and overwritten when the fragment is merged again)."""
+
+    __tablename__ = "merge_records"
+    fragment_id: Mapped[int] = mapped_column(Id, ForeignKey("fragments.id", ondelete="CASCADE"), primary_key=True)
+    merge_order: Mapped[int] = mapped_column(BigInteger)
+    fingerprint: Mapped[str] = mapped_column(String(64))
+    payload: Mapped[bytes] = mapped_column(LargeBinary)  # JSON: the links the merge made
+    created_at: Mapped[float] = mapped_column(Float)

@@ -31,7 +31,7 @@ from dataclasses import dataclass
 from typing import Callable, Iterator, Sequence
 
 import numpy as np
-from sqlalchemy import Engine, bindparam, delete, func, insert, select, update
+from sqlalchemy import Engine, bindparam, delete, func, insert, select, text, update
 from sqlalchemy.dialects.postgresql import insert as pg_insert
 from sqlalchemy.dialects.sqlite import insert as sqlite_insert
 from sqlalchemy.exc import IntegrityError
@@ -43,7 +43,7 @@ from sgalign_server.store.db import make_engine, migrate, sqlite_url, take_seq_l
 from sgalign_server.store.errors import DuplicateKey, NotFound
 from sgalign_server.store.group_commit import GroupCommit
 from sgalign_server.store.models import (
-    ChangeRow, EdgeRow, EmbeddingRow, FragmentRow, MapRow, MetaRow, NodeRow, SessionRow,
+    ChangeRow, EdgeRow, EmbeddingRow, FragmentRow, MapRow, MergeRecordRow, MetaRow, NodeRow, SessionRow,
 )
 from sgalign_server.store.values import Change, MapInfo, NodeRef, SessionInfo, StoredFragment
 
@@ -149,15 +149,30 @@ class Store:
         self._engine.dispose()
 
     @contextmanager
-    def _write(self) -> Iterator[Session]:
-        """One write transaction (BEGIN IMMEDIATE on SQLite); committed when the block ends."""
+    def _write(self, *, relaxed: bool = False) -> Iterator[Session]:
+        """One write transaction (BEGIN IMMEDIATE on SQLite); committed when the block ends.
+
+        ``relaxed``: a commit that need not survive a power cut (a cache such as the merge
+        records): on SQLite the connection runs it with ``synchronous=NORMAL`` (no fsync of its
+        own; WAL mode keeps the file consistent, and the next FULL commit syncs it too), on
+        PostgreSQL with ``synchronous_commit`` off. Either way it is atomic and never corrupts."""
         local = self._local_writer
         if local is not None:
             local.acquire()
         try:
-            with write_connection(self._engine) as conn, conn.begin(), Session(bind=conn, autoflush=False) as s:
-                yield s
-                s.flush()
+            with write_connection(self._engine) as conn:
+                sqlite_relaxed = relaxed and conn.dialect.name == "sqlite"
+                if sqlite_relaxed:  # outside any transaction: SQLite refuses to change it inside one
+                    conn.connection.dbapi_connection.execute("PRAGMA synchronous=NORMAL")
+                try:
+                    with conn.begin(), Session(bind=conn, autoflush=False) as s:
+                        if relaxed and conn.dialect.name == "postgresql":
+                            s.execute(text("SET LOCAL synchronous_commit TO OFF"))
+                        yield s
+                        s.flush()
+                finally:
+                    if sqlite_relaxed:
+                        conn.connection.dbapi_connection.execute("PRAGMA synchronous=FULL")
         finally:
             if local is not None:
                 local.release()
@@ -359,7 +374,7 @@ class Store:
             s.scalars(select(NodeRow.id).where(NodeRow.fragment_id == frag_id).order_by(NodeRow.position)).all(),
             dtype=np.int64,
         )
-        for model in (EmbeddingRow, EdgeRow, NodeRow):
+        for model in (MergeRecordRow, EmbeddingRow, EdgeRow, NodeRow):
             s.execute(delete(model).where(model.fragment_id == frag_id))
         s.execute(delete(FragmentRow).where(FragmentRow.id == frag_id))
         return self._log(s, "delete", map_name, frag_id, node_ids, None)
@@ -521,6 +536,34 @@ class Store:
         """The newest sequence number (0 for an empty store); every change up to it is committed."""
         with Session(self._engine) as s:
             return int(s.scalar(select(func.coalesce(func.max(ChangeRow.seq), 0))))
+
+    # -- merge records (sgalign_server/merge_records.py) -------------------------------------
+    def merge_records(self, map_id: str, fingerprint: str) -> list[tuple[int, int, bytes]]:
+        """(fragment id, merge order, payload) of ``map_id``'s merge records written under
+        ``fingerprint`` (others are stale), in merge order."""
+        q = (select(MergeRecordRow.fragment_id, MergeRecordRow.merge_order, MergeRecordRow.payload)
+             .join(FragmentRow, MergeRecordRow.fragment_id == FragmentRow.id)
+             .join(MapRow, FragmentRow.map_pk == MapRow.id)
+             .where(MapRow.name == map_id, MergeRecordRow.fingerprint == fingerprint)
+             .order_by(MergeRecordRow.merge_order, MergeRecordRow.fragment_id))
+        with Session(self._engine) as s:
+            return [(int(f), int(o), bytes(p)) for f, o, p in s.execute(q)]
+
+    def put_merge_record(self, fragment_id: int, order: int, fingerprint: str, payload: bytes) -> bool:
+        """Write (or replace) a fragment's merge record, with relaxed durability (``_write``: a
+        record is a cache of decisions). False, and nothing written, when the fragment is no
+        longer stored (deleted while it merged)."""
+        fid = int(fragment_id)
+        try:
+            with self._write(relaxed=True) as s:
+                if s.scalar(select(FragmentRow.id).where(FragmentRow.id == fid)) is None:
+                    return False
+                s.execute(delete(MergeRecordRow).where(MergeRecordRow.fragment_id == fid))
+                s.add(MergeRecordRow(fragment_id=fid, merge_order=int(order), fingerprint=fingerprint,
+                                     payload=bytes(payload), created_at=time.time()))
+        except IntegrityError:  # PostgreSQL: the fragment was deleted between the check and the insert
+            return False
+        return True
 
     def model_versions(self) -> dict[str, int]:
         """Model version -> number of node embeddings stored for it."""
