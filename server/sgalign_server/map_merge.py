@@ -5,7 +5,9 @@
 
 Persistence: the store is the truth, and what each merge decided is stored beside it as a merge
 record (sgalign_server/merge_records.py: the links the fragment's add made, and its place in the
-map's merge order), written right after the merge. A map's state is built from the store the
+map's merge order), written after the merge (by the caller, when ``defer_records`` hands an
+upload's record back in :class:`Merged`: the server writes them from a background thread,
+merge_records.RecordWriter). A map's state is built from the store the
 first time it is needed after a start: the fragments with a record valid for this model and
 configuration are added with their recorded links in merge order (no verification: the state the
 server held, deletions and concurrent merge orders included), then any without one (a crash
@@ -15,9 +17,10 @@ recorded. ``serve`` builds every stored map right after it starts (:meth:`MapMer
 one verification pass per map (about 5 s for a map of 100 30-node fragments).
 
 Concurrency: each map has its own lock, so uploads to one map serialise their merges while other
-maps proceed. Several server processes on one PostgreSQL database would each hold their own state
-and need a PostgreSQL advisory lock per map around the merge (``pg_advisory_xact_lock``), plus a
-refresh from the store's sequence numbers; one process per database is assumed for now.
+maps proceed. Several server processes on one PostgreSQL database each hold their own state: the
+caller merges under a PostgreSQL advisory lock per map (store/locks.py), and a map whose state
+misses another process's write is dropped (:meth:`MapMerger.forget_stale`) and built again from
+the store and its merge records (docs/OPERATIONS.md, replicas).
 """
 
 from __future__ import annotations
@@ -43,6 +46,14 @@ if TYPE_CHECKING:
 
 log = logging.getLogger(__name__)
 
+
+def save_record(records: RecordBook, fragment_id: int, order: int, payload: bytes) -> None:
+    """Write a merge record; a failure is logged, never raised (the merge itself succeeded)."""
+    try:
+        records.save_payload(fragment_id, order, payload)
+    except Exception:  # noqa: BLE001 - a record is a cache; never fail an upload for it
+        log.warning("could not write the merge record of fragment %s", fragment_id, exc_info=True)
+
 #: Loads a stored fragment with its embeddings: fragment id -> (stored, fragment, float32 (N, D)).
 Loader = Callable[[int], "tuple[StoredFragment, Fragment, np.ndarray]"]
 #: Lists a map's stored fragments.
@@ -58,6 +69,9 @@ class Merged:
 
     pose: FragmentPose
     checked: dict[int, Verification]
+    #: With ``defer_records``: the merge record still to write, (fragment id, merge order,
+    #: payload) for :meth:`RecordBook.save_payload`; None when it was written (or none is kept).
+    record: tuple[int, int, bytes] | None = None
 
 
 def oriented(link: PairLink, source: str, *, candidates: bool = True) -> Verification:
@@ -97,10 +111,13 @@ class MapMerger:
     """Per-map merge states, built lazily from the store and updated on every write."""
 
     def __init__(self, load: Loader, list_fragments: Lister, config: MergeConfig = MergeConfig(), *,
-                 checked_candidates: bool = True, records: RecordBook | None = None):
+                 checked_candidates: bool = True, records: RecordBook | None = None, defer_records: bool = False):
         self._load, self._list, self.config = load, list_fragments, config
         self.checked_candidates = checked_candidates  # Merged.checked with candidate lists (see oriented)
         self.records = records  # merge records read on build and written after every merge (None: neither)
+        # An upload's record handed back in Merged.record for the caller to write instead (the merge
+        # child: its writes would wait on the server's transactions; records of a build are written here)
+        self.defer_records = defer_records
         self._maps: dict[str, _MapEntry] = {}
         self._registry = threading.Lock()
 
@@ -143,27 +160,30 @@ class MapMerger:
                 stored, fragment, vectors = self._load(s.fragment_id)
                 self._add_locked(entry, stored, fragment, vectors)
 
-    def _add_locked(self, entry: _MapEntry, stored: "StoredFragment", fragment: Fragment,
-                    vectors: np.ndarray) -> dict[int, Verification]:
+    def _add_locked(self, entry: _MapEntry, stored: "StoredFragment", fragment: Fragment, vectors: np.ndarray,
+                    defer: bool = False) -> tuple[dict[int, Verification], tuple[int, int, bytes] | None]:
+        """Merge one fragment: (its verifications, oriented from it; its record when ``defer``)."""
         name = str(stored.fragment_id)
         if name in entry.stored:
-            return {}
+            return {}, None
         placement = entry.state.add(name, fragment, vectors, order_key=stored.content_hash)
         entry.stored[name] = stored
-        self._record_locked(entry, stored, placement.links)
+        record = self._record_locked(entry, stored, placement.links, defer)
         return {int(lk.reference if lk.source == name else lk.source): oriented(lk, name, candidates=self.checked_candidates)
-                for lk in placement.checked}
+                for lk in placement.checked}, record
 
-    def _record_locked(self, entry: _MapEntry, stored: "StoredFragment", links: Sequence[PairLink]) -> None:
-        """Write the merge record of a fragment just merged. A record is a cache of decisions: a
-        failure to write it is logged and costs only that fragment's verification at a start."""
+    def _record_locked(self, entry: _MapEntry, stored: "StoredFragment", links: Sequence[PairLink],
+                       defer: bool) -> tuple[int, int, bytes] | None:
+        """The merge record of a fragment just merged: written now, or returned when ``defer``. A
+        record is a cache of decisions: a failure to write it is logged and costs only that
+        fragment's verification at a start."""
         order, entry.next_order = entry.next_order, entry.next_order + 1
         if self.records is None:
-            return
-        try:
-            self.records.save(stored.fragment_id, order, links)
-        except Exception:  # noqa: BLE001 - the merge itself succeeded; never fail the upload for its cache
-            log.warning("could not write the merge record of fragment %s", stored.fragment_id, exc_info=True)
+            return None
+        if defer:
+            return int(stored.fragment_id), order, self.records.payload(links)
+        save_record(self.records, int(stored.fragment_id), order, self.records.payload(links))
+        return None
 
     def replayed(self, map_id: str) -> int | None:
         """How many of a loaded map's fragments were added from their merge records when its state
@@ -196,8 +216,8 @@ class MapMerger:
         and the verifications made on the way."""
         entry = self._entry(stored.map_id)
         with entry.lock:
-            checked = self._add_locked(entry, stored, fragment, vectors)
-            return Merged(self._pose_locked(entry, str(stored.fragment_id)), checked)
+            checked, record = self._add_locked(entry, stored, fragment, vectors, defer=self.defer_records)
+            return Merged(self._pose_locked(entry, str(stored.fragment_id)), checked, record)
 
     def remove(self, fragment_ids: Sequence[int]) -> None:
         """Drop deleted fragments from whichever loaded map holds them (clusters rebuild on read)."""

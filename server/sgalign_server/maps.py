@@ -31,7 +31,7 @@ from sgalign_server.matching.metrics import AlignmentQuery
 from sgalign_server.matching.verify import Verification, evidence_verdict, verify_pair
 from sgalign_server.matching.similarity import cosine_similarity, mutual_nearest_neighbours
 from sgalign_server.map_merge import MapMerger
-from sgalign_server.merge_records import RecordBook, fingerprint
+from sgalign_server.merge_records import RecordBook, RecordWriter, fingerprint
 from sgalign_server.model.lru import LRU
 from sgalign_server.map_values import (
     Alignment, Correspondence, GraphPage, MapsConfig, NodeMatch, OverlapScore,
@@ -118,8 +118,13 @@ class Maps:
         # SQLite has one writer at a time and its busy handler polls with growing sleeps, so
         # writers of this process queue here instead (woken at once, no sleeping past the release).
         self._write_lock = threading.Lock() if getattr(store, "dialect", "") == "sqlite" else contextlib.nullcontext()
+        # What each merge decided (merge_records.py): the merger (here or in a child process) hands
+        # an upload's record back (Merged.record) and a background writer stores it, off the
+        # upload's path; records of a map being built are written by the merger itself.
+        self.merge_records = RecordBook(store, fingerprint(config.merge, encoder.version))
+        self.record_writer = RecordWriter(self.merge_records)
         self.merger = MapMerger(self._merge_input, lambda map_id: self.store.list_fragments(map_id=map_id), config.merge,
-                                records=RecordBook(store, fingerprint(config.merge, encoder.version)))
+                                records=self.merge_records, defer_records=True)
 
     @property
     def _encoder_elsewhere(self) -> bool:
@@ -193,6 +198,7 @@ class Maps:
                 else:
                     with self._compute:  # taken inside the map lock, never the other way round
                         merged = self.merger.add(stored, fragment, vectors)
+            self._keep_record(merged)
         with self._compute:  # the merge's verifications of this fragment are reused, not redone
             overlaps = self._summary(stored, fragment, vectors, merged.checked, prepared)
         log.info("stored fragment %s (%d nodes) in map %r", stored.fragment_id, len(stored.node_ids), stored.map_id)
@@ -208,9 +214,18 @@ class Maps:
             self._follow_other_processes()
             with self._merge_slot():
                 merged = self.merger.add(existing, loaded.fragment, loaded.vectors)
+            self._keep_record(merged)
         with self._compute:
             overlaps = self._summary(existing, loaded.fragment, loaded.vectors, merged.checked)
         return UploadResult(existing, False, overlaps, merged.pose)
+
+    def _keep_record(self, merged) -> None:  # noqa: ANN001 - a map_merge.Merged
+        if merged.record is not None:
+            self.record_writer.put(*merged.record)
+
+    def close_records(self, timeout: float = 30.0) -> None:
+        """Write the merge records still queued (at shutdown, before the store closes)."""
+        self.record_writer.close(timeout)
 
     def _merging(self, fragment_id: int):  # noqa: ANN202 - a context manager
         watcher = getattr(self, "merge_watcher", None)

@@ -63,8 +63,11 @@ def _init(setup: dict):  # noqa: ANN202 - the child's side (service/child.py)
     from sgalign_server.merge_records import RecordBook, fingerprint
 
     records = RecordBook(store, fingerprint(setup["config"], version))
+    # An upload's record goes back in its Merged and the server writes it: a write here would
+    # queue on SQLite's lock behind the server's group commits (busy-handler sleeps in this, the
+    # serial stage). Records of a map being built are written here.
     merger = MapMerger(load, lambda map_id: store.list_fragments(map_id=map_id), setup["config"],
-                       checked_candidates=False, records=records)
+                       checked_candidates=False, records=records, defer_records=True)
 
     def handle(request: tuple):  # noqa: ANN202
         method, args = request

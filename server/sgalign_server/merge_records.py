@@ -27,7 +27,9 @@ from __future__ import annotations
 
 import hashlib
 import json
+import logging
 import math
+import threading
 from dataclasses import dataclass
 from typing import Sequence
 
@@ -37,6 +39,8 @@ from sgalign_server.matching.global_map import MergeConfig, PairLink
 from sgalign_server.matching.registration import Registration
 from sgalign_server.matching.similarity import Match
 from sgalign_server.matching.verify import Verification
+
+log = logging.getLogger(__name__)
 
 #: Bumped whenever the payload or what a link means changes: older records are then ignored.
 RECORD_FORMAT = 1
@@ -136,6 +140,77 @@ class RecordBook:
                 continue
         return out
 
+    @staticmethod
+    def payload(links: Sequence[PairLink]) -> bytes:
+        return encode_links(links)
+
+    def save_payload(self, fragment_id: int, order: int, payload: bytes) -> bool:
+        """Write a record made by :meth:`payload`; False when the fragment is no longer stored."""
+        return bool(self.store.put_merge_record(int(fragment_id), int(order), self.fingerprint, payload))
+
     def save(self, fragment_id: int, order: int, links: Sequence[PairLink]) -> bool:
         """Record a merge; False when the fragment is no longer stored."""
-        return bool(self.store.put_merge_record(int(fragment_id), int(order), self.fingerprint, encode_links(links)))
+        return self.save_payload(fragment_id, order, encode_links(links))
+
+    def save_first(self, records: Sequence[tuple[int, int, bytes]]) -> list[bool]:
+        """Write (fragment id, order, payload) records in one transaction, each unless its fragment
+        is gone or already has a record under this fingerprint (the first merge recorded wins)."""
+        return self.store.put_merge_records(list(records), self.fingerprint, replace=False)
+
+
+class RecordWriter:
+    """Writes the records of uploads' merges from a background thread, batched into one
+    transaction per turn, so an upload hands its record over and answers without waiting for
+    the store's writer (a write on the upload's path cost 10 % of the throughput at 16 clients,
+    docs/BENCHMARKS.md, Restart). A record still queued when the process dies is lost, which costs
+    only its fragment's verification at the next start. :meth:`close` writes what is queued."""
+
+    def __init__(self, book: RecordBook, max_batch: int = 256):
+        self.book, self.max_batch = book, max_batch
+        self._queue: list[tuple[int, int, bytes]] = []
+        self._busy = False
+        self._closed = False
+        self._cv = threading.Condition()
+        self._thread: threading.Thread | None = None
+
+    def put(self, fragment_id: int, order: int, payload: bytes) -> None:
+        with self._cv:
+            if self._closed:
+                raise RuntimeError("the merge record writer is closed")
+            self._queue.append((int(fragment_id), int(order), bytes(payload)))
+            if self._thread is None:
+                self._thread = threading.Thread(target=self._run, name="merge-records", daemon=True)
+                self._thread.start()
+            self._cv.notify_all()
+
+    def _run(self) -> None:
+        while True:
+            with self._cv:
+                while not self._queue and not self._closed:
+                    self._cv.wait()
+                if not self._queue:
+                    return
+                batch, self._queue = self._queue[:self.max_batch], self._queue[self.max_batch:]
+                self._busy = True
+            try:
+                self.book.save_first(batch)
+            except Exception:  # noqa: BLE001 - a record is a cache: logged, never raised into an upload
+                log.warning("could not write %d merge record(s)", len(batch), exc_info=True)
+            finally:
+                with self._cv:
+                    self._busy = False
+                    self._cv.notify_all()
+
+    def flush(self, timeout: float | None = None) -> bool:
+        """Wait until every record put so far is written (or failed); False on timeout."""
+        with self._cv:
+            return self._cv.wait_for(lambda: not self._queue and not self._busy, timeout)
+
+    def close(self, timeout: float = 30.0) -> None:
+        """Write what is queued, then stop the thread."""
+        with self._cv:
+            self._closed = True
+            self._cv.notify_all()
+            thread = self._thread
+        if thread is not None:
+            thread.join(timeout)

@@ -144,3 +144,26 @@ def test_an_unreadable_record_is_skipped_and_its_fragment_merged(store, payload)
     assert rebuilt.replayed("lab") == 2
     assert sorted(p.fragment_id for p in next(rebuilt.graph_pages("lab", 10)).poses) == sorted(
         str(s.fragment_id) for s in stored)
+
+
+def test_the_background_writer_batches_keeps_the_first_record_and_writes_all_on_close(store) -> None:  # noqa: ANN001
+    from sgalign_server.merge_records import RecordWriter
+
+    frags = _fragments(3, seed=11)
+    stored = [store.add_fragment(f, ENCODER.encode(f), ENCODER.version, f"h{i}") for i, f in enumerate(frags)]
+    book = RecordBook(store, "fp")
+    writer = RecordWriter(book, max_batch=2)
+    writer.put(stored[0].fragment_id, 0, b"a")
+    writer.put(stored[1].fragment_id, 1, b"b")
+    assert writer.flush(30)
+    writer.put(stored[0].fragment_id, 7, b"a again")  # a second record of one merge under one fingerprint: the first stays
+    store.delete_fragment(stored[2].fragment_id)
+    writer.put(stored[2].fragment_id, 2, b"gone")  # deleted meanwhile: skipped
+    writer.close()
+    assert store.merge_records("lab", "fp") == [(stored[0].fragment_id, 0, b"a"), (stored[1].fragment_id, 1, b"b")]
+    with pytest.raises(RuntimeError, match="closed"):
+        writer.put(stored[0].fragment_id, 3, b"late")
+    # a stale record (another fingerprint) is replaced by a first one under the new fingerprint
+    assert RecordBook(store, "fp2").save_first([(stored[1].fragment_id, 4, b"new")]) == [True]
+    assert store.merge_records("lab", "fp2") == [(stored[1].fragment_id, 4, b"new")]
+    assert store.merge_records("lab", "fp") == [(stored[0].fragment_id, 0, b"a")]

@@ -146,6 +146,7 @@ class MapServer:
         if self.follower is not None:
             self.follower.stop()
         try:
+            self.maps.close_records()  # the merge records still queued, while the store is open
             self.maps.index.save(self.settings.snapshot_path)
         finally:
             if getattr(self, "security", None) is not None:

@@ -550,20 +550,43 @@ class Store:
             return [(int(f), int(o), bytes(p)) for f, o, p in s.execute(q)]
 
     def put_merge_record(self, fragment_id: int, order: int, fingerprint: str, payload: bytes) -> bool:
-        """Write (or replace) a fragment's merge record, with relaxed durability (``_write``: a
-        record is a cache of decisions). False, and nothing written, when the fragment is no
-        longer stored (deleted while it merged)."""
-        fid = int(fragment_id)
-        try:
-            with self._write(relaxed=True) as s:
-                if s.scalar(select(FragmentRow.id).where(FragmentRow.id == fid)) is None:
-                    return False
-                s.execute(delete(MergeRecordRow).where(MergeRecordRow.fragment_id == fid))
-                s.add(MergeRecordRow(fragment_id=fid, merge_order=int(order), fingerprint=fingerprint,
-                                     payload=bytes(payload), created_at=time.time()))
-        except IntegrityError:  # PostgreSQL: the fragment was deleted between the check and the insert
-            return False
-        return True
+        """Write (or replace) a fragment's merge record; False, and nothing written, when the
+        fragment is no longer stored (deleted while it merged). See :meth:`put_merge_records`."""
+        return bool(self.put_merge_records([(fragment_id, order, payload)], fingerprint, replace=True)[0])
+
+    def put_merge_records(self, records: Sequence[tuple[int, int, bytes]], fingerprint: str, *,
+                          replace: bool = False) -> list[bool]:
+        """Write merge records ``(fragment id, merge order, payload)`` in one transaction with
+        relaxed durability (``_write``: a record is a cache of decisions). A record of a fragment
+        no longer stored is skipped; without ``replace`` so is one whose fragment already has a
+        record under ``fingerprint`` (the first merge recorded wins, e.g. between two replicas),
+        while a record under another fingerprint (stale) is replaced. Returns, per record, whether
+        it was written."""
+        ids = [int(f) for f, _, _ in records]
+        for attempt in range(2):
+            try:
+                with self._write(relaxed=True) as s:
+                    present = {int(i) for chunk in _chunks(sorted(set(ids)))
+                               for i in s.scalars(select(FragmentRow.id).where(FragmentRow.id.in_(chunk)))}
+                    kept: set[int] = set()
+                    if not replace:
+                        kept = {int(i) for chunk in _chunks(sorted(present)) for i in s.scalars(
+                            select(MergeRecordRow.fragment_id).where(MergeRecordRow.fragment_id.in_(chunk),
+                                                                     MergeRecordRow.fingerprint == fingerprint))}
+                    written, done = [], set()
+                    for fid, order, payload in records:
+                        ok = int(fid) in present and int(fid) not in kept and int(fid) not in done
+                        written.append(ok)
+                        if ok:
+                            done.add(int(fid))
+                            s.execute(delete(MergeRecordRow).where(MergeRecordRow.fragment_id == int(fid)))
+                            s.add(MergeRecordRow(fragment_id=int(fid), merge_order=int(order), fingerprint=fingerprint,
+                                                 payload=bytes(payload), created_at=time.time()))
+                return written
+            except IntegrityError:  # PostgreSQL: a fragment deleted between the check and the insert
+                if attempt:
+                    raise
+        raise AssertionError("unreachable")
 
     def model_versions(self) -> dict[str, int]:
         """Model version -> number of node embeddings stored for it."""
