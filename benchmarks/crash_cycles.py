@@ -4,7 +4,9 @@ running as its own process; the process is SIGKILLed mid-ingest and restarted on
 After each restart it checks that every acknowledged fragment is stored with its content hash
 and embeddings, that no fragment is half-written (nodes, edges, embeddings and change row all
 present), that the index (its snapshot after a graceful stop) holds exactly the store's rows,
-and that MatchNodes answers as a server whose index was rebuilt from scratch. Odd cycles also
+that MatchNodes answers as a server whose index was rebuilt from scratch, and that the fused
+maps (clusters and every fragment's pose, GetUnifiedGraph) are the same after a second, graceful
+restart (the merge state is rebuilt from the store's merge records both times). Odd cycles also
 delete the index snapshot before the restart (a lost snapshot: rebuilt from the store).
 
     .venv/bin/python benchmarks/crash_cycles.py --cycles 20 [--clients 8] [--db URL] [--json FILE]
@@ -44,6 +46,7 @@ class CycleReport:
     half_written: int  # stored fragments missing nodes, embeddings or their change row
     index_mismatch: int  # maps whose index rows differ from the store's
     match_mismatch: int  # query fragments whose MatchNodes differ from a clean rebuild's
+    graph_mismatch: int  # maps whose fused graph (clusters, poses) differs after a graceful restart
     acked_in_cycle: int
     snapshot_lost: bool
     recover_s: float
@@ -175,6 +178,25 @@ def match_rows(target: str, fragment_ids: list[str]) -> list:
         return out
 
 
+def graph_rows(target: str) -> list:
+    """Per map: its clusters (member node ids) and every fragment's pose (component, frame flag,
+    transform to 1e-9 m), as comparable values; every stored fragment must have a pose."""
+    out = []
+    with MapClient(target, timeout=120) as client:
+        for map_id in MAPS:
+            stored = {f.fragment_id for f in client.list_fragments(map_id=map_id)}
+            if not stored:
+                out.append(None)
+                continue
+            g = client.unified_graph(map_id)
+            poses = sorted((p.fragment_id, p.component, p.in_map_frame, tuple(round(x, 9) for x in p.transform.matrix))
+                           for p in g.poses)
+            if {p[0] for p in poses} != stored:
+                raise RuntimeError(f"map {map_id}: poses of {len(poses)} fragments, {len(stored)} stored")
+            out.append((sorted(tuple(sorted(m.node_id for m in n.members)) for n in g.nodes), poses))
+    return out
+
+
 def _canonical(matches: list[tuple[float, int, str]]) -> list:
     """Matches in (similarity desc, node id) order. Exactly tied similarities come back in index
     insertion order, which differs between a replayed and a rebuilt index, so ties are ordered
@@ -223,18 +245,21 @@ def run_cycles(work: Path, db: str, cycles: int, clients: int = 8, *, ingest_s: 
         lost = max(lost, sum((k, fid, h) not in listed for k, (fid, h) in ingest.acked.items()))
         sample = sorted({fid for fid, _ in ingest.acked.values()}, key=int)[-6:]
         recovered_rows = match_rows(recovered.target, sample)
+        recovered_graphs = graph_rows(recovered.target)
         recovered.stop()  # graceful: the recovered index is saved as the snapshot
         bad_index = index_mismatches(db_url, snapshot, version)
         shutil.move(snapshot, snapshot.with_suffix(".recovered"))
         clean = ServeProcess(data_dir, db, log_path=work / "serve.log").start()  # no snapshot: clean rebuild
         clean_rows = match_rows(clean.target, sample)
+        clean_graphs = graph_rows(clean.target)
         clean.stop()
+        bad_graph = sum(a != b for a, b in zip(recovered_graphs, clean_graphs))
         bad_match = sum(a != b for a, b in zip(recovered_rows, clean_rows))
         for a, b in zip(recovered_rows, clean_rows):
             if a != b:
                 log(json.dumps({"cycle": cycle, "match_differs": {"recovered": a, "clean": b}}))
                 break
-        report = CycleReport(cycle, len(ingest.acked), lost, half, bad_index, bad_match,
+        report = CycleReport(cycle, len(ingest.acked), lost, half, bad_index, bad_match, bad_graph,
                              len(ingest.acked) - before, snapshot_lost, round(recover_s, 2))
         reports.append(report)
         log(json.dumps(asdict(report)))
@@ -265,12 +290,14 @@ def main(argv: list[str] | None = None) -> int:
             "half_written": sum(r.half_written for r in reports),
             "index_mismatch": sum(r.index_mismatch for r in reports),
             "match_mismatch": sum(r.match_mismatch for r in reports),
+            "graph_mismatch": sum(r.graph_mismatch for r in reports),
             "recover_s_max": max(r.recover_s for r in reports), "wall_s": round(time.perf_counter() - start, 1),
         }
     print(json.dumps(summary))
     if args.json:
         Path(args.json).write_text(json.dumps({"summary": summary, "cycles": [asdict(r) for r in reports]}, indent=1))
-    return 0 if summary["lost"] == summary["half_written"] == summary["index_mismatch"] == summary["match_mismatch"] == 0 else 1
+    return 0 if (summary["lost"] == summary["half_written"] == summary["index_mismatch"] == summary["match_mismatch"]
+                 == summary["graph_mismatch"] == 0) else 1
 
 
 if __name__ == "__main__":

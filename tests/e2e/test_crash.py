@@ -30,7 +30,7 @@ def _check(reports) -> None:  # noqa: ANN001
     assert len(reports) == 2
     for r in reports:
         assert r.acked_in_cycle > 0, r
-        assert (r.lost, r.half_written, r.index_mismatch, r.match_mismatch) == (0, 0, 0, 0), r
+        assert (r.lost, r.half_written, r.index_mismatch, r.match_mismatch, r.graph_mismatch) == (0, 0, 0, 0, 0), r
     assert [r.snapshot_lost for r in reports] == [False, True]
 
 
