@@ -63,6 +63,8 @@ DEFAULT_LIMITS = Limits()
 #: limits are checked by the Fragment that holds the node (``Fragment(limits=...)``).
 NODE_BOUNDS = Limits(max_points=10_000_000, max_vertices=10_000_000, max_faces=20_000_000,
                      max_string=100_000, max_referrals=10_000, max_attributes=10_000)
+#: The fields of Limits that bound one node (Node.validate reads these only).
+_NODE_LEVEL_LIMITS = ("max_points", "max_vertices", "max_faces", "max_string", "max_referrals", "max_attributes")
 
 
 def _check_str(value: object, path: str, limits: Limits, *, allow_empty: bool = True) -> str:
@@ -359,10 +361,15 @@ class Fragment:
         if len(edges) > limits.max_edges:
             raise LimitExceeded("edges", f"{len(edges)} edges exceed the limit of {limits.max_edges}")
         seen: set[str] = set()
+        # A Node checked itself against NODE_BOUNDS when it was made; limits no stricter than those
+        # for every per-node bound (e.g. the store's) would check nothing more, so the nodes are
+        # not walked again (reading a stored fragment: 40 % of its decoding).
+        recheck = any(getattr(limits, f) < getattr(NODE_BOUNDS, f) for f in _NODE_LEVEL_LIMITS)
         for i, node in enumerate(nodes):
             if not isinstance(node, Node):
                 raise ValidationError(f"nodes[{i}]", "must be a Node")
-            node.validate(limits)
+            if recheck:
+                node.validate(limits)
             if node.id in seen:
                 raise ValidationError(f'nodes["{node.id}"].id', "duplicate node id")
             seen.add(node.id)

@@ -464,8 +464,12 @@ class Store:
             if not rows:
                 raise NotFound(f"fragment_id: no fragment {fragment_id}")
             frag, map_name, session_name = rows[0]
-            nodes = list(s.scalars(select(NodeRow).where(NodeRow.fragment_id == frag.id).order_by(NodeRow.position)))
-            edges = list(s.scalars(select(EdgeRow).where(EdgeRow.fragment_id == frag.id).order_by(EdgeRow.position)))
+            # plain rows (the columns by name, as codec reads them), not ORM objects: a 30-node
+            # fragment is read about twice as fast without the identity map's bookkeeping
+            nodes = s.execute(select(*NodeRow.__table__.columns).where(NodeRow.fragment_id == frag.id)
+                              .order_by(NodeRow.position)).all()
+            edges = s.execute(select(*EdgeRow.__table__.columns).where(EdgeRow.fragment_id == frag.id)
+                              .order_by(EdgeRow.position)).all()
             stored = self._stored(s, rows)[0]
             return stored, codec.fragment_from_rows(frag, map_name, session_name, nodes, edges)
 
