@@ -14,6 +14,7 @@ import sys
 COMMAND_MODULES: list[str] = [
     "sgalign_server.commands.serve",
     "sgalign_server.commands.reindex",
+    "sgalign_server.commands.merge_state",
     "sgalign_server.commands.evaluate",
     "sgalign_server.commands.train",
     "sgalign_server.commands.calibrate",

@@ -91,3 +91,31 @@ def test_model_version_change_needs_reindex(tmp_path, baseline_encoder, capsys) 
     with running_server(fresh, baseline_encoder) as r:
         assert _fill(r.client) == ids
         assert _state(r.client, ids) == reindexed  # same as encoding with the new version from the start
+
+
+def test_merge_state_command_counts_and_rebuilds_missing_records(tmp_path, baseline_encoder, capsys) -> None:
+    import json
+
+    from sqlalchemy import create_engine, text
+
+    settings = sqlite_settings(tmp_path / "data")
+    with running_server(settings, baseline_encoder) as r:
+        ids = _fill(r.client)
+        before = _state(r.client, ids)
+    cmd = ["merge-state", "--data-dir", str(settings.data_dir), "--model", "baseline", "--json"]
+    assert server_main(cmd) == 0
+    maps = {m["map_id"]: m for m in json.loads(capsys.readouterr().out)["maps"]}
+    assert {k: (m["fragments"], m["replayable"]) for k, m in maps.items()} == {"lab": (3, 3), "hall": (1, 1)}
+    engine = create_engine(f"sqlite:///{settings.data_dir / 'sgalign.db'}")
+    with engine.begin() as conn:  # records lost (a crash before they were written)
+        conn.execute(text("DELETE FROM merge_records WHERE fragment_id IN (:a, :b)"), {"a": int(ids[1]), "b": int(ids[2])})
+    engine.dispose()
+    assert server_main(cmd) == 0
+    assert json.loads(capsys.readouterr().out)["maps"][1] == {"map_id": "lab", "fragments": 3, "replayable": 1,
+                                                             "to_merge": 2}
+    assert server_main(cmd + ["--rebuild"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert all(m["to_merge"] == 0 for m in out["maps"])
+    with running_server(settings, baseline_encoder) as r:  # the rebuilt records serve the same map
+        assert _state(r.client, ids) == before
+        assert r.server.maps.merger.replayed("lab") == 3
