@@ -172,7 +172,11 @@ class Store:
                         s.flush()
                 finally:
                     if sqlite_relaxed:
-                        conn.connection.dbapi_connection.execute("PRAGMA synchronous=FULL")
+                        try:
+                            conn.connection.dbapi_connection.execute("PRAGMA synchronous=FULL")
+                        except Exception:  # never hand a relaxed connection back to the pool
+                            conn.invalidate()
+                            raise
         finally:
             if local is not None:
                 local.release()
