@@ -441,15 +441,17 @@ class Store:
                                            .where(NodeRow.fragment_id.in_(chunk))
                                            .order_by(NodeRow.fragment_id, NodeRow.position)):
                 nodes[int(fid)].append((int(nid), key))
-        return [
-            StoredFragment(
-                fragment_id=int(f.id), map_id=m, session=sess, key=f.key, content_hash=f.content_hash,
-                node_ids=tuple(n for n, _ in nodes[int(f.id)]), node_keys=tuple(k for _, k in nodes[int(f.id)]),
-                seq=int(f.seq), created_at=float(f.created_at), model_version=f.model_version,
-                num_edges=int(f.num_edges),
-            )
-            for f, m, sess in rows
-        ]
+        return [self._stored_one(f, m, sess, nodes[int(f.id)]) for f, m, sess in rows]
+
+    @staticmethod
+    def _stored_one(f: FragmentRow, map_name: str, session_name: str, nodes: Sequence[tuple[int, str]]) -> StoredFragment:
+        """The record of fragment row ``f`` whose nodes are ``(node id, key)`` in position order."""
+        return StoredFragment(
+            fragment_id=int(f.id), map_id=map_name, session=session_name, key=f.key, content_hash=f.content_hash,
+            node_ids=tuple(int(n) for n, _ in nodes), node_keys=tuple(k for _, k in nodes),
+            seq=int(f.seq), created_at=float(f.created_at), model_version=f.model_version,
+            num_edges=int(f.num_edges),
+        )
 
     def _find_by_key(self, s: Session, map_id: str, key: str) -> StoredFragment | None:
         rows = s.execute(self._fragment_query().where(MapRow.name == map_id, FragmentRow.key == key)).all()
@@ -474,7 +476,7 @@ class Store:
                               .order_by(NodeRow.position)).all()
             edges = s.execute(select(*EdgeRow.__table__.columns).where(EdgeRow.fragment_id == frag.id)
                               .order_by(EdgeRow.position)).all()
-            stored = self._stored(s, rows)[0]
+            stored = self._stored_one(frag, map_name, session_name, [(n.id, n.key) for n in nodes])
             return stored, codec.fragment_from_rows(frag, map_name, session_name, nodes, edges)
 
     def list_fragments(self, map_id: str | None = None, session: str | None = None) -> list[StoredFragment]:
