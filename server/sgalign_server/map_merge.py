@@ -28,6 +28,7 @@ from __future__ import annotations
 import dataclasses
 import logging
 import threading
+import time
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Callable, Iterator, Sequence
 
@@ -98,6 +99,30 @@ def oriented(link: PairLink, source: str, *, candidates: bool = True) -> Verific
                                registration=reg)
 
 
+class _BuildProgress:
+    """Log lines while a big map's state is built (every ``every_s`` seconds, then a summary when
+    it took that long), so an operator sees a start working through it."""
+
+    def __init__(self, map_id: str, total: int, recorded: int, every_s: float = 5.0):
+        self.map_id, self.total, self.recorded, self.every_s = map_id, total, recorded, every_s
+        self.count = 0
+        self.t0 = self.last = time.monotonic()
+
+    def step(self) -> None:
+        self.count += 1
+        now = time.monotonic()
+        if now - self.last >= self.every_s:
+            self.last = now
+            log.info("building the merge state of map %r: %d / %d fragments (%d from merge records) in %.0f s",
+                     self.map_id, self.count, self.total, min(self.count, self.recorded), now - self.t0)
+
+    def done(self) -> None:
+        took = time.monotonic() - self.t0
+        if took >= self.every_s:
+            log.info("merge state of map %r built: %d fragments, %d replayed from merge records, %d merged, in %.1f s",
+                     self.map_id, self.total, self.recorded, self.total - self.recorded, took)
+
+
 @dataclass
 class _MapEntry:
     state: MapState
@@ -118,6 +143,7 @@ class MapMerger:
         # An upload's record handed back in Merged.record for the caller to write instead (the merge
         # child: its writes would wait on the server's transactions; records of a build are written here)
         self.defer_records = defer_records
+        self.progress_every_s = 5.0  # a map's build logs its progress this often (and a summary if it took longer)
         self._maps: dict[str, _MapEntry] = {}
         self._registry = threading.Lock()
 
@@ -147,18 +173,22 @@ class MapMerger:
         listed = sorted(self._list(map_id), key=lambda s: s.seq)
         present = {int(s.fragment_id) for s in listed}
         records = [r for r in self.records.load(map_id) if r.fragment_id in present] if self.records else []
+        progress = _BuildProgress(map_id, len(listed), len(records), self.progress_every_s)
         for r in records:
             stored, fragment, vectors = self._load(r.fragment_id)
             name = str(stored.fragment_id)
             entry.state.add_known(name, fragment, vectors, r.links, order_key=stored.content_hash)
             entry.stored[name] = stored
             entry.next_order = max(entry.next_order, r.order + 1)
+            progress.step()
         entry.replayed = len(records)
         recorded = {r.fragment_id for r in records}
         for s in listed:
             if int(s.fragment_id) not in recorded:
                 stored, fragment, vectors = self._load(s.fragment_id)
                 self._add_locked(entry, stored, fragment, vectors)
+                progress.step()
+        progress.done()
 
     def _add_locked(self, entry: _MapEntry, stored: "StoredFragment", fragment: Fragment, vectors: np.ndarray,
                     defer: bool = False) -> tuple[dict[int, Verification], tuple[int, int, bytes] | None]:

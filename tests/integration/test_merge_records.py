@@ -167,3 +167,21 @@ def test_the_background_writer_batches_keeps_the_first_record_and_writes_all_on_
     assert RecordBook(store, "fp2").save_first([(stored[1].fragment_id, 4, b"new")]) == [True]
     assert store.merge_records("lab", "fp2") == [(stored[1].fragment_id, 4, b"new")]
     assert store.merge_records("lab", "fp") == [(stored[0].fragment_id, 0, b"a")]
+
+
+def test_a_long_build_reports_its_progress(store, caplog) -> None:  # noqa: ANN001
+    import logging
+
+    frags = _fragments(3, seed=13)
+    stored = [store.add_fragment(f, ENCODER.encode(f), ENCODER.version, f"h{i}") for i, f in enumerate(frags[:2])]
+    live = _merger(store)
+    for s, f in zip(stored, frags[:2]):
+        live.add(s, f, ENCODER.encode(f))
+    store.add_fragment(frags[2], ENCODER.encode(frags[2]), ENCODER.version, "h2")  # committed, never merged
+    rebuilt = _merger(store)
+    rebuilt.progress_every_s = 0.0  # report after every fragment (a real build: every 5 s)
+    with caplog.at_level(logging.INFO, logger="sgalign_server.map_merge"):
+        rebuilt.warm(["lab"])
+    lines = [r.getMessage() for r in caplog.records]
+    assert lines[-2].startswith("building the merge state of map 'lab': 3 / 3 fragments (2 from merge records)")
+    assert lines[-1].startswith("merge state of map 'lab' built: 3 fragments, 2 replayed from merge records, 1 merged")

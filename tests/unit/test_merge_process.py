@@ -207,3 +207,24 @@ def test_a_restarted_server_warms_its_maps_merge_state_before_the_first_upload(t
     cold = restart_and_upload(tmp_path / "a", 0, False)
     assert restart_and_upload(tmp_path / "b", 1, True) == cold
     assert restart_and_upload(tmp_path / "c", 0, True) == cold
+
+
+def test_a_child_logs_to_the_servers_stderr_at_its_level(tmp_path: Path, capfd) -> None:
+    """The merge child's log lines (its build progress, a record it could not write) reach the
+    server's stderr at the server's level, marked with the process they came from."""
+    import logging
+
+    from sgalign_server.service.app import create_server
+    from sgalign_server.service.settings import Settings
+
+    root = logging.getLogger()
+    level = root.level
+    root.setLevel(logging.INFO)
+    try:
+        server, _ = create_server(Settings(data_dir=tmp_path, port=0, model="baseline", merge_process=1))
+        pid = server.maps.merger.pid
+        server.stop(0)
+    finally:
+        root.setLevel(level)
+    wait_gone(pid, "merge process")
+    assert f"[merge process]: merge process {pid} ready" in capfd.readouterr().err

@@ -25,6 +25,10 @@ from typing import Any, Callable
 
 log = logging.getLogger(__name__)
 
+#: Environment of a child: the parent's log level and the child's name (for its log lines).
+CHILD_LOG_LEVEL_ENV = "SGALIGN_CHILD_LOG_LEVEL"
+CHILD_NAME_ENV = "SGALIGN_CHILD_NAME"
+
 
 def children_default() -> int:
     """The server's default for its child processes (encoder, merge): 1 where there are at least
@@ -40,8 +44,11 @@ class Child:
         self.name = name
         ours, theirs = socket.socketpair()
         try:
+            # the child logs to the same stderr at this process's level (``serve --log-level``)
+            env = {**os.environ, CHILD_LOG_LEVEL_ENV: logging.getLevelName(logging.getLogger().getEffectiveLevel()),
+                   CHILD_NAME_ENV: name}
             self.proc = subprocess.Popen([sys.executable, "-m", module, str(theirs.fileno())],
-                                         pass_fds=(theirs.fileno(),), stdin=subprocess.DEVNULL)
+                                         pass_fds=(theirs.fileno(),), stdin=subprocess.DEVNULL, env=env)
         except BaseException:
             ours.close()
             raise
@@ -144,11 +151,15 @@ def serve_child(init: Callable[[Any], tuple[Any, Callable[[Any], Any]]]) -> None
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C reaches the process group: the server drains first
     keep_freed_memory()
+    name = os.environ.get(CHILD_NAME_ENV, "child")
+    logging.basicConfig(level=os.environ.get(CHILD_LOG_LEVEL_ENV, "WARNING"),
+                        format=f"%(asctime)s %(levelname)s %(name)s [{name} process]: %(message)s")
     conn = Connection(int(sys.argv[1]))
     try:
         setup = conn.recv()
         info, handle = init(setup)
         conn.send(("ready", info))
+        log.info("%s process %d ready", name, os.getpid())
     except BaseException:  # noqa: BLE001 - reported to the parent
         try:
             conn.send(("error", traceback.format_exc()))
