@@ -36,11 +36,11 @@ import numpy as np
 
 from sgalign_client.fragment import Fragment
 from sgalign_server.map_values import ClusterMember, FragmentPose, FusedEdge, FusedNode, GraphPage
-from sgalign_server.merge_records import RecordBook
 from sgalign_server.matching.global_map import MapState, MergeConfig, PairLink
 from sgalign_server.matching.registration import Registration
 from sgalign_server.matching.similarity import Match
 from sgalign_server.matching.verify import Verification
+from sgalign_server.merge_records import RecordBook
 
 if TYPE_CHECKING:
     from sgalign_server.store.repository import StoredFragment
@@ -54,6 +54,7 @@ def save_record(records: RecordBook, fragment_id: int, order: int, payload: byte
         records.save_payload(fragment_id, order, payload)
     except Exception:  # noqa: BLE001 - a record is a cache; never fail an upload for it
         log.warning("could not write the merge record of fragment %s", fragment_id, exc_info=True)
+
 
 #: Loads a stored fragment with its embeddings: fragment id -> (stored, fragment, float32 (N, D)).
 Loader = Callable[[int], "tuple[StoredFragment, Fragment, np.ndarray]"]

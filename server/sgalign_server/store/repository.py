@@ -470,8 +470,8 @@ class Store:
             if not rows:
                 raise NotFound(f"fragment_id: no fragment {fragment_id}")
             frag, map_name, session_name = rows[0]
-            # plain rows (the columns by name, as codec reads them), not ORM objects: a 30-node
-            # fragment is read about twice as fast without the identity map's bookkeeping
+            # plain rows (the columns by name, as codec reads them), not ORM objects: no identity-map
+            # bookkeeping per row (benchmarks/bench_decode.py)
             nodes = s.execute(select(*NodeRow.__table__.columns).where(NodeRow.fragment_id == frag.id)
                               .order_by(NodeRow.position)).all()
             edges = s.execute(select(*EdgeRow.__table__.columns).where(EdgeRow.fragment_id == frag.id)
