@@ -173,15 +173,19 @@ class RecordWriter:
         self._cv = threading.Condition()
         self._thread: threading.Thread | None = None
 
-    def put(self, fragment_id: int, order: int, payload: bytes) -> None:
+    def put(self, fragment_id: int, order: int, payload: bytes) -> bool:
+        """Queue a record; False (and dropped) once the writer is closed: an upload still running
+        when the server stops loses only its record, never its reply."""
         with self._cv:
             if self._closed:
-                raise RuntimeError("the merge record writer is closed")
+                log.info("merge record of fragment %s not written: the server is stopping", fragment_id)
+                return False
             self._queue.append((int(fragment_id), int(order), bytes(payload)))
             if self._thread is None:
                 self._thread = threading.Thread(target=self._run, name="merge-records", daemon=True)
                 self._thread.start()
             self._cv.notify_all()
+        return True
 
     def _run(self) -> None:
         while True:

@@ -161,8 +161,7 @@ def test_the_background_writer_batches_keeps_the_first_record_and_writes_all_on_
     writer.put(stored[2].fragment_id, 2, b"gone")  # deleted meanwhile: skipped
     writer.close()
     assert store.merge_records("lab", "fp") == [(stored[0].fragment_id, 0, b"a"), (stored[1].fragment_id, 1, b"b")]
-    with pytest.raises(RuntimeError, match="closed"):
-        writer.put(stored[0].fragment_id, 3, b"late")
+    assert not writer.put(stored[0].fragment_id, 3, b"late")  # closed: dropped, not raised into an upload
     # a stale record (another fingerprint) is replaced by a first one under the new fingerprint
     assert RecordBook(store, "fp2").save_first([(stored[1].fragment_id, 4, b"new")]) == [True]
     assert store.merge_records("lab", "fp2") == [(stored[1].fragment_id, 4, b"new")]
