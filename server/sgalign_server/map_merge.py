@@ -40,21 +40,12 @@ from sgalign_server.matching.global_map import MapState, MergeConfig, PairLink
 from sgalign_server.matching.registration import Registration
 from sgalign_server.matching.similarity import Match
 from sgalign_server.matching.verify import Verification
-from sgalign_server.merge_records import RecordBook
+from sgalign_server.merge_records import RecordBook, encode_links
 
 if TYPE_CHECKING:
     from sgalign_server.store.repository import StoredFragment
 
 log = logging.getLogger(__name__)
-
-
-def save_record(records: RecordBook, fragment_id: int, order: int, payload: bytes) -> None:
-    """Write a merge record; a failure is logged, never raised (the merge itself succeeded)."""
-    try:
-        records.save_payload(fragment_id, order, payload)
-    except Exception:  # noqa: BLE001 - a record is a cache; never fail an upload for it
-        log.warning("could not write the merge record of fragment %s", fragment_id, exc_info=True)
-
 
 #: Loads a stored fragment with its embeddings: fragment id -> (stored, fragment, float32 (N, D)).
 Loader = Callable[[int], "tuple[StoredFragment, Fragment, np.ndarray]"]
@@ -211,9 +202,13 @@ class MapMerger:
         order, entry.next_order = entry.next_order, entry.next_order + 1
         if self.records is None:
             return None
+        record = int(stored.fragment_id), order, encode_links(links)
         if defer:
-            return int(stored.fragment_id), order, self.records.payload(links)
-        save_record(self.records, int(stored.fragment_id), order, self.records.payload(links))
+            return record
+        try:
+            self.records.save_payload(*record)
+        except Exception:  # noqa: BLE001 - a record is a cache; never fail a merge for it
+            log.warning("could not write the merge record of fragment %s", stored.fragment_id, exc_info=True)
         return None
 
     def replayed(self, map_id: str) -> int | None:

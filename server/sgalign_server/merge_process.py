@@ -12,9 +12,9 @@ What crosses the socket: for ``add`` the stored record, the fragment's protobuf 
 anyway for the content hash) and its embeddings, or only its id (a replay: the child reads the
 committed fragment from the store, bit-identical: store/codec.py); back the
 :class:`~sgalign_server.map_merge.Merged` (pose and verifications, without candidate lists). The child's merge
-state is built from the store as the in-process one is (map_merge.py: merge records replayed,
-the child writes the record of each merge it makes); a child that dies is started again on the
-next call and rebuilds its maps from the store.
+state is built from the store as the in-process one is (map_merge.py: merge records replayed;
+an upload's record goes back in its Merged for the server to write, a build's records are written
+here); a child that dies is started again on the next call and rebuilds its maps from the store.
 Per-map serialisation stays with the caller (Maps holds the map's lock around ``add``) and the
 child handles one request at a time.
 """
@@ -59,7 +59,6 @@ def _init(setup: dict):  # noqa: ANN202 - the child's side (service/child.py)
         return hit
 
     from sgalign_server.maps import deserialized
-
     from sgalign_server.merge_records import RecordBook, fingerprint
 
     records = RecordBook(store, fingerprint(setup["config"], version))

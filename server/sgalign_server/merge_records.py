@@ -123,8 +123,7 @@ def decode_links(payload: bytes) -> tuple[PairLink, ...]:
 
 class RecordBook:
     """A store's merge records under one fingerprint: ``store`` is anything with the store's
-    ``merge_records(map_id, fingerprint)`` and ``put_merge_record(fragment_id, order, fingerprint,
-    payload)`` (sgalign_server/store/repository.py)."""
+    ``merge_records``, ``put_merge_record`` and ``put_merge_records`` (sgalign_server/store/repository.py)."""
 
     def __init__(self, store, fingerprint: str):  # noqa: ANN001 - the store (duck-typed: no SQL here)
         self.store, self.fingerprint = store, fingerprint
@@ -140,17 +139,10 @@ class RecordBook:
                 continue
         return out
 
-    @staticmethod
-    def payload(links: Sequence[PairLink]) -> bytes:
-        return encode_links(links)
-
     def save_payload(self, fragment_id: int, order: int, payload: bytes) -> bool:
-        """Write a record made by :meth:`payload`; False when the fragment is no longer stored."""
+        """Write (or replace) a record, ``payload`` from :func:`encode_links`; False when the
+        fragment is no longer stored."""
         return bool(self.store.put_merge_record(int(fragment_id), int(order), self.fingerprint, payload))
-
-    def save(self, fragment_id: int, order: int, links: Sequence[PairLink]) -> bool:
-        """Record a merge; False when the fragment is no longer stored."""
-        return self.save_payload(fragment_id, order, encode_links(links))
 
     def save_first(self, records: Sequence[tuple[int, int, bytes]]) -> list[bool]:
         """Write (fragment id, order, payload) records in one transaction, each unless its fragment

@@ -31,6 +31,16 @@ def _merger(store, config: MergeConfig = MergeConfig(), fp: str | None = None) -
                      lambda map_id: store.list_fragments(map_id=map_id), config, records=RecordBook(store, fp))
 
 
+def _stored_and_merged(store, n: int, seed: int) -> tuple:  # noqa: ANN001
+    """``n`` fragments of one scan committed, then merged in commit order by a recording merger."""
+    frags = _fragments(n, seed=seed)
+    stored = [store.add_fragment(f, ENCODER.encode(f), ENCODER.version, f"h{i}") for i, f in enumerate(frags)]
+    live = _merger(store)
+    for s, f in zip(stored, frags):
+        live.add(s, f, ENCODER.encode(f))
+    return frags, stored, live
+
+
 def _observed(merger: MapMerger) -> tuple:
     """Poses (bit for bit) and clusters (store node ids) of the map, as comparable values."""
     pages = list(merger.graph_pages("lab", 10_000))
@@ -101,11 +111,7 @@ def test_a_rebuilt_map_replays_its_merges_in_merge_order_after_a_deletion(store)
 
 
 def test_records_of_another_configuration_are_ignored_and_rewritten(store) -> None:  # noqa: ANN001
-    frags = _fragments(4, seed=5)
-    stored = [store.add_fragment(f, ENCODER.encode(f), ENCODER.version, f"h{i}") for i, f in enumerate(frags)]
-    live = _merger(store)
-    for s, f in zip(stored, frags):
-        live.add(s, f, ENCODER.encode(f))
+    frags, stored, live = _stored_and_merged(store, 4, 5)
     other = dataclasses.replace(MergeConfig(), max_candidates=3)
     rebuilt = _merger(store, other)
     rebuilt.warm(["lab"])
@@ -115,11 +121,7 @@ def test_records_of_another_configuration_are_ignored_and_rewritten(store) -> No
 
 
 def test_a_fragment_whose_record_was_lost_is_merged_again(store) -> None:  # noqa: ANN001
-    frags = _fragments(4, seed=7)
-    stored = [store.add_fragment(f, ENCODER.encode(f), ENCODER.version, f"h{i}") for i, f in enumerate(frags)]
-    live = _merger(store)
-    for s, f in zip(stored, frags):
-        live.add(s, f, ENCODER.encode(f))
+    frags, stored, live = _stored_and_merged(store, 4, 7)
     expected = _observed(live)
     with store.engine.begin() as conn:  # as if the process died between the commit and the record
         conn.execute(text("DELETE FROM merge_records WHERE fragment_id = :f"), {"f": stored[-1].fragment_id})
@@ -132,12 +134,8 @@ def test_a_fragment_whose_record_was_lost_is_merged_again(store) -> None:  # noq
 
 @pytest.mark.parametrize("payload", [b"not json", b'{"format": 999, "links": []}'])
 def test_an_unreadable_record_is_skipped_and_its_fragment_merged(store, payload) -> None:  # noqa: ANN001
-    frags = _fragments(3, seed=9)
-    stored = [store.add_fragment(f, ENCODER.encode(f), ENCODER.version, f"h{i}") for i, f in enumerate(frags)]
+    frags, stored, live = _stored_and_merged(store, 3, 9)
     fp = fingerprint(MergeConfig(), ENCODER.version)
-    live = _merger(store)
-    for s, f in zip(stored, frags):
-        live.add(s, f, ENCODER.encode(f))
     store.put_merge_record(stored[0].fragment_id, 0, fp, payload)
     rebuilt = _merger(store)
     rebuilt.warm(["lab"])

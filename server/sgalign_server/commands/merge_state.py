@@ -50,10 +50,10 @@ def run(args: argparse.Namespace) -> int:
         rows = counts()
         if args.rebuild and any(r["to_merge"] for r in rows):
             todo = [r for r in rows if r["to_merge"]]
+            merger = MapMerger(lambda fid: store.fragment_with_embeddings(fid, encoder.version),
+                               lambda map_id: store.list_fragments(map_id=map_id), config, records=book)
             with tqdm(total=sum(r["fragments"] for r in todo), unit="fragment", desc="merge state") as bar:
                 for r in todo:  # one map at a time: replayed where recorded, the rest merged and recorded
-                    merger = MapMerger(lambda fid: store.fragment_with_embeddings(fid, encoder.version),
-                                       lambda map_id: store.list_fragments(map_id=map_id), config, records=book)
                     merger.warm([r["map_id"]])
                     bar.update(r["fragments"])
             rows = counts()

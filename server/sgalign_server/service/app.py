@@ -40,14 +40,10 @@ def load_model(spec: str) -> FragmentEncoder:
 
     if spec == "baseline":
         encoder: FragmentEncoder = BaselineEncoder()
-    elif spec == "shipped":
-        from sgalign_server.model.encoder import load_encoder
-
-        encoder = load_encoder(None)
     elif spec:
         from sgalign_server.model.encoder import load_encoder
 
-        encoder = load_encoder(spec)
+        encoder = load_encoder(None if spec == "shipped" else spec)
     else:
         try:
             from sgalign_server.model.encoder import load_encoder, shipped_weights_path

@@ -71,9 +71,10 @@ class Settings:
             in this process. 0 for a Settings built in code; ``serve`` defaults to 1 on a machine
             with at least two CPUs, else 0.
         warm_merge: rebuild every stored map's merge state from the store in the background right
-            after the server starts (map_merge.py ``MapMerger.warm``), instead of on the map's
-            first use: the first upload to a map of 100 fragments after a restart otherwise waits
-            about 5 s for it. False for a Settings built in code; ``serve`` defaults to True.
+            after the server starts (map_merge.py ``MapMerger.warm``: merge records replayed, the
+            rest merged again), instead of on the map's first use, which the first upload to it
+            after a restart would otherwise wait for (about 1 s for a map of 100 fragments with
+            records, 5 s without). False for a Settings built in code; ``serve`` defaults to True.
         nprobe: IVF lists probed per query (maps above the exact size). 16 by default (recall@10
             0.99 on real embeddings); 8 is 1.1-1.5x faster at recall 0.98 (docs/BENCHMARKS.md "Index").
         follow_interval_s: how often the index follower polls the store for other replicas'
