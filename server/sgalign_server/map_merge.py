@@ -56,12 +56,13 @@ Lister = Callable[[str], "Sequence[StoredFragment]"]
 @dataclass(frozen=True)
 class Merged:
     """What :meth:`MapMerger.add` tells an upload: its pose, and the verifications the merge made
-    of it against stored fragments (fragment id -> :class:`Verification` with the uploaded fragment
-    as the source), so the upload's overlap summary need not register those pairs again. Empty
-    when the fragment was merged before (a replayed upload)."""
+    of it against stored fragments (other fragment id -> the :class:`PairLink` as verified, from
+    the fragment with the smaller order key, refused ones too, without candidate lists), so the
+    service need not register those pairs again (:func:`oriented` turns one round). Empty when the
+    fragment was merged before (a replayed upload)."""
 
     pose: FragmentPose
-    checked: dict[int, Verification]
+    checked: dict[int, PairLink]
     #: With ``defer_records``: the merge record still to write, (fragment id, merge order,
     #: payload) for :meth:`RecordBook.save_payload`; None when it was written (or none is kept).
     record: tuple[int, int, bytes] | None = None
@@ -128,9 +129,8 @@ class MapMerger:
     """Per-map merge states, built lazily from the store and updated on every write."""
 
     def __init__(self, load: Loader, list_fragments: Lister, config: MergeConfig = MergeConfig(), *,
-                 checked_candidates: bool = True, records: RecordBook | None = None, defer_records: bool = False):
+                 records: RecordBook | None = None, defer_records: bool = False):
         self._load, self._list, self.config = load, list_fragments, config
-        self.checked_candidates = checked_candidates  # Merged.checked with candidate lists (see oriented)
         self.records = records  # merge records read on build and written after every merge (None: neither)
         # An upload's record handed back in Merged.record for the caller to write instead (the merge
         # child: its writes would wait on the server's transactions; records of a build are written here)
@@ -183,15 +183,17 @@ class MapMerger:
         progress.done()
 
     def _add_locked(self, entry: _MapEntry, stored: "StoredFragment", fragment: Fragment, vectors: np.ndarray,
-                    defer: bool = False) -> tuple[dict[int, Verification], tuple[int, int, bytes] | None]:
-        """Merge one fragment: (its verifications, oriented from it; its record when ``defer``)."""
+                    defer: bool = False) -> tuple[dict[int, PairLink], tuple[int, int, bytes] | None]:
+        """Merge one fragment: (its verifications, :attr:`Merged.checked`; its record when ``defer``)."""
         name = str(stored.fragment_id)
         if name in entry.stored:
             return {}, None
         placement = entry.state.add(name, fragment, vectors, order_key=stored.content_hash)
         entry.stored[name] = stored
         record = self._record_locked(entry, stored, placement.links, defer)
-        return {int(lk.reference if lk.source == name else lk.source): oriented(lk, name, candidates=self.checked_candidates)
+        # the candidate lists are the bulk of a verification and nobody reads them after the merge
+        return {int(lk.reference if lk.source == name else lk.source):
+                dataclasses.replace(lk, verification=dataclasses.replace(lk.verification, candidates=()))
                 for lk in placement.checked}, record
 
     def _record_locked(self, entry: _MapEntry, stored: "StoredFragment", links: Sequence[PairLink],

@@ -145,6 +145,7 @@ class MapsConfig:
     max_candidates: int = 20  # fragments scored exactly per overlap query (at least max_results)
     max_top_k: int = 1_000
     cache_fragments: int = 256  # stored fragments (embeddings + geometry) kept in memory
+    cache_pairs: int = 4_096  # registrations of stored fragment pairs kept (up to about 8 KB each, 30-node pairs)
     registration: RegistrationConfig = field(default_factory=RegistrationConfig)
     merge: MergeConfig = field(default_factory=MergeConfig)  # verification, poses, fusion of the unified graph
     verify: VerifyConfig = field(default_factory=VerifyConfig)  # the overlap question's (lenient) verification

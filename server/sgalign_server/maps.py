@@ -19,7 +19,7 @@ import logging
 import os
 import threading
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Iterator, Sequence
+from typing import TYPE_CHECKING, Iterable, Iterator, Sequence
 
 import numpy as np
 
@@ -28,9 +28,10 @@ from sgalign_client.fragment import Fragment, LimitExceeded, ValidationError
 from sgalign_client.geometry import node_centroid
 from sgalign_server.encoding import FragmentEncoder
 from sgalign_server.matching.metrics import AlignmentQuery
-from sgalign_server.matching.verify import Verification, evidence_verdict, verify_pair
+from sgalign_server.matching.verify import Verification, VerifyConfig, evidence_verdict, verify_pair
 from sgalign_server.matching.similarity import cosine_similarity, mutual_nearest_neighbours
-from sgalign_server.map_merge import MapMerger
+from sgalign_server.map_merge import MapMerger, oriented
+from sgalign_server.matching.global_map import PairLink
 from sgalign_server.merge_records import RecordBook, RecordWriter, fingerprint
 from sgalign_server.model.lru import LRU
 from sgalign_server.map_values import (
@@ -115,6 +116,14 @@ class Maps:
         self.upload_compute = _upload_compute(upload_compute)
         self._compute = threading.BoundedSemaphore(self.upload_compute)
         self._cache = LRU(self.config.cache_fragments)  # fragment id -> _Loaded
+        # Registrations of stored fragment pairs, made once (_pair): a pair is verified from the
+        # fragment with the smaller (content hash, id), as the merge does (matching/global_map.py),
+        # so the merge's verification of an upload against a stored fragment is the one the
+        # overlap question would make, and any registration of a pair can be kept and reused.
+        # Key: (source id, reference id) in that order (ids are never reused, store/models.py).
+        self._pairs = LRU(self.config.cache_pairs)
+        self._pair_verify = dataclasses.replace(config.verify, symmetric_score=True)  # the merge's gate
+        self._merge_pairs_reusable = _registration_knobs(config.merge.verify) == _registration_knobs(config.verify)
         # SQLite has one writer at a time and its busy handler polls with growing sleeps, so
         # writers of this process queue here instead (woken at once, no sleeping past the release).
         self._write_lock = threading.Lock() if getattr(store, "dialect", "") == "sqlite" else contextlib.nullcontext()
@@ -175,8 +184,8 @@ class Maps:
             except DuplicateKey as dup:  # a concurrent upload with the same key won the race
                 return self._replay(dup.existing, digest)
             self.index.sync(self.store)
-            self._remember(_Loaded(stored, fragment, vectors, _centroids(fragment),
-                                   tuple(n.points for n in fragment.nodes)))
+            loaded = _Loaded(stored, fragment, vectors, _centroids(fragment), tuple(n.points for n in fragment.nodes))
+            self._remember(loaded)
             prepared = None
             with contextlib.ExitStack() as locked:
                 locked.enter_context(map_lock(self.store, stored.map_id))  # across processes
@@ -199,8 +208,9 @@ class Maps:
                     with self._compute:  # taken inside the map lock, never the other way round
                         merged = self.merger.add(stored, fragment, vectors)
             self._keep_record(merged)
+        self._keep_pairs(merged.checked.values())
         with self._compute:  # the merge's verifications of this fragment are reused, not redone
-            overlaps = self._summary(stored, fragment, vectors, merged.checked, prepared)
+            overlaps = self._summary(loaded, merged.checked, prepared)
         log.info("stored fragment %s (%d nodes) in map %r", stored.fragment_id, len(stored.node_ids), stored.map_id)
         return UploadResult(stored, True, overlaps, merged.pose)
 
@@ -216,12 +226,41 @@ class Maps:
                 merged = self.merger.add(existing, loaded.fragment, loaded.vectors)
             self._keep_record(merged)
         with self._compute:
-            overlaps = self._summary(existing, loaded.fragment, loaded.vectors, merged.checked)
+            overlaps = self._summary(loaded, merged.checked)
         return UploadResult(existing, False, overlaps, merged.pose)
 
     def _keep_record(self, merged) -> None:  # noqa: ANN001 - a map_merge.Merged
         if merged.record is not None:
             self.record_writer.put(*merged.record)
+
+    def _keep_pairs(self, links: Iterable[PairLink]) -> None:
+        """Keep the merge's verifications of stored fragment pairs (``Merged.checked``) for :meth:`_pair`."""
+        if self._merge_pairs_reusable:
+            for lk in links:
+                self._pairs.put((int(lk.source), int(lk.reference)), lk.verification)
+
+    def _pair(self, query: _Loaded, ref: _Loaded, register: bool = True) -> Verification | None:
+        """The verification of two stored fragments, from ``query``: registered once per pair, from
+        the one with the smaller (content hash, id) (the merge's direction and gate, the overlap
+        question's knobs), then kept; the other way round it is turned (:func:`oriented`). Its
+        ``overlaps`` is not the overlap question's verdict: :meth:`_pair_verdict` is. Without
+        ``register``: None when the pair was not registered yet."""
+        a, b = sorted((query, ref), key=lambda x: (x.stored.content_hash, str(x.stored.fragment_id)))
+        key = (a.stored.fragment_id, b.stored.fragment_id)
+        v = self._pairs.get(key)
+        if v is None and not register:
+            return None
+        if v is None:
+            v = verify_pair(a.fragment, b.fragment, cosine_similarity(a.vectors, b.vectors), self._pair_verify,
+                            src_embeddings=a.vectors, ref_embeddings=b.vectors)
+            v = dataclasses.replace(v, candidates=())
+            self._pairs.put(key, v)
+        return v if a is query else oriented(PairLink(str(key[0]), str(key[1]), v), str(key[1]), candidates=False)
+
+    def _pair_verdict(self, check: Verification, score: float) -> bool:
+        """The overlap question's verdict on a verification made under the same registration knobs
+        (:meth:`_pair`, a merge's), ``score`` the query's alignment score."""
+        return evidence_verdict(dataclasses.replace(check, alignment_score=score), self.config.verify)
 
     def close_records(self, timeout: float = 30.0) -> None:
         """Write the merge records still queued (at shutdown, before the store closes)."""
@@ -237,15 +276,14 @@ class Maps:
         if watcher is not None:
             watcher.poll()
 
-    def _summary(self, stored: StoredFragment, fragment: Fragment, vectors: np.ndarray,
-                 checked: dict[int, Verification], prepared: list | None = None) -> tuple[OverlapScore, ...]:
-        """The upload's overlap summary: :meth:`_score` against its map, reusing the merge's
-        verifications (``checked``, other fragment id -> verification from this fragment);
+    def _summary(self, loaded: _Loaded, checked: dict[int, PairLink], prepared: list | None = None) -> tuple[OverlapScore, ...]:
+        """The upload's overlap summary of a stored fragment: :meth:`_rank` against its map, reusing
+        the merge's verifications (``checked``: ``Merged.checked``) and the pairs' kept ones;
         ``prepared``: its candidates, :meth:`_summary_candidates`, if already made."""
         if prepared is None:
-            prepared = self._summary_candidates(stored, vectors)
-        return tuple(self._rank(prepared, fragment, vectors, self.config.summary_size, icp=self.config.summary_icp,
-                                known=checked, register_below=False))
+            prepared = self._summary_candidates(loaded.stored, loaded.vectors)
+        return tuple(self._rank(prepared, loaded.fragment, loaded.vectors, self.config.summary_size,
+                                icp=self.config.summary_icp, known=checked, register_below=False, query=loaded))
 
     def _summary_candidates(self, stored: StoredFragment, vectors: np.ndarray) -> list:
         """The first half of the summary (:meth:`_candidates`), which needs nothing of the merge."""
@@ -322,19 +360,20 @@ class Maps:
             raise ValidationError("max_results", f"must be >= 1, got {max_results}")
         if isinstance(query, str):
             loaded = self._load_at(query, "query.fragment_id")
-            fragment, vectors, exclude = loaded.fragment, loaded.vectors, loaded.stored.fragment_id
-        else:
-            fragment, vectors, exclude = query, self._encode(query), None
-        return self._score(fragment, vectors, scope, exclude, max_results)
+            candidates = self._candidates(loaded.vectors, scope, loaded.stored.fragment_id, max_results)
+            return self._rank(candidates, loaded.fragment, loaded.vectors, max_results, query=loaded)
+        vectors = self._encode(query)
+        return self._rank(self._candidates(vectors, scope, None, max_results), query, vectors, max_results)
 
     def align(self, source_id: str, reference_id: str, min_similarity: float | None = None) -> Alignment:
         """Mutual-nearest-neighbour matches, alignment score and registration of two stored fragments."""
         src = self._load_at(source_id, "source_fragment_id")
         ref = self._load_at(reference_id, "reference_fragment_id")
         score, mutual = self._similarity(src.vectors, ref, min_similarity)
-        check = self._verify(src.fragment, src.vectors, ref)
+        check = self._pair(src, ref)
+        overlaps = self._pair_verdict(check, score)
         matches = tuple(Correspondence(m.source, m.reference, m.similarity) for m in mutual)
-        return Alignment(src.stored, ref.stored, matches, score, score >= self.config.overlap_threshold and check.overlaps,
+        return Alignment(src.stored, ref.stored, matches, score, score >= self.config.overlap_threshold and overlaps,
                          check.registration)
 
     def unified_graph(self, map_id: str, page_size: int = 1000, include_points: bool = False) -> Iterator[GraphPage]:
@@ -400,18 +439,8 @@ class Maps:
         return self.index.search(np.ascontiguousarray(vectors, dtype=np.float32), k, map_ids=map_ids,
                                  allowed_ids=allowed_ids)
 
-    def _score(self, fragment: Fragment, vectors: np.ndarray, scope: Scope, exclude: int | None, limit: int,
-               icp: bool = True, known: dict[int, Verification] | None = None,
-               register_below: bool = True) -> list[OverlapScore]:
-        """Stored fragments in ``scope`` ranked by alignment score, each with its verification:
-        taken from ``known`` (fragment id -> verification) where given, else registered here;
-        without ``register_below`` not for those scoring below the overlap threshold (their
-        verdict is no overlap whatever the geometry says; they are listed without a transform)."""
-        return self._rank(self._candidates(vectors, scope, exclude, limit), fragment, vectors, limit, icp, known,
-                          register_below)
-
     def _candidates(self, vectors: np.ndarray, scope: Scope, exclude: int | None, limit: int) -> list:
-        """The first half of :meth:`_score`: the stored fragments sharing nearest neighbours with
+        """The first half of an overlap query: the stored fragments sharing nearest neighbours with
         the query, each as (alignment score, mutual matches, loaded fragment), not yet ordered."""
         map_ids, allowed = self._resolve(scope)
         if not len(vectors):
@@ -437,8 +466,14 @@ class Maps:
         return scored
 
     def _rank(self, scored: list, fragment: Fragment, vectors: np.ndarray, limit: int, icp: bool = True,
-              known: dict[int, Verification] | None = None, register_below: bool = True) -> list[OverlapScore]:
-        """The second half of :meth:`_score`: order :meth:`_candidates`' list, verify the first ``limit``."""
+              known: dict[int, PairLink] | None = None, register_below: bool = True,
+              query: _Loaded | None = None) -> list[OverlapScore]:
+        """The second half of an overlap query: order :meth:`_candidates`' list, verify the first
+        ``limit``. A stored query (``query``) takes the merge's verification where ``known`` (other
+        fragment id -> ``Merged.checked``'s link), else :meth:`_pair` (registered with ICP, or only
+        when kept already without ``icp``); an inline one is verified here. Without
+        ``register_below``, candidates scoring below the overlap threshold are not registered
+        (their verdict is no overlap whatever the geometry says; listed without a transform)."""
         known = known or {}
         scored = list(scored)
         # equal scores (a share of nodes: ties are common): those already verified first
@@ -446,10 +481,16 @@ class Maps:
                                    x[2].stored.fragment_id))
         out = []
         for score, mutual, ref in scored[:limit]:  # registration (the costly part) only for those returned
+            fid = ref.stored.fragment_id
             above = score >= self.config.overlap_threshold
-            check = known.get(ref.stored.fragment_id)
-            if check is not None:  # the merge's registration, judged by this question's thresholds
-                overlaps = evidence_verdict(check, self.config.verify)
+            check = None
+            if query is not None:  # a stored pair: the merge's verification, or the pair's (kept)
+                if fid in known and self._merge_pairs_reusable:
+                    check = oriented(known[fid], str(query.stored.fragment_id), candidates=False)
+                else:
+                    check = self._pair(query, ref, register=icp and (above or register_below))
+            if check is not None:  # judged by this question's thresholds
+                overlaps = self._pair_verdict(check, score)
             elif above or register_below:
                 check = self._verify(fragment, vectors, ref, icp)
                 overlaps = check.overlaps
@@ -501,6 +542,13 @@ class Maps:
     def _forget(self, fragment_ids: Sequence[int]) -> None:
         for fid in fragment_ids:
             self._cache.pop(int(fid))
+
+
+def _registration_knobs(config: VerifyConfig) -> tuple:
+    """What a verification's registration, verified matches and evidence depend on: two configs
+    equal here give the same ones (the verdicts may differ)."""
+    return (config.top_k, config.min_candidate_similarity, config.min_similarity, config.temperature,
+            config.min_alignment_score, config.registration)
 
 
 def _upload_compute(given: int | None) -> int:

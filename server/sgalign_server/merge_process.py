@@ -66,7 +66,7 @@ def _init(setup: dict):  # noqa: ANN202 - the child's side (service/child.py)
     # queue on SQLite's lock behind the server's group commits (busy-handler sleeps in this, the
     # serial stage). Records of a map being built are written here.
     merger = MapMerger(load, lambda map_id: store.list_fragments(map_id=map_id), setup["config"],
-                       checked_candidates=False, records=records, defer_records=True)
+                       records=records, defer_records=True)
 
     def handle(request: tuple):  # noqa: ANN202
         method, args = request
@@ -77,8 +77,6 @@ def _init(setup: dict):  # noqa: ANN202 - the child's side (service/child.py)
                 stored, data, vectors = args
                 fragment = deserialized(data)
                 cache.put(int(stored.fragment_id), (stored, fragment, vectors))
-            # The summary reads a verification's registration, verified matches, evidence and score:
-            # the candidate lists (the bulk of a Merged) are not oriented nor sent (checked_candidates).
             return merger.add(stored, fragment, vectors)
         if method == "remove":
             for fid in args:

@@ -83,11 +83,11 @@ def test_retry_while_the_original_is_committed_but_not_merged(tmp_path, baseline
         fragment = make_fragment(room, range(2, 9), session="second", key="retried", seed=2)
         summary, entered, release = maps._summary, threading.Event(), threading.Event()
 
-        def held_summary(stored, *args, **kwargs):  # noqa: ANN001, ANN002, ANN003, ANN202
-            if stored.key == "retried" and not entered.is_set():
+        def held_summary(loaded, *args, **kwargs):  # noqa: ANN001, ANN002, ANN003, ANN202
+            if loaded.stored.key == "retried" and not entered.is_set():
                 entered.set()  # the original: committed, not merged yet
                 assert release.wait(timeout=30)
-            return summary(stored, *args, **kwargs)
+            return summary(loaded, *args, **kwargs)
 
         maps._summary = held_summary
         replies: dict[str, object] = {}

@@ -8,7 +8,7 @@ import pytest
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection_pb2, reflection_pb2_grpc
 
-from map_fixtures import make_fragment, make_room
+from map_fixtures import make_fragment, make_room, running_server, sqlite_settings
 
 
 @pytest.fixture
@@ -42,6 +42,51 @@ def test_match_inline_query_finds_the_shared_objects(lab) -> None:  # noqa: ANN0
         assert row.matches[0].similarity > 0.8  # the same object seen in another frame
         assert row.matches[0].node_id in (list(a.node_ids) + list(b.node_ids))
     assert len(lab.client.list_fragments()) == 4  # an inline query is never stored
+
+
+def test_a_pair_is_registered_once_and_answers_the_same_both_ways(lab) -> None:  # noqa: ANN001
+    """ScoreOverlap and AlignFragments reuse the registration of a stored pair: the one the merge made
+    when the second fragment was uploaded, or the first one a query made; asked the other way
+    round, they answer with its inverse. The merge's is the one a query would make (a pair is
+    always registered from the same side), so the answers do not depend on what ran before."""
+    from sgalign_server.model.lru import LRU
+
+    a, b, c = (lab.ids[k].fragment.fragment_id for k in "abc")
+    maps = lab.server.maps
+    hits = maps._pairs.hits
+    first = lab.client.overlap(b, map_id="lab")
+    assert maps._pairs.hits > hits  # b's upload verified b against a: not registered again
+    assert lab.client.overlap(b, map_id="lab") == first
+    maps._pairs = LRU(16)  # forgotten (as after a restart): registered again, the same answer
+    assert lab.client.overlap(b, map_id="lab") == first
+    T_ab = np.array(first.results[0].registration.transform.matrix).reshape(4, 4)  # a <- b
+    back = lab.client.overlap(a, map_id="lab")
+    assert back.results[0].fragment_id == b and back.results[0].overlaps
+    T_ba = np.array(back.results[0].registration.transform.matrix).reshape(4, 4)
+    np.testing.assert_allclose(T_ba @ T_ab, np.eye(4), atol=1e-12)
+    assert back.results[0].registration.inliers == first.results[0].registration.inliers
+    aligned, reverse = lab.client.align(b, a), lab.client.align(a, b)
+    np.testing.assert_allclose(np.array(aligned.registration.transform.matrix).reshape(4, 4), T_ab, atol=1e-12)
+    np.testing.assert_allclose(np.array(reverse.registration.transform.matrix).reshape(4, 4), T_ba, atol=1e-12)
+    assert aligned.overlaps and reverse.overlaps
+    far, again = lab.client.align(b, c), lab.client.align(b, c)  # registered by the first call, kept
+    assert far == again and not far.overlaps
+
+
+def test_the_merge_child_hands_its_registrations_to_the_overlap_question(tmp_path, baseline_encoder) -> None:  # noqa: ANN001
+    from sgalign_server.model.lru import LRU
+
+    room = make_room(0)
+    with running_server(sqlite_settings(tmp_path / "data", merge_process=1), baseline_encoder) as r:
+        a = r.client.upload(make_fragment(room, range(0, 18), session="robot1", seed=1, prefix="a", key="a"))
+        b = r.client.upload(make_fragment(room, range(10, 30), session="robot2", seed=2, prefix="b", key="b"))
+        maps = r.server.maps
+        hits = maps._pairs.hits
+        first = r.client.overlap(b.fragment.fragment_id, map_id="lab")
+        assert first.results[0].fragment_id == a.fragment.fragment_id and first.results[0].overlaps
+        assert maps._pairs.hits == hits + 1
+        maps._pairs = LRU(16)
+        assert r.client.overlap(b.fragment.fragment_id, map_id="lab") == first
 
 
 def test_match_scopes(lab) -> None:  # noqa: ANN001

@@ -127,14 +127,17 @@ class MapServiceServicer:
 
     def ScoreOverlap(self, request, context):
         """The query fragment against the stored fragments in scope: alignment score, mutual matches,
-        overlap verdict and (when registration succeeds) the transform.
+        overlap verdict and (when registration succeeds) the transform. A pair of stored fragments is
+        registered once (by the merge when the later one was uploaded, else by the first query that
+        needed it) and answered with that registration either way round (its inverse the other way).
         """
         context.set_code(grpc.StatusCode.UNIMPLEMENTED)
         context.set_details('Method not implemented!')
         raise NotImplementedError('Method not implemented!')
 
     def AlignFragments(self, request, context):
-        """Two stored fragments: node correspondences, alignment score and transform.
+        """Two stored fragments: node correspondences, alignment score and transform (the pair's
+        registration, as for ScoreOverlap).
         """
         context.set_code(grpc.StatusCode.UNIMPLEMENTED)
         context.set_details('Method not implemented!')
