@@ -13,8 +13,12 @@ The archive is a gzip'ed tar:
   holds a change the dump lacks; after a restore the server loads it and replays the newer rows
   (or rebuilds, e.g. when none was included).
 
-Restore goes into an empty store (migrated to the same schema revision), keeping the archive's
-store id so the carried snapshot is accepted, and moves the sequences past the restored ids.
+Restore goes into an empty store, keeping the archive's store id so the carried snapshot is
+accepted, and moves the sequences past the restored ids. The store is first brought to the
+archive's schema revision, the rows go in as they were dumped, and then it is migrated to this
+server's head: an archive written by an older server version restores into a newer one, its rows
+upgraded by the same migrations a live store would run. An archive of a newer revision than this
+code knows is refused.
 """
 
 from __future__ import annotations
@@ -30,8 +34,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-from sqlalchemy import func, insert, select, text
-from sqlalchemy.orm import Session
+from sqlalchemy import MetaData, Table, func, insert, inspect, select, text
 
 FORMAT = "sgalign.backup/1"
 _BATCH = 1000
@@ -50,11 +53,20 @@ class BackupInfo:
     created_at: float
 
 
-def _tables():  # noqa: ANN202 - our tables in foreign-key order
+def _model_table_names() -> set[str]:
     from sgalign_server.store import token_models  # noqa: F401 - registers api_tokens on Base
     from sgalign_server.store.models import Base
 
-    return list(Base.metadata.sorted_tables)
+    return set(Base.metadata.tables)
+
+
+def _tables(conn) -> list[Table]:  # noqa: ANN001 - a Connection
+    """Our tables as the database behind ``conn`` has them (reflected: the columns of its schema
+    revision, which may be older than this code's models), in foreign-key order."""
+    present = sorted(_model_table_names() & set(inspect(conn).get_table_names()))
+    meta = MetaData()
+    meta.reflect(bind=conn, only=present)
+    return list(meta.sorted_tables)
 
 
 def _encode(value: object) -> object:
@@ -69,13 +81,9 @@ def _decode(value: object) -> object:
     return value
 
 
-def _revision(conn) -> str:  # noqa: ANN001 - a Connection
-    return str(conn.execute(text("SELECT version_num FROM alembic_version")).scalar() or "")
-
-
 def backup(db_url: str, out: str | Path, snapshot_path: str | Path | None = None) -> BackupInfo:
     """Write a consistent archive of the store at ``db_url`` (and the snapshot, when it exists)."""
-    from sgalign_server.store.db import make_engine
+    from sgalign_server.store.db import current_revision, make_engine
 
     out = Path(out)
     engine = make_engine(db_url, create=False)
@@ -91,12 +99,13 @@ def backup(db_url: str, out: str | Path, snapshot_path: str | Path | None = None
                 conn = conn.execution_options(isolation_level="REPEATABLE READ")
             rows, digests = {}, {}
             with conn, conn.begin():
-                revision = _revision(conn)
+                revision = current_revision(conn)
                 from sgalign_server.store.models import ChangeRow, MetaRow
 
                 last_seq = int(conn.execute(select(func.coalesce(func.max(ChangeRow.seq), 0))).scalar())
                 store_id = conn.execute(select(MetaRow.value).where(MetaRow.key == "store_id")).scalar() or ""
-                for table in _tables():
+                tables = _tables(conn)
+                for table in tables:
                     path = tmp / f"{table.name}.jsonl"
                     digest, n = hashlib.sha256(), 0
                     order = list(table.primary_key.columns)
@@ -117,7 +126,7 @@ def backup(db_url: str, out: str | Path, snapshot_path: str | Path | None = None
                 member = tarfile.TarInfo("manifest.json")
                 member.size, member.mtime = len(data), int(time.time())
                 tar.addfile(member, io.BytesIO(data))
-                for table in _tables():
+                for table in tables:
                     tar.add(tmp / f"{table.name}.jsonl", arcname=f"tables/{table.name}.jsonl")
                 if has_index:
                     tar.add(tmp / "index.faiss", arcname="index.faiss")
@@ -141,30 +150,40 @@ def read_manifest(archive: str | Path) -> BackupInfo:
 
 
 def restore(archive: str | Path, db_url: str, snapshot_path: str | Path | None = None) -> BackupInfo:
-    """Restore ``archive`` into the empty store at ``db_url`` (created and migrated if needed);
-    the carried index snapshot goes to ``snapshot_path``. Raises ValueError when the store is
-    not empty, the schema revisions differ or a table file does not match its checksum."""
-    from sgalign_server.store.models import ChangeRow, FragmentRow, MetaRow
-    from sgalign_server.store.repository import Store
-    from sgalign_server.store.token_models import TokenRow
+    """Restore ``archive`` into the empty store at ``db_url`` (created if needed), then migrate
+    it to this code's schema head; the carried index snapshot goes to ``snapshot_path``. Raises
+    ValueError when the store is not empty, the archive's schema revision is unknown here (a
+    newer server wrote it) or a table file does not match its checksum."""
+    from sgalign_server.store.db import current_revision, make_engine, migrate, schema_revisions
 
     info = read_manifest(archive)
-    store = Store.open(db_url)
+    known = schema_revisions()
+    if info.revision not in known:
+        raise ValueError(f"archive schema revision {info.revision!r} is not one this server knows ({', '.join(known)}): "
+                         "restore it with the server version that made it (or a newer one)")
+    engine = make_engine(db_url, create=True)
     try:
-        engine = store.engine
-        with Session(engine) as s:
-            if any(s.scalar(select(func.count()).select_from(m)) for m in (FragmentRow, ChangeRow, TokenRow)):
-                raise ValueError(f"db: the store at {store.dialect} is not empty; restore needs an empty store")
+        with engine.connect() as conn:
+            revision = current_revision(conn)
+            for table in _tables(conn):
+                if table.name in ("fragments", "changes", "api_tokens") and conn.scalar(
+                        select(func.count()).select_from(table)):
+                    raise ValueError(f"db: the store at {engine.dialect.name} is not empty; restore needs an empty store")
+        if revision != info.revision:  # an empty schema: brought to the archive's revision
+            down = bool(revision) and known.index(revision) > known.index(info.revision)
+            migrate(engine, info.revision, down=down)
         with tarfile.open(archive, "r:gz") as tar, engine.connect() as conn:
             manifest = json.load(tar.extractfile("manifest.json"))
-            revision = _revision(conn)
+            tables = {t.name: t for t in _tables(conn)}
             conn.rollback()  # end the autobegun read; the restore is one transaction below
-            if revision != info.revision:
-                raise ValueError(f"archive schema revision {info.revision!r}, this store's is {revision!r}: "
-                                 "restore with the server version that made the backup, then upgrade")
+            missing = sorted(set(manifest["rows"]) - set(tables))
+            if missing:
+                raise ValueError(f"archive {archive}: tables {missing} are not in schema revision {info.revision!r}")
             with conn.begin():
-                conn.execute(MetaRow.__table__.delete())
-                for table in _tables():
+                conn.execute(tables["store_meta"].delete())
+                for table in tables.values():
+                    if table.name not in manifest["rows"]:
+                        continue
                     member = tar.extractfile(f"tables/{table.name}.jsonl")
                     digest, batch, n = hashlib.sha256(), [], 0
                     for line in io.TextIOWrapper(member, encoding="utf-8"):
@@ -178,13 +197,6 @@ def restore(archive: str | Path, db_url: str, snapshot_path: str | Path | None =
                         n += len(batch)
                     if digest.hexdigest() != manifest["sha256"][table.name] or n != manifest["rows"][table.name]:
                         raise ValueError(f"archive {archive}: tables/{table.name}.jsonl does not match its checksum")
-                if engine.dialect.name == "postgresql":  # sequences past the restored ids
-                    for table in _tables():
-                        for col in table.primary_key.columns:
-                            if col.autoincrement is True:
-                                conn.execute(text(
-                                    f"SELECT setval(pg_get_serial_sequence('{table.name}', '{col.name}'), "
-                                    f"COALESCE((SELECT MAX({col.name}) FROM {table.name}), 0) + 1, false)"))
             if snapshot_path is not None:
                 target = Path(snapshot_path)
                 target.unlink(missing_ok=True)
@@ -193,6 +205,18 @@ def restore(archive: str | Path, db_url: str, snapshot_path: str | Path | None =
                     with tar.extractfile("index.faiss") as src, open(target.with_name(target.name + ".partial"), "wb") as dst:
                         shutil.copyfileobj(src, dst)
                     target.with_name(target.name + ".partial").replace(target)
+        migrate(engine)  # the restored rows up to this code's schema, as a live store's would be
+        if engine.dialect.name == "postgresql":  # sequences past the restored ids
+            from sgalign_server.store import token_models  # noqa: F401 - registers api_tokens on Base
+            from sgalign_server.store.models import Base
+
+            with engine.begin() as conn:
+                for table in Base.metadata.sorted_tables:
+                    for col in table.primary_key.columns:
+                        if col.autoincrement is True:
+                            conn.execute(text(
+                                f"SELECT setval(pg_get_serial_sequence('{table.name}', '{col.name}'), "
+                                f"COALESCE((SELECT MAX({col.name}) FROM {table.name}), 0) + 1, false)"))
     finally:
-        store.close()
+        engine.dispose()
     return info

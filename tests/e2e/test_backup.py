@@ -79,6 +79,53 @@ def test_backup_restore_postgres_and_across_backends(tmp_path, baseline_encoder,
         _restore_and_compare(tmp_path / "to-pg", baseline_encoder, archive, ids, expected, target_db=url)
 
 
+def test_a_backup_of_an_older_schema_restores_into_this_server(tmp_path, baseline_encoder, postgres_url) -> None:
+    """A store left at schema 0002 (before the merge records) by an older server, backed up by that
+    schema: restored here, its rows are migrated to the head and the server answers as before; a
+    target store created at the head (empty) is brought down to the archive's revision first."""
+    from sgalign_server.store.db import make_engine, migrate
+    from sgalign_server.store.repository import Store
+    from sgalign_server.store.testing import temporary_postgres_database
+
+    settings = sqlite_settings(tmp_path / "src")
+    with running_server(settings, baseline_encoder) as r:
+        ids = _fill(r.client)
+        expected = _state(r.client, ids)
+    engine = make_engine(settings.db_url, create=False)
+    migrate(engine, "0002", down=True)
+    engine.dispose()
+    archive = tmp_path / "old.tar.gz"
+    assert server_main(["backup", "--data-dir", str(settings.data_dir), "--out", str(archive)]) == 0
+    info = read_manifest(archive)
+    assert info.revision == "0002" and "merge_records" not in info.rows and info.rows["fragments"] == 3
+    (tmp_path / "to-sqlite" / "restored").mkdir(parents=True)
+    Store.open(Store.sqlite_url(tmp_path / "to-sqlite" / "restored")).close()  # an empty store at the head
+    _restore_and_compare(tmp_path / "to-sqlite", baseline_encoder, archive, ids, expected)
+    with temporary_postgres_database(prefix="sgalign_restore_old") as url:
+        _restore_and_compare(tmp_path / "to-pg", baseline_encoder, archive, ids, expected, target_db=url)
+
+
+def test_an_archive_of_an_unknown_schema_is_refused(tmp_path, baseline_encoder) -> None:
+    import io
+    import json
+
+    archive, _, _ = _backup_running(tmp_path, baseline_encoder)
+    newer = tmp_path / "newer.tar.gz"
+    with tarfile.open(archive) as src, tarfile.open(newer, "w:gz") as dst:
+        for member in src.getmembers():
+            data = src.extractfile(member).read()
+            if member.name == "manifest.json":
+                data = json.dumps({**json.loads(data), "revision": "9999"}).encode()
+            member.size = len(data)
+            dst.addfile(member, io.BytesIO(data))
+    from sgalign_server.backup import restore
+
+    target = tmp_path / "r" / "sgalign.db"
+    with pytest.raises(ValueError, match="'9999' is not one this server knows"):
+        restore(newer, f"sqlite:///{target}", tmp_path / "r" / "index.faiss")
+    assert not target.exists()  # refused before anything was created
+
+
 def test_corrupted_archive_is_refused(tmp_path, baseline_encoder) -> None:
     archive, _, _ = _backup_running(tmp_path, baseline_encoder)
     bad = tmp_path / "bad.tar.gz"

@@ -94,22 +94,45 @@ def take_seq_lock(conn: Connection) -> None:
         conn.execute(text("SELECT pg_advisory_xact_lock(:k)"), {"k": SEQ_LOCK_KEY})
 
 
-def migrate(engine: Engine, revision: str = "head") -> None:
-    """Upgrade the schema to ``revision`` with Alembic, configured in code (no alembic.ini)."""
-    from alembic import command
+def _alembic_config():  # noqa: ANN202 - an alembic.config.Config
     from alembic.config import Config
 
     cfg = Config()
     cfg.set_main_option("script_location", str(MIGRATIONS_DIR))
+    return cfg
+
+
+def migrate(engine: Engine, revision: str = "head", *, down: bool = False) -> None:
+    """Upgrade the schema to ``revision`` with Alembic, configured in code (no alembic.ini);
+    ``down``: downgrade to it instead (backup.restore, into an empty store only)."""
+    from alembic import command
+
+    cfg = _alembic_config()
     with write_connection(engine) as conn:
         if conn.dialect.name == "postgresql":
             conn.execute(text("SELECT pg_advisory_lock(:k)"), {"k": MIGRATE_LOCK_KEY})
             conn.commit()
         try:
             cfg.attributes["connection"] = conn
-            command.upgrade(cfg, revision)
+            (command.downgrade if down else command.upgrade)(cfg, revision)
             conn.commit()
         finally:
             if conn.dialect.name == "postgresql":
                 conn.execute(text("SELECT pg_advisory_unlock(:k)"), {"k": MIGRATE_LOCK_KEY})
                 conn.commit()
+
+
+def schema_revisions() -> list[str]:
+    """Every schema revision this code knows, oldest first (the last one is the head)."""
+    from alembic.script import ScriptDirectory
+
+    return [r.revision for r in reversed(list(ScriptDirectory.from_config(_alembic_config()).walk_revisions()))]
+
+
+def current_revision(conn: Connection) -> str:
+    """The schema revision of the database behind ``conn``; "" when it has none (a new database)."""
+    from sqlalchemy import inspect
+
+    if not inspect(conn).has_table("alembic_version"):
+        return ""
+    return str(conn.execute(text("SELECT version_num FROM alembic_version")).scalar() or "")
