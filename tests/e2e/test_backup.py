@@ -3,11 +3,13 @@ PostgreSQL, across backends too): the restored server answers exactly as the ori
 
 from __future__ import annotations
 
+import io
+import json
 import tarfile
 
 import pytest
 
-from sgalign_server.backup import read_manifest
+from sgalign_server.backup import read_manifest, restore
 from sgalign_server.cli import main as server_main
 
 from map_fixtures import make_fragment, make_room, running_server, sqlite_settings
@@ -105,21 +107,22 @@ def test_a_backup_of_an_older_schema_restores_into_this_server(tmp_path, baselin
         _restore_and_compare(tmp_path / "to-pg", baseline_encoder, archive, ids, expected, target_db=url)
 
 
-def test_an_archive_of_an_unknown_schema_is_refused(tmp_path, baseline_encoder) -> None:
-    import io
-    import json
-
-    archive, _, _ = _backup_running(tmp_path, baseline_encoder)
-    newer = tmp_path / "newer.tar.gz"
-    with tarfile.open(archive) as src, tarfile.open(newer, "w:gz") as dst:
+def _edited(archive, out, name: str, edit):  # noqa: ANN001, ANN202
+    """A copy of ``archive`` at ``out`` with member ``name``'s bytes replaced by ``edit(bytes)``."""
+    with tarfile.open(archive) as src, tarfile.open(out, "w:gz") as dst:
         for member in src.getmembers():
             data = src.extractfile(member).read()
-            if member.name == "manifest.json":
-                data = json.dumps({**json.loads(data), "revision": "9999"}).encode()
+            if member.name == name:
+                data = edit(data)
             member.size = len(data)
             dst.addfile(member, io.BytesIO(data))
-    from sgalign_server.backup import restore
+    return out
 
+
+def test_an_archive_of_an_unknown_schema_is_refused(tmp_path, baseline_encoder) -> None:
+    archive, _, _ = _backup_running(tmp_path, baseline_encoder)
+    newer = _edited(archive, tmp_path / "newer.tar.gz", "manifest.json",
+                    lambda data: json.dumps({**json.loads(data), "revision": "9999"}).encode())
     target = tmp_path / "r" / "sgalign.db"
     with pytest.raises(ValueError, match="'9999' is not one this server knows"):
         restore(newer, f"sqlite:///{target}", tmp_path / "r" / "index.faiss")
@@ -128,18 +131,11 @@ def test_an_archive_of_an_unknown_schema_is_refused(tmp_path, baseline_encoder) 
 
 def test_corrupted_archive_is_refused(tmp_path, baseline_encoder) -> None:
     archive, _, _ = _backup_running(tmp_path, baseline_encoder)
-    bad = tmp_path / "bad.tar.gz"
-    with tarfile.open(archive) as src, tarfile.open(bad, "w:gz") as dst:
-        for member in src.getmembers():
-            data = src.extractfile(member).read()
-            if member.name == "tables/nodes.jsonl":
-                assert b'"a1"' in data
-                data = data.replace(b'"a1"', b'"aX"', 1)
-            member.size = len(data)
-            import io
 
-            dst.addfile(member, io.BytesIO(data))
+    def corrupt(data: bytes) -> bytes:
+        assert b'"a1"' in data
+        return data.replace(b'"a1"', b'"aX"', 1)
+
+    bad = _edited(archive, tmp_path / "bad.tar.gz", "tables/nodes.jsonl", corrupt)
     with pytest.raises(ValueError, match="checksum"):
-        from sgalign_server.backup import restore
-
         restore(bad, f"sqlite:///{tmp_path / 'r' / 'sgalign.db'}", tmp_path / "r" / "index.faiss")
