@@ -8,9 +8,12 @@ spent waiting for a core). Rooms are generated here (no
 real data): 50 rooms of 45 objects, each cut into 4 overlapping windows of 30 objects seen from
 their own random frame; the non-learned baseline encoder by default, or ``--model shipped`` (the
 shipped SGAligner++ and, as the server, its learned merge verdict; ``--merge-verdict evidence``
-for the evidence rules).
+for the evidence rules). ``--layout corridor``: one strip of objects instead (a long corridor or
+a building floor), cut into ``4 x rooms`` windows of 30 objects, each sharing 25 with the next,
+so the whole map is one component whose fragments meet only their neighbours along the strip.
+The unified graph is timed twice at the end: as built, and again with the map unchanged.
 
-    .venv/bin/python benchmarks/bench_merge.py [--rooms 50] [--model baseline|shipped]
+    .venv/bin/python benchmarks/bench_merge.py [--rooms 50] [--layout rooms|corridor] [--model baseline|shipped]
         [--merge-verdict model|evidence] [--json out.json]
 """
 
@@ -45,15 +48,16 @@ def room(seed: int, n: int = 45) -> list[Node]:
     return nodes
 
 
-def fragments(rooms: int, seed: int = 0) -> list[tuple[str, Fragment]]:
+def fragments(rooms: int, seed: int = 0, layout: str = "rooms") -> list[tuple[str, Fragment]]:
     rng = np.random.default_rng(seed)
     out = []
-    for r in range(rooms):
-        nodes = room(seed * 1000 + r)
-        for k in range(4):
+    strips = [room(seed * 1000 + r) for r in range(rooms)] if layout == "rooms" else [room(seed * 1000, 20 * rooms + 25)]
+    per_strip = 4 if layout == "rooms" else 4 * rooms
+    for r, nodes in enumerate(strips):
+        for k in range(per_strip):
             part = nodes[k * 5:k * 5 + 30]  # windows of 30 objects, neighbours share 25
             edges = tuple(Edge(part[i].id, part[i + 1].id, "next to") for i in range(len(part) - 1))
-            frag = Fragment(nodes=tuple(part), edges=edges, map_id="bench", session=f"robot{k}", key=f"r{r}/{k}")
+            frag = Fragment(nodes=tuple(part), edges=edges, map_id="bench", session=f"robot{k % 4}", key=f"r{r}/{k}")
             T = yaw_transform(float(rng.uniform(0, 2 * np.pi)), rng.uniform(-2, 2, 3) * [1, 1, 0])
             out.append((f"r{r}/{k}", transform_fragment(T, frag)))
     order = rng.permutation(len(out))  # robots of different rooms interleave
@@ -63,12 +67,13 @@ def fragments(rooms: int, seed: int = 0) -> list[tuple[str, Fragment]]:
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--rooms", type=int, default=50)
+    ap.add_argument("--layout", default="rooms", choices=("rooms", "corridor"))
     ap.add_argument("--model", default="baseline", choices=("baseline", "shipped"))
     ap.add_argument("--merge-verdict", default="model", choices=("model", "evidence"),
                     help="with --model shipped: its learned merge verdict (as the server) or the evidence rules")
     ap.add_argument("--json")
     args = ap.parse_args()
-    frags = fragments(args.rooms)
+    frags = fragments(args.rooms, layout=args.layout)
     config = MergeConfig()
     if args.model == "shipped":
         from sgalign_server.model.encoder import load_encoder
@@ -91,11 +96,16 @@ def main() -> None:
     t0 = time.perf_counter()
     graph = state.unified_graph()
     fuse_s = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    again = state.unified_graph()
+    again_s = time.perf_counter() - t0
+    assert len(again.nodes) == len(graph.nodes)
     ms = 1000 * np.asarray(lat)
     result = {
         "fragments": len(frags), "nodes": sum(len(f.nodes) for _, f in frags), "fused_nodes": len(graph.nodes),
         "links": len(state.links), "p50_ms": float(np.median(ms)), "p99_ms": float(np.percentile(ms, 99)),
-        "p50_last50_ms": float(np.median(ms[-50:])), "unified_graph_s": fuse_s,
+        "p50_last50_ms": float(np.median(ms[-50:])), "unified_graph_s": fuse_s, "unified_graph_again_s": again_s,
+        "layout": args.layout,
         # CPU time of this process per upload: what the merge costs, whatever else the machine runs
         "cpu_p50_ms": float(np.median(1000 * np.asarray(cpu))), "cpu_p99_ms": float(np.percentile(1000 * np.asarray(cpu), 99)),
         "components": len(state.poses().anchors), "model": args.model,

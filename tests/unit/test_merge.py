@@ -215,6 +215,65 @@ def test_incremental_poses_candidates_and_clusters_equal_a_full_solve_after_ever
     assert len(state.links) >= 2  # the rooms were linked up: the comparison covered real components
 
 
+def _corridor(n_windows: int, seed: int = 0) -> list[Fragment]:
+    """Windows of 10 objects along one 0.6 m-spaced strip, each sharing 7 with the next, each in
+    its own random frame: one component whose fragments meet only their neighbours."""
+    rng = np.random.default_rng(seed)
+    objects = []
+    for i in range(3 * n_windows + 7):
+        size = rng.uniform(0.2, 1.0, 3)
+        centre = np.array([0.6 * i, rng.uniform(0, 3), size[2] / 2])
+        pts = (centre + (rng.random((24, 3)) - 0.5) * size).astype(np.float32)
+        objects.append(Node(id=f"o{i}", points=pts, box=Box(centre, size), label=("chair", "table", "lamp")[i % 3]))
+    out = []
+    for k in range(n_windows):
+        part = tuple(objects[3 * k:3 * k + 10])
+        edges = tuple(Edge(a.id, b.id, "next to") for a, b in zip(part, part[1:]))
+        T = yaw_transform(float(rng.uniform(0, 2 * np.pi)), [*rng.uniform(-2, 2, 2), 0.0])
+        out.append(transform_fragment(T, Fragment(nodes=part, edges=edges, map_id="m", session=f"r{k}")))
+    return out
+
+
+def test_the_pairs_that_cannot_meet_are_skipped_and_the_node_links_stay_the_same(monkeypatch):
+    """node_links() associates every pair of one component whose extents meet; the bound of
+    _may_meet leaves out most pairs of a long map and none that the exact test would keep."""
+    enc = BaselineEncoder()
+    state = MapState()
+    for k, f in enumerate(_corridor(16)):
+        state.add(f"f{k:02d}", f, enc.encode(f))
+    placed = state.poses()
+    assert len(set(placed.components.values())) == 1  # one component: every pair is looked at
+    ordered = sorted(state.fragments, key=lambda n: (state._entries[n].order_key, n))
+    near = state._may_meet(ordered, placed)
+    meets = np.array([[i != j and state._extents_meet(a, b, np.linalg.solve(placed.poses[b], placed.poses[a]))
+                       for j, b in enumerate(ordered)] for i, a in enumerate(ordered)])
+    assert not (meets & ~near).any()  # never leaves out a pair that meets
+    assert np.triu(near, 1).sum() < 0.5 * np.triu(np.ones_like(near), 1).sum()  # most pairs skipped
+    links = state.node_links()
+    state._assoc = {}
+    monkeypatch.setattr(MapState, "_may_meet", lambda self, names, placed: np.ones((len(names),) * 2, dtype=bool))
+    assert state.node_links() == links  # the same links in the same order as the full loop
+
+
+def test_the_unified_graph_is_kept_until_the_map_changes():
+    enc = BaselineEncoder()
+    state = MapState()
+    frags = _corridor(4)
+    for k, f in enumerate(frags[:3]):
+        state.add(f"f{k}", f, enc.encode(f))
+    graph = state.unified_graph()
+    assert state.unified_graph() is graph and state.unified_graph(fuse_geometry=False) is not graph
+    state.add("f3", frags[3], enc.encode(frags[3]))
+    grown = state.unified_graph()
+    assert grown is not graph and len(grown.nodes) > len(graph.nodes)
+    state.remove(["f3"])
+    rebuilt = state.unified_graph()  # the graph of the same three fragments again
+    assert rebuilt is not graph and rebuilt.edges == graph.edges
+    assert [(n.id, n.members, n.label) for n in rebuilt.nodes] == [(n.id, n.members, n.label) for n in graph.nodes]
+    for a, b in zip(rebuilt.nodes, graph.nodes):
+        np.testing.assert_array_equal(a.points, b.points)
+
+
 def test_reachable_recall_links_only_pairs_that_keep_a_common_box_face():
     from sgalign_server.data.scenarios import Scenario
     from sgalign_server.evaluate_merge import reachable_recall

@@ -101,6 +101,7 @@ class MapState:
         self._norm: tuple[np.ndarray, np.ndarray, int, list[str]] | None = None  # candidate scoring cache
         self._assoc: dict[tuple[str, str], tuple[np.ndarray, tuple[Match, ...]]] = {}  # (a, b) -> (T, matches)
         self._cluster_cache: dict[str, tuple[tuple, list]] = {}  # component anchor -> (signature, clusters)
+        self._graphs: dict[bool, UnifiedGraph] = {}  # fuse_geometry -> the graph, until the next write
 
     # -- writes -------------------------------------------------------------------------------
     def add(self, name: str, fragment: Fragment, vectors: np.ndarray, order_key: str | None = None) -> Placement:
@@ -115,6 +116,7 @@ class MapState:
                 new_links.append(link)
         self._entries[name] = entry
         self._touched.add(name)  # only its component (and those its links join) need new poses
+        self._graphs = {}
         placed = self.poses()
         return Placement(name, np.asarray(placed.poses[name]), placed.components[name],
                          placed.in_map_frame(name), tuple(new_links), tuple(checked))
@@ -134,6 +136,7 @@ class MapState:
                 self._links[(link.source, link.reference)] = link
         self._entries[name] = entry
         self._touched.add(name)
+        self._graphs = {}
 
     def _new_entry(self, name: str, fragment: Fragment, vectors: np.ndarray, order_key: str | None) -> _Entry:
         if name in self._entries:
@@ -149,7 +152,7 @@ class MapState:
             self._entries.pop(n, None)
         self._links = {k: v for k, v in self._links.items() if not (set(k) & gone)}
         self._assoc = {k: v for k, v in self._assoc.items() if not (set(k) & gone)}
-        self._poses, self._touched, self._norm, self._cluster_cache = None, set(), None, {}
+        self._poses, self._touched, self._norm, self._cluster_cache, self._graphs = None, set(), None, {}, {}
 
     # -- reads --------------------------------------------------------------------------------
     @property
@@ -219,14 +222,46 @@ class MapState:
             out += self._associated(key[0], key[1], np.asarray(v.registration.T), v.verified)
         if self.config.associate_posed_pairs and len(members) > 1:
             ordered = sorted(members, key=lambda n: (self._entries[n].order_key, n))
-            for i, a in enumerate(ordered):
-                for b in ordered[i + 1:]:
-                    if (a, b) in done:
-                        continue
-                    T = np.linalg.solve(np.asarray(placed.poses[b]), np.asarray(placed.poses[a]))
-                    if self._extents_meet(a, b, T):
-                        out += self._associated(a, b, T, ())
+            near = self._may_meet(ordered, placed)
+            for i, j in zip(*np.nonzero(np.triu(near, 1))):  # row by row: the order of the full loop
+                a, b = ordered[i], ordered[j]
+                if (a, b) in done:
+                    continue
+                T = np.linalg.solve(np.asarray(placed.poses[b]), np.asarray(placed.poses[a]))
+                if self._extents_meet(a, b, T):
+                    out += self._associated(a, b, T, ())
         return out
+
+    def _may_meet(self, names: list[str], placed: MapPoses) -> np.ndarray:
+        """bool (F, F): pairs of ``names`` whose extents can meet (:meth:`_extents_meet`), from one
+        bound for all pairs at once, so the exact test runs only on neighbours (a map of F
+        fragments has F^2 / 2 pairs and a big one meets few of them). The bound: ``a``'s outline
+        lies within ``r_a`` (3-D) of its centre ``c_a``, so in ``b``'s frame its floor-plane box lies
+        within ``r_a`` of ``T c_a`` along each axis, and ``b``'s box within ``h_b`` (its half
+        diagonal) of ``c_b``; boxes that meet have ``|T c_a - c_b|_xy <= sqrt(2) r_a + h_b``. A
+        pair beyond that (plus 1 mm for rounding) cannot pass the exact test."""
+        n = len(names)
+        centre, radius, half = np.zeros((n, 3)), np.full(n, -np.inf), np.zeros(n)
+        in_map = np.zeros((n, 3))
+        for k, name in enumerate(names):
+            pts = self._entries[name].outline
+            if not len(pts):
+                continue  # meets nothing
+            lo, hi = pts.min(axis=0), pts.max(axis=0)
+            centre[k] = (lo + hi) / 2
+            radius[k] = float(np.linalg.norm(pts - centre[k], axis=1).max())
+            half[k] = float(np.linalg.norm((hi - lo)[:2])) / 2
+            P = np.asarray(placed.poses[name], dtype=np.float64)
+            in_map[k] = P[:3, :3] @ centre[k] + P[:3, 3]
+        near = np.zeros((n, n), dtype=bool)
+        for k, name in enumerate(names):  # column k: every centre in fragment k's frame
+            if not np.isfinite(radius[k]):
+                continue
+            P = np.asarray(placed.poses[name], dtype=np.float64)
+            local = (in_map - P[:3, 3]) @ P[:3, :3]  # R^T (x - t): the map into k's frame
+            gap = np.linalg.norm(local[:, :2] - centre[k, :2], axis=1)
+            near[:, k] = gap <= np.sqrt(2.0) * radius + half[k] + 1e-3
+        return near & np.isfinite(radius)[:, None]
 
     def _extents_meet(self, a: str, b: str, T: np.ndarray) -> bool:
         pa, pb = self._entries[a].outline, self._entries[b].outline
@@ -272,10 +307,16 @@ class MapState:
         return sorted(out, key=lambda g: g[0])
 
     def unified_graph(self, fuse_geometry: bool = True) -> UnifiedGraph:
-        placed = self.poses()
-        return build_unified_graph({k: e.fragment for k, e in self._entries.items()}, placed.poses,
-                                   placed.components, self.node_links(), voxel=self.config.voxel,
-                                   fuse_geometry=fuse_geometry)
+        """The fused graph (:func:`~sgalign_server.matching.merge.build_unified_graph`), kept until
+        the next write: a map read again and again (robots polling it) is built once."""
+        graph = self._graphs.get(fuse_geometry)
+        if graph is None:
+            placed = self.poses()
+            graph = build_unified_graph({k: e.fragment for k, e in self._entries.items()}, placed.poses,
+                                        placed.components, self.node_links(), voxel=self.config.voxel,
+                                        fuse_geometry=fuse_geometry)
+            self._graphs = {**self._graphs, fuse_geometry: graph}
+        return graph
 
     # -- internals ----------------------------------------------------------------------------
     def _candidates(self, entry: _Entry) -> list[str]:
