@@ -169,6 +169,8 @@ def restore(archive: str | Path, db_url: str, snapshot_path: str | Path | None =
                 if table.name in ("fragments", "changes", "api_tokens") and conn.scalar(
                         select(func.count()).select_from(table)):
                     raise ValueError(f"db: the store at {engine.dialect.name} is not empty; restore needs an empty store")
+        if revision and revision not in known:
+            raise ValueError(f"db: the store's schema revision {revision!r} is not one this server knows ({', '.join(known)})")
         if revision != info.revision:  # an empty schema: brought to the archive's revision
             down = bool(revision) and known.index(revision) > known.index(info.revision)
             migrate(engine, info.revision, down=down)
