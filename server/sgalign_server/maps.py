@@ -124,6 +124,11 @@ class Maps:
         self._pairs = LRU(self.config.cache_pairs)
         self._pair_verify = dataclasses.replace(config.verify, symmetric_score=True)  # the merge's gate
         self._merge_pairs_reusable = _registration_knobs(config.merge.verify) == _registration_knobs(config.verify)
+        # Kept registrations answer the overlap question only when its verdict is the evidence rule
+        # alone (the default); with a learned verdict or the overlay / free-space checks on, every
+        # query verifies afresh.
+        v = config.verify
+        self._pairs_answer = v.verdict is None and v.max_conflict_share >= 1.0 and v.max_unseen_share >= 1.0
         # SQLite has one writer at a time and its busy handler polls with growing sleeps, so
         # writers of this process queue here instead (woken at once, no sleeping past the release).
         self._write_lock = threading.Lock() if getattr(store, "dialect", "") == "sqlite" else contextlib.nullcontext()
@@ -370,8 +375,12 @@ class Maps:
         src = self._load_at(source_id, "source_fragment_id")
         ref = self._load_at(reference_id, "reference_fragment_id")
         score, mutual = self._similarity(src.vectors, ref, min_similarity)
-        check = self._pair(src, ref)
-        overlaps = self._pair_verdict(check, score)
+        if self._pairs_answer:
+            check = self._pair(src, ref)
+            overlaps = self._pair_verdict(check, score)
+        else:
+            check = self._verify(src.fragment, src.vectors, ref)
+            overlaps = check.overlaps
         matches = tuple(Correspondence(m.source, m.reference, m.similarity) for m in mutual)
         return Alignment(src.stored, ref.stored, matches, score, score >= self.config.overlap_threshold and overlaps,
                          check.registration)
@@ -484,7 +493,7 @@ class Maps:
             fid = ref.stored.fragment_id
             above = score >= self.config.overlap_threshold
             check = None
-            if query is not None:  # a stored pair: the merge's verification, or the pair's (kept)
+            if query is not None and self._pairs_answer:  # a stored pair: the merge's verification, or the pair's
                 if fid in known and self._merge_pairs_reusable:
                     check = oriented(known[fid], str(query.stored.fragment_id), candidates=False)
                 else:

@@ -89,6 +89,34 @@ def test_the_merge_child_hands_its_registrations_to_the_overlap_question(tmp_pat
         assert r.client.overlap(b.fragment.fragment_id, map_id="lab") == first
 
 
+def test_with_the_overlay_check_on_every_overlap_query_verifies_afresh(tmp_path, baseline_encoder) -> None:  # noqa: ANN001
+    """Kept registrations answer only the default verdict (the evidence rule): a server whose
+    overlap question also runs the overlay check verifies each query itself."""
+    from sgalign_server.index.faiss_index import FaissIndex
+    from sgalign_server.map_values import MapsConfig, Scope
+    from sgalign_server.maps import Maps
+    from sgalign_server.matching.verify import VerifyConfig
+    from sgalign_server.store.repository import Store
+
+    store = Store.open(Store.sqlite_url(tmp_path))
+    index = FaissIndex.open(store, tmp_path / "index.faiss", baseline_encoder.dim, baseline_encoder.version)
+    maps = Maps(store, index, baseline_encoder, MapsConfig(verify=VerifyConfig(max_conflict_share=0.4)))
+    try:
+        room = make_room(0)
+        a = maps.upload(make_fragment(room, range(0, 18), session="robot1", seed=1, prefix="a"))
+        b = maps.upload(make_fragment(room, range(10, 30), session="robot2", seed=2, prefix="b"))
+        hits = maps._pairs.hits
+        result = maps.score_overlap(str(b.fragment.fragment_id), Scope(map_id="lab"))[0]
+        assert maps._pairs.hits == hits  # not answered from the merge's registration
+        fresh = maps._verify(maps._load(b.fragment.fragment_id).fragment, maps._load(b.fragment.fragment_id).vectors,
+                             maps._load(a.fragment.fragment_id))
+        assert result.fragment.fragment_id == a.fragment.fragment_id and result.overlaps == fresh.overlaps
+        np.testing.assert_array_equal(result.registration.T, fresh.registration.T)
+    finally:
+        maps.close_records()
+        store.close()
+
+
 def test_match_scopes(lab) -> None:  # noqa: ANN001
     a, b, c = (lab.ids[k].fragment.fragment_id for k in "abc")
     only_r2 = lab.client.match(a, map_id="lab", sessions=["robot2"], top_k=5)
