@@ -336,7 +336,8 @@ def test_candidate_matrix_grows_in_place_and_is_rebuilt_after_a_removal():
     state = MapState()
     stored = []
     for i in range(40):  # 40 x 5-40 rows: past the first buffer (256 rows) and one doubling
-        stored.append((f"f{i:02d}", SimpleNamespace(vectors=rng.normal(size=(int(rng.integers(5, 40)), 8)).astype(np.float32))))
+        vectors = rng.normal(size=(int(rng.integers(5, 40)), 8)).astype(np.float32)
+        stored.append((f"f{i:02d}", SimpleNamespace(vectors=vectors, unit=l2_normalise(vectors))))
         if i == 25:
             del stored[3]
             state._norm = None  # what MapState.remove does

@@ -26,7 +26,7 @@ from sgalign_server.matching.box_registration import NodeGeometry, node_geometry
 from sgalign_server.matching.merge import NodeLink, NodeRef, UnifiedGraph, build_unified_graph, cluster_nodes
 from sgalign_server.matching.metrics import alignment_score
 from sgalign_server.matching.poses import MapPoses, PoseConfig, PoseLink, solve_poses
-from sgalign_server.matching.similarity import Match, cosine_similarity, l2_normalise
+from sgalign_server.matching.similarity import Match, l2_normalise
 from sgalign_server.matching.verify import (
     MERGE_VERIFY, AssociationConfig, Verification, VerifyConfig, geometric_assignment, verify_pair,
 )
@@ -77,6 +77,11 @@ class _Entry:
     order_key: str
     labels: tuple[str | None, ...] = ()
     outline: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))  # (K, 3) box corners / centres
+    unit: np.ndarray | None = None  # the rows of ``vectors`` at unit length (l2_normalise), made once
+
+    def __post_init__(self) -> None:
+        if self.unit is None:
+            self.unit = l2_normalise(self.vectors) if self.vectors.ndim == 2 else self.vectors
 
 
 def _outline(fragment: Fragment, geometry: NodeGeometry) -> np.ndarray:
@@ -277,7 +282,7 @@ class MapState:
             matches = cached[1]
         else:
             ea, eb = self._entries[a], self._entries[b]
-            sim = cosine_similarity(ea.vectors, eb.vectors)
+            sim = ea.unit @ eb.unit.T  # cosine_similarity of the two, each side normalised once
             matches = tuple(geometric_assignment(T, ea.geometry, eb.geometry, sim, ea.labels, eb.labels,
                                                  self.config.associate, preferred=verified))
             self._assoc[(a, b)] = (T.copy(), matches)
@@ -324,7 +329,7 @@ class MapState:
         of the two directions, :func:`~sgalign_server.matching.metrics.alignment_score`) at least
         ``candidate_score``, best first, at most ``max_candidates``. All stored fragments are scored
         at once against one matrix of the map's normalised node embeddings."""
-        x = l2_normalise(entry.vectors) if len(entry.vectors) else entry.vectors
+        x = entry.unit if len(entry.vectors) else entry.vectors
         stored = [(name, e) for name, e in self._entries.items() if len(e.vectors)]
         if not len(x) or not stored:
             return []
@@ -361,7 +366,7 @@ class MapState:
             A_buf = np.concatenate([A_buf[:n], np.zeros((grown - n, A_buf.shape[1]), dtype=np.float32)])
             best_buf = np.concatenate([best_buf[:n], np.zeros(grown - n, dtype=np.float32)])
         for _, e in new:
-            y = l2_normalise(e.vectors)
+            y = e.unit
             yy = y @ y.T
             np.fill_diagonal(yy, -np.inf)
             A_buf[n:n + len(y)] = y
@@ -374,7 +379,7 @@ class MapState:
     def _verify(self, name: str, entry: _Entry, other_name: str) -> PairLink:
         other = self._entries[other_name]
         (a, ea), (b, eb) = sorted([(name, entry), (other_name, other)], key=lambda x: (x[1].order_key, x[0]))
-        sim = cosine_similarity(ea.vectors, eb.vectors)
+        sim = ea.unit @ eb.unit.T  # cosine_similarity of the two, each side normalised once
         v = verify_pair(ea.fragment, eb.fragment, sim, self.config.verify, src_embeddings=ea.vectors,
                         ref_embeddings=eb.vectors, src_geometry=ea.geometry, ref_geometry=eb.geometry)
         return PairLink(a, b, v)
