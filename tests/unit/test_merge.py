@@ -244,14 +244,16 @@ def test_the_pairs_that_cannot_meet_are_skipped_and_the_node_links_stay_the_same
     placed = state.poses()
     assert len(set(placed.components.values())) == 1  # one component: every pair is looked at
     ordered = sorted(state.fragments, key=lambda n: (state._entries[n].order_key, n))
-    near = state._may_meet(ordered, placed)
-    meets = np.array([[i != j and state._extents_meet(a, b, np.linalg.solve(placed.poses[b], placed.poses[a]))
-                       for j, b in enumerate(ordered)] for i, a in enumerate(ordered)])
-    assert not (meets & ~near).any()  # never leaves out a pair that meets
-    assert np.triu(near, 1).sum() < 0.5 * np.triu(np.ones_like(near), 1).sum()  # most pairs skipped
+    near = list(state._may_meet(ordered, placed))
+    assert near == sorted(near) and all(i < j for i, j in near)  # row by row, as the full loop
+    meets = {(i, j) for i, a in enumerate(ordered) for j, b in enumerate(ordered)
+             if i < j and state._extents_meet(a, b, np.linalg.solve(placed.poses[b], placed.poses[a]))}
+    assert meets and meets <= set(near)  # never leaves out a pair that meets
+    assert len(near) < 0.5 * len(ordered) * (len(ordered) - 1) / 2  # most pairs skipped
     links = state.node_links()
     state._assoc = {}
-    monkeypatch.setattr(MapState, "_may_meet", lambda self, names, placed: np.ones((len(names),) * 2, dtype=bool))
+    every_pair = lambda self, names, placed: ((i, j) for i in range(len(names)) for j in range(i + 1, len(names)))  # noqa: E731
+    monkeypatch.setattr(MapState, "_may_meet", every_pair)
     assert state.node_links() == links  # the same links in the same order as the full loop
 
 

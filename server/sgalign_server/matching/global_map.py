@@ -16,7 +16,7 @@ fragment anchors it).
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Sequence
+from typing import Iterator, Sequence
 
 import numpy as np
 
@@ -227,8 +227,7 @@ class MapState:
             out += self._associated(key[0], key[1], np.asarray(v.registration.T), v.verified)
         if self.config.associate_posed_pairs and len(members) > 1:
             ordered = sorted(members, key=lambda n: (self._entries[n].order_key, n))
-            near = self._may_meet(ordered, placed)
-            for i, j in zip(*np.nonzero(np.triu(near, 1))):  # row by row: the order of the full loop
+            for i, j in self._may_meet(ordered, placed):  # row by row: the order of the full loop
                 a, b = ordered[i], ordered[j]
                 if (a, b) in done:
                     continue
@@ -237,18 +236,21 @@ class MapState:
                     out += self._associated(a, b, T, ())
         return out
 
-    def _may_meet(self, names: list[str], placed: MapPoses) -> np.ndarray:
-        """bool (F, F): pairs of ``names`` whose extents can meet (:meth:`_extents_meet`), from one
-        bound for all pairs at once, so the exact test runs only on neighbours (a map of F
-        fragments has F^2 / 2 pairs and a big one meets few of them). The bound: ``a``'s outline
-        lies within ``r_a`` (3-D) of its centre ``c_a``, so in ``b``'s frame its floor-plane box lies
-        within ``r_a`` of ``T c_a`` along each axis, and ``b``'s box within ``h_b`` (its half
-        diagonal) of ``c_b``; boxes that meet have ``|T c_a - c_b|_xy <= sqrt(2) r_a + h_b``. A
-        pair beyond that (plus 1 mm for rounding) cannot pass the exact test."""
+    def _may_meet(self, names: list[str], placed: MapPoses) -> Iterator[tuple[int, int]]:
+        """The pairs (i, j), i < j, row by row, of ``names`` whose extents can meet
+        (:meth:`_extents_meet` of ``names[i]`` onto ``names[j]``), from one bound computed for a
+        whole row at once, so the exact test runs only on neighbours (a map of F fragments has
+        F^2 / 2 pairs and a big one meets few of them). The bound: ``a``'s outline lies within
+        ``r_a`` (3-D) of its centre ``c_a``, so in ``b``'s frame its floor-plane box lies within
+        ``r_a`` of ``T c_a`` along each axis, and ``b``'s box within ``h_b`` (its half diagonal) of
+        ``c_b``; boxes that meet have ``|T c_a - c_b|_xy <= sqrt(2) r_a + h_b``. A pair beyond that
+        (plus 1 mm for rounding) cannot pass the exact test."""
         n = len(names)
         centre, radius, half = np.zeros((n, 3)), np.full(n, -np.inf), np.zeros(n)
-        in_map = np.zeros((n, 3))
+        R, t = np.zeros((n, 3, 3)), np.zeros((n, 3))
         for k, name in enumerate(names):
+            P = np.asarray(placed.poses[name], dtype=np.float64)
+            R[k], t[k] = P[:3, :3], P[:3, 3]
             pts = self._entries[name].outline
             if not len(pts):
                 continue  # meets nothing
@@ -256,17 +258,14 @@ class MapState:
             centre[k] = (lo + hi) / 2
             radius[k] = float(np.linalg.norm(pts - centre[k], axis=1).max())
             half[k] = float(np.linalg.norm((hi - lo)[:2])) / 2
-            P = np.asarray(placed.poses[name], dtype=np.float64)
-            in_map[k] = P[:3, :3] @ centre[k] + P[:3, 3]
-        near = np.zeros((n, n), dtype=bool)
-        for k, name in enumerate(names):  # column k: every centre in fragment k's frame
-            if not np.isfinite(radius[k]):
+        for i in range(n - 1):
+            if not np.isfinite(radius[i]):
                 continue
-            P = np.asarray(placed.poses[name], dtype=np.float64)
-            local = (in_map - P[:3, 3]) @ P[:3, :3]  # R^T (x - t): the map into k's frame
-            gap = np.linalg.norm(local[:, :2] - centre[k, :2], axis=1)
-            near[:, k] = gap <= np.sqrt(2.0) * radius + half[k] + 1e-3
-        return near & np.isfinite(radius)[:, None]
+            x = R[i] @ centre[i] + t[i]  # a's centre in the map frame ...
+            local = np.einsum("kji,kj->ki", R[i + 1:], x - t[i + 1:])  # ... in every later b's frame
+            gap = np.linalg.norm(local[:, :2] - centre[i + 1:, :2], axis=1)
+            for j in np.nonzero(gap <= np.sqrt(2.0) * radius[i] + half[i + 1:] + 1e-3)[0]:
+                yield i, i + 1 + int(j)
 
     def _extents_meet(self, a: str, b: str, T: np.ndarray) -> bool:
         pa, pb = self._entries[a].outline, self._entries[b].outline
