@@ -83,8 +83,9 @@ def test_backup_restore_postgres_and_across_backends(tmp_path, baseline_encoder,
 
 def test_a_backup_of_an_older_schema_restores_into_this_server(tmp_path, baseline_encoder, postgres_url) -> None:
     """A store left at schema 0002 (before the merge records) by an older server, backed up by that
-    schema: restored here, its rows are migrated to the head and the server answers as before; a
-    target store created at the head (empty) is brought down to the archive's revision first."""
+    schema: restored here (into a new SQLite store, and into an empty PostgreSQL store a server
+    created at the head, brought down to the archive's revision first), its rows are migrated to
+    the head and the server answers as before."""
     from sgalign_server.store.db import make_engine, migrate
     from sgalign_server.store.repository import Store
     from sgalign_server.store.testing import temporary_postgres_database
@@ -100,10 +101,9 @@ def test_a_backup_of_an_older_schema_restores_into_this_server(tmp_path, baselin
     assert server_main(["backup", "--data-dir", str(settings.data_dir), "--out", str(archive)]) == 0
     info = read_manifest(archive)
     assert info.revision == "0002" and "merge_records" not in info.rows and info.rows["fragments"] == 3
-    (tmp_path / "to-sqlite" / "restored").mkdir(parents=True)
-    Store.open(Store.sqlite_url(tmp_path / "to-sqlite" / "restored")).close()  # an empty store at the head
-    _restore_and_compare(tmp_path / "to-sqlite", baseline_encoder, archive, ids, expected)
+    _restore_and_compare(tmp_path / "to-sqlite", baseline_encoder, archive, ids, expected)  # a new store
     with temporary_postgres_database(prefix="sgalign_restore_old") as url:
+        Store.open(url).close()  # an empty store at the head, brought down to 0002 on PostgreSQL too
         _restore_and_compare(tmp_path / "to-pg", baseline_encoder, archive, ids, expected, target_db=url)
 
 
