@@ -57,7 +57,7 @@ def test_upload_summary_finds_the_overlapping_fragment(server) -> None:
     room, other = make_room(2), make_room(3)
     a = server.client.upload(make_fragment(room, range(0, 20), session="r1", seed=1, prefix="a"))
     server.client.upload(make_fragment(other, range(0, 20), session="r3", seed=3, prefix="c"))
-    b = server.client.upload(make_fragment(room, range(8, 28), session="r2", seed=2, prefix="b"))
+    b = server.client.upload(make_fragment(room, range(8, 28), session="r2", seed=2, prefix="b", key="b"))
     best = b.overlaps[0]
     assert best.fragment_id == a.fragment.fragment_id and best.overlaps
     assert best.mutual_matches >= 10
@@ -66,10 +66,12 @@ def test_upload_summary_finds_the_overlapping_fragment(server) -> None:
     assert best.registration.rmse < 0.05  # the rooms' frames differ by a rigid transform only
     assert 0 < b.overlap_threshold < 1
     # the summary reuses the merge's verification of the pair, oriented from the upload to the
-    # stored fragment (the merge verifies each pair in one direction): AlignFragments agrees
+    # stored fragment (the merge verifies each pair in one direction), and so does AlignFragments
     aligned = server.client.align(b.fragment.fragment_id, a.fragment.fragment_id)
-    np.testing.assert_allclose(np.reshape(best.registration.transform.matrix, (4, 4)),
-                               np.reshape(aligned.registration.transform.matrix, (4, 4)), atol=0.05)
+    np.testing.assert_array_equal(best.registration.transform.matrix, aligned.registration.transform.matrix)
+    # an idempotent re-upload answers with the same summary (from the pairs kept at the upload)
+    again = server.client.upload(make_fragment(room, range(8, 28), session="r2", seed=2, prefix="b", key="b"))
+    assert not again.created and list(again.overlaps) == list(b.overlaps)
 
 
 def test_streamed_upload_of_a_fragment_over_the_unary_limit(tmp_path, baseline_encoder) -> None:
