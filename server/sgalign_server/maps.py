@@ -18,6 +18,7 @@ import hashlib
 import logging
 import os
 import threading
+import time
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Iterable, Iterator, Sequence
 
@@ -195,6 +196,7 @@ class Maps:
             with contextlib.ExitStack() as locked:
                 locked.enter_context(map_lock(self.store, stored.map_id))  # across processes
                 self._follow_other_processes()
+                merge_started = time.perf_counter()
                 if self._merger_elsewhere:  # merge_process.py
                     in_flight = self.merger.submit_add(stored, fragment, vectors, serialized=data)
                     if self.store.dialect != "postgresql":
@@ -212,6 +214,7 @@ class Maps:
                 else:
                     with self._compute:  # taken inside the map lock, never the other way round
                         merged = self.merger.add(stored, fragment, vectors)
+                self._observe("merge", time.perf_counter() - merge_started)
             self._keep_record(merged)
         self._keep_pairs(merged.checked.values())
         with self._compute:  # the merge's verifications of this fragment are reused, not redone
@@ -238,6 +241,16 @@ class Maps:
         if merged.record is not None:
             self.record_writer.put(*merged.record)
 
+    def _observe(self, what: str, value: float | str) -> None:
+        """Report to the server's metrics (service/metrics.py) when it has them: ``"merge"`` with
+        its seconds, ``"pair"`` with where a pair's registration came from."""
+        metrics = getattr(self, "metrics", None)
+        if metrics is not None:
+            if what == "merge":
+                metrics.merge.observe(float(value))
+            else:
+                metrics.pairs.labels(str(value)).inc()
+
     def _keep_pairs(self, links: Iterable[PairLink]) -> None:
         """Keep the merge's verifications of stored fragment pairs (``Merged.checked``) for :meth:`_pair`."""
         if self._merge_pairs_reusable:
@@ -260,6 +273,9 @@ class Maps:
                             src_embeddings=a.vectors, ref_embeddings=b.vectors)
             v = dataclasses.replace(v, candidates=())
             self._pairs.put(key, v)
+            self._observe("pair", "registered")
+        else:
+            self._observe("pair", "kept")
         return v if a is query else oriented(PairLink(str(key[0]), str(key[1]), v), str(key[1]), candidates=False)
 
     def _pair_verdict(self, check: Verification, score: float) -> bool:
@@ -496,6 +512,7 @@ class Maps:
             if query is not None and self._pairs_answer:  # a stored pair: the merge's verification, or the pair's
                 if fid in known and self._merge_pairs_reusable:
                     check = oriented(known[fid], str(query.stored.fragment_id), candidates=False)
+                    self._observe("pair", "merge")
                 else:
                     check = self._pair(query, ref, register=icp and (above or register_below))
             if check is not None:  # judged by this question's thresholds

@@ -164,6 +164,8 @@ def test_metrics_endpoint(tmp_path: Path, baseline_encoder) -> None:  # noqa: AN
         metrics_port = server.security.metrics_port
         with MapClient(f"127.0.0.1:{port}", timeout=10) as c:
             c.upload(make_fragment(make_room(2, n=8), range(8)))
+            second = c.upload(make_fragment(make_room(2, n=8), range(8), session="robot2", seed=5))
+            c.overlap(second.fragment.fragment_id, map_id="lab")  # the merge's registration, kept
             c.list_maps()
             with pytest.raises(grpc.RpcError):
                 c.get_fragment("999")
@@ -172,7 +174,9 @@ def test_metrics_endpoint(tmp_path: Path, baseline_encoder) -> None:  # noqa: AN
         server.stop(grace=0)
     assert 'sgalign_rpc_requests_total{code="OK",method="ListMaps"} 1.0' in text
     assert 'sgalign_rpc_errors_total{code="NOT_FOUND",method="GetFragment"} 1.0' in text
-    assert 'sgalign_rpc_latency_seconds_count{method="UploadFragment"} 1.0' in text
-    assert "sgalign_index_vectors 8.0" in text
-    assert "sgalign_encode_seconds_count 1.0" in text
-    assert "sgalign_merge_seconds_count" in text
+    assert 'sgalign_rpc_latency_seconds_count{method="UploadFragment"} 2.0' in text
+    assert "sgalign_index_vectors 16.0" in text
+    assert "sgalign_encode_seconds_count 2.0" in text
+    assert "sgalign_merge_seconds_count 2.0" in text
+    assert 'sgalign_pair_registrations_total{source="merge"} 1.0' in text  # the second upload's summary
+    assert 'sgalign_pair_registrations_total{source="kept"} 1.0' in text  # ScoreOverlap

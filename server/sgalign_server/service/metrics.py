@@ -7,18 +7,22 @@
 * ``sgalign_rpc_in_flight{method}``
 * ``sgalign_index_vectors``: vectors in the FAISS index (read at scrape time)
 * ``sgalign_encode_seconds``: a histogram of encoder calls (one per uploaded or inline fragment)
-* ``sgalign_merge_seconds``: a histogram of map merges (observed by the merge code through
-  :meth:`ServerMetrics.merge_timer`)
+* ``sgalign_merge_seconds``: a histogram of map merges, one per new upload (the merge of the
+  fragment into its map's state, from when it is handed to the merger until its result is back;
+  observed by ``Maps.upload``)
+* ``sgalign_pair_registrations_total{source}``: stored fragment pairs an overlap question
+  (ScoreOverlap, AlignFragments, an upload's summary) answered, by where their registration came
+  from: ``merge`` (the upload's own merge), ``kept`` (registered before, ``Maps._pairs``) or
+  ``registered`` (made for this question)
 
 A registry per server (not the process-wide default) so tests may run several servers.
 """
 
 from __future__ import annotations
 
-import contextlib
 import logging
 import time
-from typing import Callable, Iterator
+from typing import Callable
 
 import grpc
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, start_http_server
@@ -41,19 +45,13 @@ class ServerMetrics:
         self.encode = Histogram("sgalign_encode_seconds", "Encoder time per fragment", registry=r,
                                 buckets=LATENCY_BUCKETS)
         self.merge = Histogram("sgalign_merge_seconds", "Map merge time", registry=r, buckets=LATENCY_BUCKETS)
+        self.pairs = Counter("sgalign_pair_registrations", "Stored fragment pairs answered, by where their "
+                             "registration came from", ("source",), registry=r)
         self._http = None
 
     def watch_index(self, size: Callable[[], int]) -> None:
         """Report ``size()`` as the index size at every scrape."""
         self.index_vectors.set_function(lambda: float(size()))
-
-    @contextlib.contextmanager
-    def merge_timer(self) -> Iterator[None]:
-        start = time.perf_counter()
-        try:
-            yield
-        finally:
-            self.merge.observe(time.perf_counter() - start)
 
     def finished(self, method: str, code: grpc.StatusCode, seconds: float) -> None:
         self.requests.labels(method, code.name).inc()

@@ -126,7 +126,7 @@ def install(settings, store, maps) -> Installed:  # noqa: ANN001 - Settings, Sto
     metrics = ServerMetrics()
     metrics.watch_index(lambda: len(maps.index))
     maps.encoder = TimedEncoder(maps.encoder, metrics.encode)
-    maps.metrics = metrics  # for the merge code: `with maps.metrics.merge_timer(): ...`
+    maps.metrics = metrics  # merge times and pair registrations (maps.py)
     limits = getattr(settings, "request_limits", None)
     interceptors: list[grpc.ServerInterceptor] = [
         MetricsInterceptor(metrics),
