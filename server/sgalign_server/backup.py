@@ -53,17 +53,18 @@ class BackupInfo:
     created_at: float
 
 
-def _model_table_names() -> set[str]:
+def _model_tables() -> list[Table]:
+    """This code's tables (its models, at the schema head), in foreign-key order."""
     from sgalign_server.store import token_models  # noqa: F401 - registers api_tokens on Base
     from sgalign_server.store.models import Base
 
-    return set(Base.metadata.tables)
+    return list(Base.metadata.sorted_tables)
 
 
 def _tables(conn) -> list[Table]:  # noqa: ANN001 - a Connection
     """Our tables as the database behind ``conn`` has them (reflected: the columns of its schema
     revision, which may be older than this code's models), in foreign-key order."""
-    present = sorted(_model_table_names() & set(inspect(conn).get_table_names()))
+    present = sorted({t.name for t in _model_tables()} & set(inspect(conn).get_table_names()))
     meta = MetaData()
     meta.reflect(bind=conn, only=present)
     return list(meta.sorted_tables)
@@ -209,11 +210,8 @@ def restore(archive: str | Path, db_url: str, snapshot_path: str | Path | None =
                     target.with_name(target.name + ".partial").replace(target)
         migrate(engine)  # the restored rows up to this code's schema, as a live store's would be
         if engine.dialect.name == "postgresql":  # sequences past the restored ids
-            from sgalign_server.store import token_models  # noqa: F401 - registers api_tokens on Base
-            from sgalign_server.store.models import Base
-
             with engine.begin() as conn:
-                for table in Base.metadata.sorted_tables:
+                for table in _model_tables():
                     for col in table.primary_key.columns:
                         if col.autoincrement is True:
                             conn.execute(text(
