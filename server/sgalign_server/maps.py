@@ -130,6 +130,7 @@ class Maps:
         # query verifies afresh.
         v = config.verify
         self._pairs_answer = v.verdict is None and v.max_conflict_share >= 1.0 and v.max_unseen_share >= 1.0
+        self.metrics = None  # the server's (service/metrics.py): merge times, where pair registrations came from
         # SQLite has one writer at a time and its busy handler polls with growing sleeps, so
         # writers of this process queue here instead (woken at once, no sleeping past the release).
         self._write_lock = threading.Lock() if getattr(store, "dialect", "") == "sqlite" else contextlib.nullcontext()
@@ -214,7 +215,8 @@ class Maps:
                 else:
                     with self._compute:  # taken inside the map lock, never the other way round
                         merged = self.merger.add(stored, fragment, vectors)
-                self._observe("merge", time.perf_counter() - merge_started)
+                if self.metrics is not None:
+                    self.metrics.merge.observe(time.perf_counter() - merge_started)
             self._keep_record(merged)
         self._keep_pairs(merged.checked.values())
         with self._compute:  # the merge's verifications of this fragment are reused, not redone
@@ -241,15 +243,10 @@ class Maps:
         if merged.record is not None:
             self.record_writer.put(*merged.record)
 
-    def _observe(self, what: str, value: float | str) -> None:
-        """Report to the server's metrics (service/metrics.py) when it has them: ``"merge"`` with
-        its seconds, ``"pair"`` with where a pair's registration came from."""
-        metrics = getattr(self, "metrics", None)
-        if metrics is not None:
-            if what == "merge":
-                metrics.merge.observe(float(value))
-            else:
-                metrics.pairs.labels(str(value)).inc()
+    def _count_pair(self, source: str) -> None:
+        """A stored pair answered from ``source``: "merge", "kept" or "registered" (the metrics')."""
+        if self.metrics is not None:
+            self.metrics.pairs.labels(source).inc()
 
     def _keep_pairs(self, links: Iterable[PairLink]) -> None:
         """Keep the merge's verifications of stored fragment pairs (``Merged.checked``) for :meth:`_pair`."""
@@ -273,9 +270,9 @@ class Maps:
                             src_embeddings=a.vectors, ref_embeddings=b.vectors)
             v = dataclasses.replace(v, candidates=())
             self._pairs.put(key, v)
-            self._observe("pair", "registered")
+            self._count_pair("registered")
         else:
-            self._observe("pair", "kept")
+            self._count_pair("kept")
         return v if a is query else oriented(PairLink(str(key[0]), str(key[1]), v), str(key[1]), candidates=False)
 
     def _pair_verdict(self, check: Verification, score: float) -> bool:
@@ -512,7 +509,7 @@ class Maps:
             if query is not None and self._pairs_answer:  # a stored pair: the merge's verification, or the pair's
                 if fid in known and self._merge_pairs_reusable:
                     check = oriented(known[fid], str(query.stored.fragment_id), candidates=False)
-                    self._observe("pair", "merge")
+                    self._count_pair("merge")
                 else:
                     check = self._pair(query, ref, register=icp and (above or register_below))
             if check is not None:  # judged by this question's thresholds
