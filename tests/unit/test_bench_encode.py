@@ -45,3 +45,26 @@ def test_rows_time_the_mesh_cache_cold_and_warm_separately():
     assert warm.input_bytes_per_node < cold.input_bytes_per_node  # warm: no mesh samples fed
     assert len(enc.mesh_cache) == 30
     assert cache_label("cold", "warm") == "cold, mesh warm" and cache_label("warm", "-") == "warm"
+
+
+def test_bench_encode_command_records_the_cpu_its_figures_come_from(tmp_path):
+    import json
+    import os
+
+    import torch
+
+    from sgalign_server.cli import main
+    from sgalign_server.model.text_encoder import native_bf16
+
+    before = torch.get_num_threads()
+    try:
+        rc = main(["bench", "encode", "--runs", "1", "--threads", "1", "--modalities", "S",
+                   "--json", str(tmp_path / "encode.json")])
+    finally:
+        torch.set_num_threads(before)
+    assert rc == 0
+    out = json.loads((tmp_path / "encode.json").read_text())
+    assert [r["modalities"] for r in out["rows"]] == ["S"]
+    cpu = out["cpu"]
+    assert torch.backends.cpu.get_cpu_capability() in cpu and f"{os.cpu_count()} CPUs" in cpu
+    assert ("no native bfloat16" in cpu) == (not native_bf16())

@@ -27,11 +27,31 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--points", type=int, default=512, help="encode: points per object (default %(default)s)")
     p.add_argument("--modalities", nargs="+", help="encode: modality sets, e.g. P P+M+S (default: all rows)")
     p.add_argument("--text-precision", choices=("fp32", "bf16"), default=None,
-                   help="encode: text encoder precision (default: $SGALIGN_TEXT_PRECISION or fp32)")
+                   help="encode: text encoder precision (default: $SGALIGN_TEXT_PRECISION, else auto: bf16 "
+                        "where the CPU has native bfloat16, fp32 elsewhere)")
     p.add_argument("--json", type=Path, help="encode: write the rows here")
     p.add_argument("args", nargs="*", help="arguments passed to a benchmarks/ script, after --, e.g. "
                                          "`sgalign-server bench upload -- --uploads 200`")
     p.set_defaults(func=run)
+
+
+def cpu_description() -> str:
+    """The CPU the figures come from: its model name, torch's vector capability (AVX2, AVX512, ...)
+    and whether bfloat16 runs natively (what the text encoder's "auto" precision picks)."""
+    import platform
+
+    import torch
+
+    from sgalign_server.model.text_encoder import native_bf16
+
+    name = platform.processor() or platform.machine()
+    try:
+        with open("/proc/cpuinfo", encoding="utf-8") as f:
+            name = next((line.split(":", 1)[1].strip() for line in f if line.startswith("model name")), name)
+    except OSError:
+        pass
+    return (f"{name}, {torch.backends.cpu.get_cpu_capability()}, "
+            f"{'native' if native_bf16() else 'no native'} bfloat16, {os.cpu_count()} CPUs")
 
 
 def _script(name: str) -> Path:
@@ -57,9 +77,10 @@ def run(args: argparse.Namespace) -> int:
     enc = load_encoder(args.model)
     if args.text_precision:
         enc.text.precision = args.text_precision
+    cpu = cpu_description()
     console = Console()
     console.print(f"encoder {enc.name} {enc.version}: 30-node fragment, {args.points} points per object, "
-                  f"{args.threads} threads, text {enc.text.precision}, median of {args.runs}")
+                  f"{args.threads} threads, text {enc.text.precision}, median of {args.runs}; CPU: {cpu}")
     rows = run_benchmark(enc, tuple(args.modalities or MODALITY_SETS), runs=args.runs, threads=args.threads,
                          points=args.points, progress=lambda r: console.print(
                              f"  {r.modalities:>10} {r.cache}: {r.median_ms:.1f} ms", highlight=False))
@@ -73,6 +94,6 @@ def run(args: argparse.Namespace) -> int:
     if args.json is not None:
         args.json.write_text(json.dumps({"model": {"name": enc.name, "version": enc.version}, "threads": args.threads,
                                          "points": args.points, "runs": args.runs,
-                                         "text_precision": enc.text.precision,
+                                         "text_precision": enc.text.precision, "cpu": cpu,
                                          "rows": [r.__dict__ for r in rows]}, indent=2) + "\n")
     return 0
