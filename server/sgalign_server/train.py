@@ -151,6 +151,31 @@ class PreparedPair:
     anchors: torch.Tensor
     name: str
     scan: str = ""
+    twins: tuple[torch.Tensor, torch.Tensor] | None = None  # (src, ref) mesh groups, :func:`mesh_groups`
+
+
+def mesh_shape_key(vertices: np.ndarray, faces: np.ndarray) -> bytes:
+    """A key equal for two copies of one mesh that differ by a rotation about +z and a translation
+    (twin instances of one catalogue model placed in a room): the faces, and each vertex's distance
+    to the first one and height above it, to the millimetre."""
+    v = np.asarray(vertices, dtype=np.float64)
+    if not len(v):
+        return b""
+    d = v - v[0]
+    inv = np.round(np.stack([np.linalg.norm(d, axis=1), d[:, 2]], axis=1) * 1000).astype(np.int64)
+    return np.asarray(faces, dtype=np.int64).tobytes() + b"|" + inv.tobytes()
+
+
+def mesh_groups(*fragments) -> tuple[torch.Tensor, ...]:  # noqa: ANN002 - Fragments
+    """Per fragment int64 (N,): one group id per distinct mesh shape across all of ``fragments``
+    (:func:`mesh_shape_key`), -1 for nodes without a mesh."""
+    ids: dict[bytes, int] = {}
+    out = []
+    for f in fragments:
+        g = [-1 if n.mesh is None else ids.setdefault(mesh_shape_key(n.mesh.vertices, n.mesh.faces), len(ids))
+             for n in f.nodes]
+        out.append(torch.as_tensor(g, dtype=torch.int64))
+    return tuple(out)
 
 
 def anchor_rows(pair: ScenePair) -> np.ndarray:
@@ -191,8 +216,9 @@ def prepare_pairs(pairs: Sequence[ScenePair], cfg: TrainConfig, table: dict[str,
         a = anchor_rows(p)
         if train and len(a) == 0:
             continue
+        twins = mesh_groups(p.source, p.reference) if not cfg.twin_negatives else None
         out.append(PreparedPair(featurize(p.source, m, table, kp, km), featurize(p.reference, m, table, kp, km),
-                                torch.as_tensor(a), name, p.scan_id))
+                                torch.as_tensor(a), name, p.scan_id, twins))
     return out
 
 
@@ -391,8 +417,9 @@ def train(cfg: TrainConfig, out: Path, *, data_root: Path | None = None, resume:
                     others = [o["joint"][o["mask"].any(1)] for j, (a, b, q) in enumerate(outs)
                               if j != k and q.scan != pp.scan for o in (a, b)]
                     extra = torch.cat(others) if others else None
+                twins = None if pp.twins is None else tuple(t.to(dev) for t in pp.twins)
                 terms = alignment_terms(o_s, o_r, pp.anchors.to(dev), mods, cfg.model.icl_temperature,
-                                        cfg.model.ial_temperature, extra, cross)
+                                        cfg.model.ial_temperature, extra, cross, cfg.cross_pm_fixed, twins)
                 pm = terms.pop("icl_PM", None)
                 if pm is not None:
                     loss = loss + cfg.cross_pm * pm / len(outs)

@@ -362,3 +362,43 @@ def test_pointnet_inference_groups_give_the_training_path_result(chunk_points):
         one_group = net._pooled_inference(x, chunk_points=10**6)
     assert torch.allclose(with_grad, grouped, atol=1e-6)
     assert torch.allclose(grouped, one_group, atol=1e-6)
+
+
+def test_icl_twins_of_the_partner_are_no_negatives():
+    torch.manual_seed(0)
+    src = torch.nn.functional.normalize(torch.randn(3, 16), dim=1)
+    ref = torch.nn.functional.normalize(torch.randn(3, 16), dim=1)
+    ref[2] = ref[1]  # reference nodes 1 and 2: one mesh twice (twin chairs)
+    anchors = torch.tensor([[1, 1]])
+    groups = (torch.tensor([-1, 7, -1]), torch.tensor([-1, 7, 7]))
+    with_twin = icl_loss(src, ref, anchors)
+    masked = icl_loss(src, ref, anchors, src_group=groups[0], ref_group=groups[1])
+    # the same as leaving the twin out of the reference altogether
+    without = icl_loss(src, ref[:2], anchors)
+    assert torch.allclose(masked, without) and float(masked) < float(with_twin)
+    # nodes without a group (-1) are negatives as before
+    ungrouped = (torch.full((3,), -1), torch.full((3,), -1))
+    assert torch.allclose(icl_loss(src, ref, anchors, src_group=ungrouped[0], ref_group=ungrouped[1]), with_twin)
+
+
+def test_cross_modal_term_without_fixed_side_trains_both_and_masks_twins():
+    n, d = 6, 16
+    anchors = torch.stack([torch.arange(n), torch.arange(n)], dim=1)
+    mods = ("P", "M", "S", "T", "R")
+    mask = torch.zeros(n, 5, dtype=torch.bool)
+    mask[:, :2] = True
+    torch.manual_seed(1)
+    sides = []
+    for _ in range(2):
+        p = torch.nn.functional.normalize(torch.randn(n, d), dim=1).requires_grad_()
+        m = torch.nn.functional.normalize(torch.randn(n, d), dim=1).requires_grad_()
+        sides.append((p, m, torch.cat([p[:, None], m[:, None], torch.zeros(n, 3, d)], dim=1)))
+    outs = [_outputs(s[2], mask) for s in sides]
+    terms = alignment_terms(*outs, anchors, mods, 0.1, 1.0, cross=(("P", "M"),), cross_fixed=False)
+    terms["icl_PM"].backward()
+    assert all(float(p.grad.abs().max()) > 0 and float(m.grad.abs().max()) > 0 for p, m, _ in sides)
+    twins = (torch.tensor([0, 0, 1, 2, 3, 4]), torch.tensor([0, 0, 1, 2, 3, 4]))  # nodes 0 and 1: one mesh
+    plain = alignment_terms(*outs, anchors, mods, 0.1, 1.0, cross=(("P", "M"),))
+    masked = alignment_terms(*outs, anchors, mods, 0.1, 1.0, cross=(("P", "M"),), twins=twins)
+    assert float(masked["icl_PM"]) < float(plain["icl_PM"]) and float(masked["icl_M"]) < float(plain["icl_M"])
+    assert torch.allclose(masked["icl_P"], plain["icl_P"]) and torch.allclose(masked["icl_joint"], plain["icl_joint"])

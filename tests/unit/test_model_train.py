@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import json
 
+import numpy as np
 import pytest
 import torch
 
@@ -78,6 +79,12 @@ def test_tiny_run_writes_weights_summary_and_resumes(cache):
     assert s5["train_config"]["cross_pm"] == 0.5
     c = load_checkpoint(cache / "w5.pt")[0].state_dict()
     assert sorted(c) == sorted(a) and not all(torch.equal(a[k], c[k]) for k in a)
+    # both sides learning from it, identical meshes no negatives: it trains, and to other weights
+    free = dataclasses.replace(cross, cross_pm_fixed=False, twin_negatives=False)
+    s6 = train(free, cache / "w6.pt", data_root=cache / "no-data", run_dir=cache / "run6", progress=False, check=False)
+    assert s6["train_config"]["twin_negatives"] is False
+    f = load_checkpoint(cache / "w6.pt")[0].state_dict()
+    assert not all(torch.equal(f[k], c[k]) for k in c)
 
 
 def test_config_files(tmp_path):
@@ -87,3 +94,19 @@ def test_config_files(tmp_path):
     (tmp_path / "bad.json").write_text('{"epoch": 3}')
     with pytest.raises(ValueError, match="epoch"):
         load_train_config(tmp_path / "bad.json")
+
+
+def test_mesh_groups_join_rigid_copies_of_one_mesh_across_both_sides():
+    from sgalign_client.fragment import Fragment, Mesh, Node
+    from sgalign_client.geometry import transform_fragment, yaw_transform
+    from sgalign_server.train import mesh_groups
+
+    box = np.array([[0, 0, 0], [1, 0, 0], [0, 2, 0], [0, 0, 0.5]], dtype=np.float32)
+    tri = np.array([[0, 1, 2], [0, 1, 3], [0, 2, 3], [1, 2, 3]], dtype=np.int32)
+    other = box * np.array([1.0, 1.0, 2.0], dtype=np.float32)
+    moved = (box @ yaw_transform(0.7)[:3, :3].T.astype(np.float32)) + np.float32([3.0, -1.0, 0.0])
+    a = Fragment(nodes=(Node(id="1", mesh=Mesh(box, tri)), Node(id="2", mesh=Mesh(moved, tri)),
+                        Node(id="3", mesh=Mesh(other, tri)), Node(id="4", caption="a lamp")))
+    b = transform_fragment(yaw_transform(-2.0, [5.0, 5.0, 0.0]), a)  # the other side, in its own frame
+    ga, gb = mesh_groups(a, b)
+    assert ga.tolist() == [0, 0, 1, -1] and gb.tolist() == [0, 0, 1, -1]

@@ -78,6 +78,11 @@ class TrainConfig:
     # CAD), both ways: M learns to land where P does (losses.alignment_terms); added outside the
     # uncertainty weighting, which would rescale any fixed weight to about 1 (0 = off; RESULTS section 0)
     cross_pm: float = 0.0
+    cross_pm_fixed: bool = True  # hold the P side of that term fixed (False: both P and M learn from it)
+    # identical meshes (twin instances of one catalogue model, e.g. the chairs around a table) are
+    # negatives of the M ICL and the P <-> M term; False leaves them out, since no M embedding can
+    # tell two identical meshes apart (the pair's own partner stays the target)
+    twin_negatives: bool = True
     threads: int = 1  # torch.set_num_threads: on the shared 2-core machine 2 threads ran 30x slower (spin contention)
     val_every: int = 1  # epochs between validation runs
     synthetic_seed: int = 10_000  # synthetic training scenes come from this seed (+ seed); far from eval seeds

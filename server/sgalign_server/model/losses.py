@@ -18,13 +18,16 @@ from torch.nn import functional as F
 
 def icl_loss(src: torch.Tensor, ref: torch.Tensor, anchors: torch.Tensor, temperature: float = 0.1,
              src_valid: torch.Tensor | None = None, ref_valid: torch.Tensor | None = None,
-             extra: torch.Tensor | None = None) -> torch.Tensor | None:
+             extra: torch.Tensor | None = None, src_group: torch.Tensor | None = None,
+             ref_group: torch.Tensor | None = None) -> torch.Tensor | None:
     """InfoNCE over all other nodes of both graphs, both directions.
 
     Args:
         src (Ns, D), ref (Nr, D): unit embeddings; anchors (A, 2) int64 (src row, ref row).
         src_valid (Ns,), ref_valid (Nr,): bool, nodes that take part (default all).
         extra (E, D): further negatives, e.g. nodes of other scenes in the batch (never partners).
+        src_group (Ns,), ref_group (Nr,): int64 groups of interchangeable nodes (-1: none), e.g.
+            identical meshes: a node of the target's group other than the target is no negative.
     Returns: a scalar, or None when no anchor is valid.
     """
     ns, nr = src.shape[0], ref.shape[0]
@@ -43,6 +46,12 @@ def icl_loss(src: torch.Tensor, ref: torch.Tensor, anchors: torch.Tensor, temper
     logits = allv[q_rows] @ allv.T / temperature  # (2A, Ns+Nr)
     invalid = ~valid[None, :].expand_as(logits).clone()
     invalid[torch.arange(q_rows.shape[0]), q_rows] = True  # never the query itself
+    if src_group is not None and ref_group is not None:
+        group = torch.cat([src_group, ref_group])  # (Ns+Nr,)
+        g = group[targets][:, None]  # (2A, 1) the partner's group
+        twin = (group[None, :] == g) & (g >= 0)
+        twin[torch.arange(q_rows.shape[0]), targets] = False  # the partner stays the target
+        invalid |= twin
     logits = logits.masked_fill(invalid, float("-inf"))
     if extra is not None and extra.shape[0]:
         logits = torch.cat([logits, allv[q_rows] @ extra.T / temperature], dim=1)  # (2A, Ns+Nr+E)
@@ -82,7 +91,8 @@ class UncertaintyWeighting(nn.Module):
 
 def alignment_terms(out_src: dict, out_ref: dict, anchors: torch.Tensor, modalities: tuple[str, ...],
                     icl_t: float, ial_t: float, extra_joint: torch.Tensor | None = None,
-                    cross: tuple[tuple[str, str], ...] = ()) -> dict[str, torch.Tensor | None]:
+                    cross: tuple[tuple[str, str], ...] = (), cross_fixed: bool = True,
+                    twins: tuple[torch.Tensor, torch.Tensor] | None = None) -> dict[str, torch.Tensor | None]:
     """The loss terms of one pair from two model outputs ({'joint', 'phis', 'mask'}); ``extra_joint``
     (E, D) are joint embeddings of other scenes, extra negatives of the joint ICL.
 
@@ -91,7 +101,10 @@ def alignment_terms(out_src: dict, out_ref: dict, anchors: torch.Tensor, modalit
     vs ref a, averaged), with the modality-a embeddings held fixed (no gradient): modality b learns
     to land where a lands, and a is not pulled towards b. For ("P", "M") (scan to CAD) that matters:
     identical chairs share one CAD mesh but not one scan, and what tells their scans apart must
-    stay in the P embedding."""
+    stay in the P embedding. Without ``cross_fixed`` both modalities learn from the term.
+
+    ``twins``: (src, ref) int64 (N,) mesh groups (-1: none; :func:`icl_loss`'s groups): identical
+    meshes are then no negatives of each other in the M ICL and the ``cross`` terms."""
     terms: dict[str, torch.Tensor | None] = {
         "icl_joint": icl_loss(out_src["joint"], out_ref["joint"], anchors, icl_t,
                               out_src["mask"].any(1), out_ref["mask"].any(1), extra_joint),
@@ -99,13 +112,19 @@ def alignment_terms(out_src: dict, out_ref: dict, anchors: torch.Tensor, modalit
     for k, m in enumerate(modalities):
         sv, rv = out_src["mask"][:, k], out_ref["mask"][:, k]
         ps, pr = out_src["phis"][:, k], out_ref["phis"][:, k]
-        terms[f"icl_{m}"] = icl_loss(ps, pr, anchors, icl_t, sv, rv)
+        groups = twins if twins is not None and m == "M" else (None, None)
+        terms[f"icl_{m}"] = icl_loss(ps, pr, anchors, icl_t, sv, rv, None, *groups)
         terms[f"ial_{m}"] = ial_loss(ps, pr, out_src["joint"], out_ref["joint"], anchors, sv, rv, ial_t)
     for a, b in cross:
         ka, kb = modalities.index(a), modalities.index(b)
-        fixed_s, fixed_r = out_src["phis"][:, ka].detach(), out_ref["phis"][:, ka].detach()
-        parts = [icl_loss(fixed_s, out_ref["phis"][:, kb], anchors, icl_t, out_src["mask"][:, ka], out_ref["mask"][:, kb]),
-                 icl_loss(out_src["phis"][:, kb], fixed_r, anchors, icl_t, out_src["mask"][:, kb], out_ref["mask"][:, ka])]
+        fixed_s, fixed_r = out_src["phis"][:, ka], out_ref["phis"][:, ka]
+        if cross_fixed:
+            fixed_s, fixed_r = fixed_s.detach(), fixed_r.detach()
+        groups = twins if twins is not None else (None, None)
+        parts = [icl_loss(fixed_s, out_ref["phis"][:, kb], anchors, icl_t, out_src["mask"][:, ka], out_ref["mask"][:, kb],
+                          None, *groups),
+                 icl_loss(out_src["phis"][:, kb], fixed_r, anchors, icl_t, out_src["mask"][:, kb], out_ref["mask"][:, ka],
+                          None, *groups)]
         parts = [t for t in parts if t is not None]
         terms[f"icl_{a}{b}"] = torch.stack(parts).mean() if parts else None
     return terms
