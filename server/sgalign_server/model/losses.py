@@ -117,13 +117,13 @@ def alignment_terms(out_src: dict, out_ref: dict, anchors: torch.Tensor, modalit
         terms[f"ial_{m}"] = ial_loss(ps, pr, out_src["joint"], out_ref["joint"], anchors, sv, rv, ial_t)
     for a, b in cross:
         ka, kb = modalities.index(a), modalities.index(b)
-        fixed_s, fixed_r = out_src["phis"][:, ka], out_ref["phis"][:, ka]
+        a_src, a_ref = out_src["phis"][:, ka], out_ref["phis"][:, ka]
         if cross_fixed:
-            fixed_s, fixed_r = fixed_s.detach(), fixed_r.detach()
+            a_src, a_ref = a_src.detach(), a_ref.detach()
         groups = twins if twins is not None else (None, None)
-        parts = [icl_loss(fixed_s, out_ref["phis"][:, kb], anchors, icl_t, out_src["mask"][:, ka], out_ref["mask"][:, kb],
+        parts = [icl_loss(a_src, out_ref["phis"][:, kb], anchors, icl_t, out_src["mask"][:, ka], out_ref["mask"][:, kb],
                           None, *groups),
-                 icl_loss(out_src["phis"][:, kb], fixed_r, anchors, icl_t, out_src["mask"][:, kb], out_ref["mask"][:, ka],
+                 icl_loss(out_src["phis"][:, kb], a_ref, anchors, icl_t, out_src["mask"][:, kb], out_ref["mask"][:, ka],
                           None, *groups)]
         parts = [t for t in parts if t is not None]
         terms[f"icl_{a}{b}"] = torch.stack(parts).mean() if parts else None
