@@ -233,8 +233,9 @@ def test_cross_modal_term_is_low_when_m_lands_on_p():
     assert none["icl_PM"] is None
 
 
-def test_cross_modal_term_moves_m_towards_p_and_leaves_p_alone():
-    n, d = 6, 16
+def _pm_sides(n: int = 6, d: int = 16):
+    """Two sides of ``n`` anchored nodes with only P and M: (anchors, modalities, mask, sides), each
+    side (P (n, d), M (n, d), phis (n, 5, d)) with P and M leaves that take gradients."""
     anchors = torch.stack([torch.arange(n), torch.arange(n)], dim=1)
     mods = ("P", "M", "S", "T", "R")
     mask = torch.zeros(n, 5, dtype=torch.bool)
@@ -244,6 +245,11 @@ def test_cross_modal_term_moves_m_towards_p_and_leaves_p_alone():
         p = torch.nn.functional.normalize(torch.randn(n, d), dim=1).requires_grad_()
         m = torch.nn.functional.normalize(torch.randn(n, d), dim=1).requires_grad_()
         sides.append((p, m, torch.cat([p[:, None], m[:, None], torch.zeros(n, 3, d)], dim=1)))
+    return anchors, mods, mask, sides
+
+
+def test_cross_modal_term_moves_m_towards_p_and_leaves_p_alone():
+    anchors, mods, mask, sides = _pm_sides()
     terms = alignment_terms(_outputs(sides[0][2], mask), _outputs(sides[1][2], mask), anchors, mods, 0.1, 1.0,
                             cross=(("P", "M"),))
     terms["icl_PM"].backward()
@@ -382,17 +388,8 @@ def test_icl_twins_of_the_partner_are_no_negatives():
 
 
 def test_cross_modal_term_without_fixed_side_trains_both_and_masks_twins():
-    n, d = 6, 16
-    anchors = torch.stack([torch.arange(n), torch.arange(n)], dim=1)
-    mods = ("P", "M", "S", "T", "R")
-    mask = torch.zeros(n, 5, dtype=torch.bool)
-    mask[:, :2] = True
     torch.manual_seed(1)
-    sides = []
-    for _ in range(2):
-        p = torch.nn.functional.normalize(torch.randn(n, d), dim=1).requires_grad_()
-        m = torch.nn.functional.normalize(torch.randn(n, d), dim=1).requires_grad_()
-        sides.append((p, m, torch.cat([p[:, None], m[:, None], torch.zeros(n, 3, d)], dim=1)))
+    anchors, mods, mask, sides = _pm_sides()
     outs = [_outputs(s[2], mask) for s in sides]
     terms = alignment_terms(*outs, anchors, mods, 0.1, 1.0, cross=(("P", "M"),), cross_fixed=False)
     terms["icl_PM"].backward()
