@@ -107,6 +107,25 @@ def test_checkpoint_round_trip_and_version(tmp_path, text):
     assert save_checkpoint(tmp_path / "w2.pt", build_model(SMALL), SMALL) != digest
 
 
+def test_point_yaw_turns_round_trip_and_leave_earlier_versions_alone(tmp_path, text):
+    assert "point_yaw_turns" not in SMALL.to_dict()  # at 1, as every earlier checkpoint: its hash is its own
+    cfg = dataclasses.replace(SMALL, point_yaw_turns=2)
+    assert cfg.to_dict()["point_yaw_turns"] == 2 and ModelConfig.from_dict(cfg.to_dict()) == cfg
+    torch.manual_seed(1)
+    model = build_model(cfg)
+    path = tmp_path / "turns.pt"
+    digest = save_checkpoint(path, model, cfg)
+    _, loaded_cfg, _, digest2 = load_checkpoint(path)
+    assert loaded_cfg.point_yaw_turns == 2 and digest2 == digest
+    assert digest != save_checkpoint(tmp_path / "one.pt", model, SMALL)  # same weights, other network
+    enc = load_encoder(path)
+    f = make_fragment()
+    e = enc.encode(f)
+    for yaw, t in ((0.9, (4.0, -3.0, 0.2)), (3.0, (-10.0, 2.0, -1.0))):
+        moved = enc.encode(transform_fragment(yaw_transform(yaw, t), f))
+        assert (e * moved).sum(axis=1).min() >= 0.99
+
+
 def test_checkpoint_rejects_edits_and_other_formats(tmp_path):
     path = tmp_path / "w.pt"
     save_checkpoint(path, build_model(SMALL), SMALL)

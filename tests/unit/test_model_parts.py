@@ -370,6 +370,41 @@ def test_pointnet_inference_groups_give_the_training_path_result(chunk_points):
     assert torch.allclose(grouped, one_group, atol=1e-6)
 
 
+def _turned(x: torch.Tensor, quarter_turns: int) -> torch.Tensor:
+    """``x`` (B, K, 7) turned about +z by ``quarter_turns`` x 90 degrees (channels 0, 1: x, y)."""
+    out = x.clone()
+    c, s = [(1, 0), (0, 1), (-1, 0), (0, -1)][quarter_turns % 4]
+    out[..., 0], out[..., 1] = c * x[..., 0] - s * x[..., 1], s * x[..., 0] + c * x[..., 1]
+    return out
+
+
+@pytest.mark.parametrize("turns", [2, 4])
+def test_pointnet_yaw_turns_make_it_blind_to_the_canonical_frames_choice(turns):
+    torch.manual_seed(0)
+    net = PointNet((32, 64), yaw_turns=turns).eval()
+    plain = PointNet((32, 64)).eval()
+    plain.load_state_dict(net.state_dict())  # the option adds no weights
+    x, lr = torch.randn(5, 200, 7), torch.randn(5)
+    with torch.inference_mode():
+        base = net(x, lr)
+        blind_to = [2] if turns == 2 else [1, 2, 3]  # quarter turns the features may not see
+        for q in blind_to:
+            assert torch.allclose(net(_turned(x, q), lr), base, atol=1e-5)
+        if turns == 2:  # a quarter turn is not a choice PCA makes between signs: it is seen
+            assert not torch.allclose(net(_turned(x, 1), lr), base, atol=1e-3)
+        # the mean of the plain network's features over the turns, the log radius appended as before
+        expected = torch.stack([plain(_turned(x, q), lr) for q in range(0, 4, 4 // turns)]).mean(0)
+        assert torch.allclose(base, expected, atol=1e-5)
+        assert torch.equal(base[:, -1], lr)
+    with_grad = net(x, lr)  # the training path (autograd on) computes the same features
+    assert torch.allclose(with_grad, base, atol=1e-5)
+
+
+def test_pointnet_yaw_turns_other_than_1_2_4_are_refused():
+    with pytest.raises(ValueError, match="yaw_turns"):
+        PointNet((32, 64), yaw_turns=3)
+
+
 def test_icl_twins_of_the_partner_are_no_negatives():
     torch.manual_seed(0)
     src = torch.nn.functional.normalize(torch.randn(3, 16), dim=1)

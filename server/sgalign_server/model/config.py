@@ -9,6 +9,11 @@ from dataclasses import dataclass, field
 MODALITY_ORDER: tuple[str, ...] = ("P", "M", "S", "T", "R")
 
 
+#: ModelConfig fields added after weights were shipped, with the value every checkpoint without
+#: them implies (ModelConfig.to_dict leaves them out at that value).
+_LATER_FIELDS: dict[str, object] = {"point_yaw_turns": 1}
+
+
 @dataclass(frozen=True)
 class ModelConfig:
     architecture: str = "sgaligner++"  # "sgaligner++" (this method) or "sgaligner" (the baseline)
@@ -22,6 +27,9 @@ class ModelConfig:
     m_points: int = 2048  # points sampled uniformly by area on a mesh (inference)
     fps_presample: int = 8192  # clouds above this are first subsampled (seeded) before FPS
     yaw_canonical: bool = True  # rotate each object to its PCA yaw (yaw invariance by construction)
+    # P and M PointNet features averaged over 1, 2 (+180 deg) or 4 (+-90 deg too) turns of the
+    # canonical frame about +z: blind to the PCA frame's sign (and axis) choice (point_encoder.PointNet)
+    point_yaw_turns: int = 1
     use_color: bool = True  # feed per-point RGB (with a presence flag) to the P PointNet
     # -- S (structure graph) --
     gat_hidden: int = 128  # GAT hidden units (two layers)
@@ -38,7 +46,14 @@ class ModelConfig:
     dropout: float = 0.0  # dropout inside projection heads
 
     def to_dict(self) -> dict:
-        return dataclasses.asdict(self)
+        """The fields as a dict, without those added after checkpoints were shipped while they keep
+        the value those checkpoints imply (:data:`_LATER_FIELDS`): the dict, and so the content
+        hash (the model version stored with every embedding), of an earlier model stays its own."""
+        d = dataclasses.asdict(self)
+        for name, implied in _LATER_FIELDS.items():
+            if d[name] == implied:
+                del d[name]
+        return d
 
     @staticmethod
     def from_dict(d: dict) -> "ModelConfig":

@@ -27,8 +27,8 @@ class SGAlignerPP(nn.Module):
         super().__init__()
         self.cfg = cfg
         d, h = cfg.dim, cfg.head_hidden
-        self.point_p = PointNet(cfg.point_widths)
-        self.point_m = PointNet(cfg.point_widths)
+        self.point_p = PointNet(cfg.point_widths, yaw_turns=cfg.point_yaw_turns)
+        self.point_m = PointNet(cfg.point_widths, yaw_turns=cfg.point_yaw_turns)
         self.structure = StructureGAT(node_feature_dim(cfg.knn, cfg.relation_buckets), edge_feature_dim(cfg.relation_buckets),
                                       cfg.gat_hidden, cfg.gat_heads)
         self.heads = nn.ModuleDict({

@@ -265,13 +265,22 @@ class PointNet(nn.Module):
     Args:
         widths: per-point layer widths, e.g. (64, 128, 256); the output has ``widths[-1] + 1``.
         in_channels: channels per point (default 7: xyz, rgb, colour flag).
+        yaw_turns: 1, 2 or 4. With 2 (4) the pooled features are the mean of those of the
+            canonical points and of the same points turned by 180 degrees (and by +-90 degrees)
+            about +z: the embedding no longer depends on the direction the canonical frame picked
+            along its principal axis (and on which horizontal axis it took as principal), which
+            PCA cannot fix for (nearly) symmetric objects or a crop that changes the footprint.
+            1 (the default and every earlier checkpoint's) is the canonical points alone.
 
     Shapes:
         points (B, K, C), log_radius (B,) -> (B, widths[-1] + 1).
     """
 
-    def __init__(self, widths: tuple[int, ...] = (64, 128, 256), in_channels: int = POINT_CHANNELS):
+    def __init__(self, widths: tuple[int, ...] = (64, 128, 256), in_channels: int = POINT_CHANNELS,
+                 yaw_turns: int = 1):
         super().__init__()
+        if yaw_turns not in (1, 2, 4):
+            raise ValueError(f"yaw_turns must be 1, 2 or 4, not {yaw_turns}")
         layers: list[nn.Module] = []
         c = in_channels
         for i, w in enumerate(widths):
@@ -283,14 +292,20 @@ class PointNet(nn.Module):
             c = w
         self.mlp = nn.Sequential(*layers)
         self.out_dim = widths[-1] + 1
+        self.yaw_turns = yaw_turns
 
     def forward(self, points: torch.Tensor, log_radius: torch.Tensor) -> torch.Tensor:
         if points.shape[0] == 0:
             return points.new_zeros((0, self.out_dim))
+        b = points.shape[0]
+        if self.yaw_turns > 1:
+            points = turned_copies(points, self.yaw_turns)  # (T * B, K, C)
         if torch.is_grad_enabled():
             pooled = self.mlp(points).amax(dim=1)  # (B, K, W) -> (B, W)
         else:
             pooled = self._pooled_inference(points)
+        if self.yaw_turns > 1:
+            pooled = pooled.view(self.yaw_turns, b, -1).mean(dim=0)
         return torch.cat([pooled, log_radius[:, None]], dim=1)  # (B, W + 1)
 
     def _pooled_inference(self, points: torch.Tensor, chunk_points: int | None = None) -> torch.Tensor:
@@ -315,3 +330,14 @@ class PointNet(nn.Module):
                 h = torch.relu_(h) if isinstance(layer, nn.ReLU) else layer(h)
             torch.amax(torch.matmul(h, wt), dim=1, out=out[s:s + step])
         return out + last.bias
+
+
+def turned_copies(points: torch.Tensor, turns: int) -> torch.Tensor:
+    """(turns * B, K, C): ``points`` (B, K, C), then the same turned about +z by 180 degrees and,
+    with ``turns`` = 4, by +90 and -90 degrees (channels 0 and 1 are x and y; the rest is kept)."""
+    x, y = points[..., 0:1], points[..., 1:2]
+    rest = points[..., 2:]
+    copies = [points, torch.cat([-x, -y, rest], dim=-1)]
+    if turns == 4:
+        copies += [torch.cat([-y, x, rest], dim=-1), torch.cat([y, -x, rest], dim=-1)]
+    return torch.cat(copies, dim=0)
