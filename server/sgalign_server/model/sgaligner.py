@@ -41,7 +41,7 @@ class SGAlignerBaseline(nn.Module):
         self.cfg = cfg
         self.unit = cfg.dim // len(BASELINE_MODALITIES)
         h, u = cfg.head_hidden, self.unit
-        self.point = PointNet(cfg.point_widths)
+        self.point = PointNet(cfg.point_widths, yaw_turns=cfg.point_yaw_turns)
         self.gat_in = nn.Linear(3, cfg.gat_hidden)
         self.gat1 = GATConv(cfg.gat_hidden, cfg.gat_hidden, heads=cfg.gat_heads, concat=False)
         self.gat2 = GATConv(cfg.gat_hidden, cfg.gat_hidden, heads=cfg.gat_heads, concat=False)
