@@ -19,21 +19,18 @@ import numpy as np
 
 from sgalign_server.evaluate import EvalOptions, load_matcher, load_pair_set
 from sgalign_server.matching import metrics
-from sgalign_server.model.point_encoder import farthest_point_sample
+from sgalign_server.model.point_encoder import canonical_axes, farthest_point_sample
 
 GROUPS = ((0.0, 5.0), (5.0, 45.0), (45.0, 135.0), (135.0, 180.1))
 
 
 def canonical_yaw(points: np.ndarray, k: int = 512) -> float:
-    """The yaw (radians) of the principal horizontal axis the encoder's canonicalisation picks
-    for ``points`` after sampling them to ``k`` as the encoder does."""
+    """The yaw (radians) of the axis the encoder's canonicalisation (:func:`canonical_axes`) turns
+    onto +x for ``points`` after sampling them to ``k`` as the encoder does."""
     if len(points) > k:
         points = points[farthest_point_sample(points, k)]
-    xy = points[:, :2].astype(np.float64) - points[:, :2].mean(axis=0)
-    _, vectors = np.linalg.eigh(xy.T @ xy / len(xy))
-    axis = vectors[:, 1]
-    if ((xy @ axis) ** 3).sum() < 0:
-        axis = -axis
+    p = points.astype(np.float64)
+    axis = canonical_axes((p - p.mean(axis=0))[None])[0]
     return float(np.arctan2(axis[1], axis[0]))
 
 

@@ -220,12 +220,7 @@ def canonicalize_batch(points: np.ndarray, yaw_canonical: bool = True) -> tuple[
         p -= (np.einsum("bki->bi", p) / p.shape[1])[:, None, :]
     if yaw_canonical and p.shape[1] >= 2:
         x, y = p[..., 0], p[..., 1]
-        xy = p[..., :2]
-        cov = np.matmul(xy.transpose(0, 2, 1), xy) / p.shape[1]
-        _, evecs = np.linalg.eigh(cov)
-        axis = evecs[:, :, 1]  # (B, 2) principal horizontal direction
-        proj = np.matmul(xy, axis[:, :, None])[..., 0]
-        axis = np.where(((proj * proj * proj).sum(axis=1) < 0)[:, None], -axis, axis)
+        axis = canonical_axes(p)
         c, s = axis[:, 0:1], axis[:, 1:2]
         rx, ry = c * x + s * y, -s * x + c * y
         p[..., 0], p[..., 1] = rx, ry
@@ -233,6 +228,18 @@ def canonicalize_batch(points: np.ndarray, yaw_canonical: bool = True) -> tuple[
     scale = np.where(r > 1e-9, r, 1.0)
     p /= scale[:, None, None]
     return p.astype(np.float32), np.log(np.maximum(r, 1e-4))
+
+
+def canonical_axes(centred: np.ndarray) -> np.ndarray:
+    """float64 (B, 2): the unit horizontal direction each of B centred objects (float64 (B, K, 3),
+    K >= 2) is turned onto +x by :func:`canonicalize_batch`: the principal axis of its xy
+    covariance, pointing where the third moment along it is positive."""
+    xy = centred[..., :2]
+    cov = np.matmul(xy.transpose(0, 2, 1), xy) / centred.shape[1]
+    _, evecs = np.linalg.eigh(cov)
+    axis = evecs[:, :, 1]  # (B, 2) principal horizontal direction
+    proj = np.matmul(xy, axis[:, :, None])[..., 0]
+    return np.where(((proj * proj * proj).sum(axis=1) < 0)[:, None], -axis, axis)
 
 
 def point_features_batch(points: np.ndarray, colors: np.ndarray | None, yaw_canonical: bool = True
