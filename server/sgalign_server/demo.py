@@ -87,9 +87,12 @@ def run(out: Path, seed: int, model: str) -> int:
                 t = time.perf_counter()
                 reply = client.upload(frag, map_id="lab")
                 ids[frag.key] = reply.fragment.fragment_id
+                # The verdict (verified geometry), not the alignment score alone, says what overlaps:
+                # look-alike furniture can give an unrelated fragment the higher score.
+                hits = [f"{r.session}/{r.fragment_id} (score {r.alignment_score:.2f})" for r in reply.overlaps if r.overlaps]
                 best = max(reply.overlaps, key=lambda r: r.alignment_score, default=None)
-                summary = (f"best overlap {best.session}/{best.fragment_id} score {best.alignment_score:.2f}"
-                           f" -> {'overlaps' if best.overlaps else 'no overlap'}") if best else "first fragment of the map"
+                summary = ("first fragment of the map" if best is None else f"overlaps {', '.join(hits)}" if hits
+                           else f"no overlap (highest score {best.session}/{best.fragment_id}, {best.alignment_score:.2f})")
                 print(f"upload {frag.session:8s} {len(frag.nodes):3d} nodes in {1000 * (time.perf_counter() - t):6.1f} ms; {summary}")
 
             # Overlap: robot2's fragment against the stored map.
