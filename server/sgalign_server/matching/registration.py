@@ -258,7 +258,7 @@ def icp_refine(
     if len(p) > config.icp_max_points:
         idx = np.random.default_rng(config.seed).choice(len(p), config.icp_max_points, replace=False)
         p = p[np.sort(idx)]
-    tree = cKDTree(q)
+    tree = cKDTree(q, balanced_tree=False)  # sliding-midpoint splits: a faster build, the same nearest neighbours
     current = np.asarray(T, dtype=np.float64).copy()
     for max_distance in (config.icp_max_distance,) if distances is None else distances:
         for _ in range(config.icp_iterations):
