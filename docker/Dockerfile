@@ -1,12 +1,20 @@
 # The sgalign map server. Build from the repository root:
 #   docker build -f docker/Dockerfile -t sgalign-server .
 # The CPU wheel of torch is pinned (an unpinned torch pulls a multi-GB CUDA build).
+# fpsample (farthest point sampling) is published as an sdist only: its wheel is built in a stage
+# with a C++ compiler (keep the version in step with pyproject.toml), the server image stays slim.
+FROM python:3.11-slim AS wheels
+RUN apt-get update && apt-get install -y --no-install-recommends g++ && rm -rf /var/lib/apt/lists/*
+RUN pip wheel --no-cache-dir --no-deps -w /wheels fpsample==1.0.2
+
 FROM python:3.11-slim
 
 ENV PYTHONUNBUFFERED=1 PIP_NO_CACHE_DIR=1 HF_HUB_OFFLINE=1 TRANSFORMERS_OFFLINE=1
 WORKDIR /app
 
 RUN pip install --index-url https://download.pytorch.org/whl/cpu torch==2.13.0
+COPY --from=wheels /wheels /wheels
+RUN pip install /wheels/*.whl && rm -rf /wheels
 COPY pyproject.toml README.md ./
 COPY client ./client
 COPY server ./server

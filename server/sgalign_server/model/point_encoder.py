@@ -31,7 +31,7 @@ def _presample(n: int, presample: int) -> np.ndarray:
     return np.arange(n)
 
 
-try:  # a compiled farthest point sampler (Rust); the numpy loop below is the fallback
+try:  # a compiled farthest point sampler (C++); the numpy loop below is the fallback
     import fpsample as _fpsample
 except ImportError:  # pragma: no cover - installed with the server on the supported platforms
     _fpsample = None
