@@ -58,14 +58,18 @@ class Merged:
     """What :meth:`MapMerger.add` tells an upload: its pose, and the verifications the merge made
     of it against stored fragments (other fragment id -> the :class:`PairLink` as verified, from
     the fragment with the smaller order key, refused ones too, without candidate lists), so the
-    service need not register those pairs again (:func:`oriented` turns one round). Empty when the
-    fragment was merged before (a replayed upload)."""
+    service need not register those pairs again (:func:`oriented` turns one round). For a
+    fragment merged before (a replayed upload): its links, as the map holds them now."""
 
     pose: FragmentPose
     checked: dict[int, PairLink]
     #: With ``defer_records``: the merge record still to write, (fragment id, merge order,
     #: payload) for :meth:`RecordBook.save_payload`; None when it was written (or none is kept).
     record: tuple[int, int, bytes] | None = None
+    #: Candidates the merge did not verify (it had ``MergeConfig.max_links`` links) but placed in
+    #: this fragment's component: other fragment id -> float64 (4, 4) ``T_other_from_this`` from
+    #: the map's poses (:attr:`Placement.posed`; for a replayed upload, as the map stands now).
+    posed: dict[int, np.ndarray] = dataclasses.field(default_factory=dict)
 
 
 def oriented(link: PairLink, source: str, *, candidates: bool = True) -> Verification:
@@ -183,18 +187,24 @@ class MapMerger:
         progress.done()
 
     def _add_locked(self, entry: _MapEntry, stored: "StoredFragment", fragment: Fragment, vectors: np.ndarray,
-                    defer: bool = False) -> tuple[dict[int, PairLink], tuple[int, int, bytes] | None]:
-        """Merge one fragment: (its verifications, :attr:`Merged.checked`; its record when ``defer``)."""
+                    defer: bool = False) -> tuple[dict[int, PairLink], tuple[int, int, bytes] | None,
+                                                  dict[int, np.ndarray]]:
+        """Merge one fragment: (its verifications, :attr:`Merged.checked`; its record when ``defer``;
+        :attr:`Merged.posed`). One merged before (a replayed upload) gives its links instead of
+        its verifications, and its posed candidates, both as the map stands now."""
         name = str(stored.fragment_id)
         if name in entry.stored:
-            return {}, None
+            links = {int(lk.reference if lk.source == name else lk.source):
+                     dataclasses.replace(lk, verification=dataclasses.replace(lk.verification, candidates=()))
+                     for lk in entry.state.links_of(name)}
+            return links, None, {int(k): T for k, T in entry.state.posed_candidates(name).items()}
         placement = entry.state.add(name, fragment, vectors, order_key=stored.content_hash)
         entry.stored[name] = stored
         record = self._record_locked(entry, stored, placement.links, defer)
         # the candidate lists are the bulk of a verification and nobody reads them after the merge
-        return {int(lk.reference if lk.source == name else lk.source):
-                dataclasses.replace(lk, verification=dataclasses.replace(lk.verification, candidates=()))
-                for lk in placement.checked}, record
+        return ({int(lk.reference if lk.source == name else lk.source):
+                 dataclasses.replace(lk, verification=dataclasses.replace(lk.verification, candidates=()))
+                 for lk in placement.checked}, record, {int(k): T for k, T in placement.posed.items()})
 
     def _record_locked(self, entry: _MapEntry, stored: "StoredFragment", links: Sequence[PairLink],
                        defer: bool) -> tuple[int, int, bytes] | None:
@@ -244,8 +254,8 @@ class MapMerger:
         and the verifications made on the way."""
         entry = self._entry(stored.map_id)
         with entry.lock:
-            checked, record = self._add_locked(entry, stored, fragment, vectors, defer=self.defer_records)
-            return Merged(self._pose_locked(entry, str(stored.fragment_id)), checked, record)
+            checked, record, posed = self._add_locked(entry, stored, fragment, vectors, defer=self.defer_records)
+            return Merged(self._pose_locked(entry, str(stored.fragment_id)), checked, record, posed)
 
     def remove(self, fragment_ids: Sequence[int]) -> None:
         """Drop deleted fragments from whichever loaded map holds them (clusters rebuild on read)."""

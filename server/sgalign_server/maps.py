@@ -29,7 +29,7 @@ from sgalign_client.fragment import Fragment, LimitExceeded, ValidationError
 from sgalign_client.geometry import node_centroid
 from sgalign_server.encoding import FragmentEncoder
 from sgalign_server.matching.metrics import AlignmentQuery
-from sgalign_server.matching.verify import Verification, VerifyConfig, evidence_verdict, verify_pair
+from sgalign_server.matching.verify import Verification, VerifyConfig, evidence_verdict, verify_pair, verify_posed
 from sgalign_server.matching.similarity import cosine_similarity, mutual_nearest_neighbours
 from sgalign_server.map_merge import MapMerger, oriented
 from sgalign_server.matching.global_map import PairLink
@@ -220,7 +220,7 @@ class Maps:
             self._keep_record(merged)
         self._keep_pairs(merged.checked.values())
         with self._compute:  # the merge's verifications of this fragment are reused, not redone
-            overlaps = self._summary(loaded, merged.checked, prepared)
+            overlaps = self._summary(loaded, merged.checked, prepared, posed=merged.posed)
         log.info("stored fragment %s (%d nodes) in map %r", stored.fragment_id, len(stored.node_ids), stored.map_id)
         return UploadResult(stored, True, overlaps, merged.pose)
 
@@ -236,7 +236,7 @@ class Maps:
                 merged = self.merger.add(existing, loaded.fragment, loaded.vectors)
             self._keep_record(merged)
         with self._compute:
-            overlaps = self._summary(loaded, merged.checked)
+            overlaps = self._summary(loaded, merged.checked, posed=merged.posed)
         return UploadResult(existing, False, overlaps, merged.pose)
 
     def _keep_record(self, merged) -> None:  # noqa: ANN001 - a map_merge.Merged
@@ -294,14 +294,17 @@ class Maps:
         if watcher is not None:
             watcher.poll()
 
-    def _summary(self, loaded: _Loaded, checked: dict[int, PairLink], prepared: list | None = None) -> tuple[OverlapScore, ...]:
+    def _summary(self, loaded: _Loaded, checked: dict[int, PairLink], prepared: list | None = None,
+                 posed: dict[int, np.ndarray] | None = None) -> tuple[OverlapScore, ...]:
         """The upload's overlap summary of a stored fragment: :meth:`_rank` against its map, reusing
-        the merge's verifications (``checked``: ``Merged.checked``) and the pairs' kept ones;
-        ``prepared``: its candidates, :meth:`_summary_candidates`, if already made."""
+        the merge's verifications (``checked``: ``Merged.checked``), the pairs' kept ones and the
+        transforms the map's poses give (``posed``: ``Merged.posed``); ``prepared``: its
+        candidates, :meth:`_summary_candidates`, if already made."""
         if prepared is None:
             prepared = self._summary_candidates(loaded.stored, loaded.vectors)
         return tuple(self._rank(prepared, loaded.fragment, loaded.vectors, self.config.summary_size,
-                                icp=self.config.summary_icp, known=checked, register_below=False, query=loaded))
+                                icp=self.config.summary_icp, known=checked, register_below=False, query=loaded,
+                                posed=posed))
 
     def _summary_candidates(self, stored: StoredFragment, vectors: np.ndarray) -> list:
         """The first half of the summary (:meth:`_candidates`), which needs nothing of the merge."""
@@ -489,18 +492,21 @@ class Maps:
 
     def _rank(self, scored: list, fragment: Fragment, vectors: np.ndarray, limit: int, icp: bool = True,
               known: dict[int, PairLink] | None = None, register_below: bool = True,
-              query: _Loaded | None = None) -> list[OverlapScore]:
+              query: _Loaded | None = None, posed: dict[int, np.ndarray] | None = None) -> list[OverlapScore]:
         """The second half of an overlap query: order :meth:`_candidates`' list, verify the first
         ``limit``. A stored query (``query``) takes the merge's verification where ``known`` (other
         fragment id -> ``Merged.checked``'s link), else :meth:`_pair` (registered with ICP, or only
-        when kept already without ``icp``); an inline one is verified here. Without
-        ``register_below``, candidates scoring below the overlap threshold are not registered
-        (their verdict is no overlap whatever the geometry says; listed without a transform)."""
-        known = known or {}
+        when kept already without ``icp``), else, where ``posed`` (other fragment id -> the map's
+        ``T_other_from_query``, ``Merged.posed``) has the pair, a check of that transform
+        (:func:`verify_posed`); an inline one is verified here. Without ``register_below``,
+        candidates scoring below the overlap threshold are not registered (their verdict is no
+        overlap whatever the geometry says; listed without a transform)."""
+        known, posed = known or {}, posed or {}
         scored = list(scored)
-        # equal scores (a share of nodes: ties are common): those already verified first
-        scored.sort(key=lambda x: (-x[0], x[2].stored.fragment_id not in known, -len(x[1]),
-                                   x[2].stored.fragment_id))
+        # equal scores (a share of nodes: ties are common): those already verified first, then
+        # those the map has posed
+        scored.sort(key=lambda x: (-x[0], x[2].stored.fragment_id not in known, x[2].stored.fragment_id not in posed,
+                                   -len(x[1]), x[2].stored.fragment_id))
         out = []
         for score, mutual, ref in scored[:limit]:  # registration (the costly part) only for those returned
             fid = ref.stored.fragment_id
@@ -512,6 +518,10 @@ class Maps:
                     self._count_pair("merge")
                 else:
                     check = self._pair(query, ref, register=icp and (above or register_below))
+                if check is None and fid in posed and (above or register_below):
+                    check = verify_posed(query.fragment, ref.fragment, cosine_similarity(query.vectors, ref.vectors),
+                                         posed[fid], self.config.verify)  # its score: the verdict's, below
+                    self._count_pair("posed")
             if check is not None:  # judged by this question's thresholds
                 overlaps = self._pair_verdict(check, score)
             elif above or register_below:

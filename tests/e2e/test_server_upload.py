@@ -74,6 +74,28 @@ def test_upload_summary_finds_the_overlapping_fragment(server) -> None:
     assert not again.created and list(again.overlaps) == list(b.overlaps)
 
 
+def test_summary_answers_from_the_maps_poses_where_the_merge_had_links_enough(server) -> None:
+    """Four scans of one room: the fourth upload's merge stops at two links (MergeConfig.max_links)
+    and the summary checks the third stored scan under the transform the map's poses give."""
+    room = make_room(5)
+    ups = [server.client.upload(make_fragment(room, range(20), session=f"r{k}", seed=10 + k, prefix=f"s{k}", key=f"s{k}"))
+           for k in range(4)]
+    last = ups[-1]
+    assert len(last.overlaps) == 3 and all(o.overlaps for o in last.overlaps)
+    merge = server.server.maps.merger
+    posed = [o for o in last.overlaps if o.fragment_id not in {
+        str(k) for k in merge.add(*server.server.maps._merge_input(int(last.fragment.fragment_id))).checked}]
+    assert len(posed) == 1  # the replay's links are the two the merge made; the third: the map's
+    assert posed[0].registration.inliers == 20 and posed[0].registration.rmse < 0.01
+    # an idempotent re-upload answers with the same summary
+    again = server.client.upload(make_fragment(room, range(20), session="r3", seed=13, prefix="s3", key="s3"))
+    assert not again.created and list(again.overlaps) == list(last.overlaps)
+    # the map's transform agrees with a registration of the pair made now (AlignFragments)
+    aligned = server.client.align(last.fragment.fragment_id, posed[0].fragment_id)
+    np.testing.assert_allclose(posed[0].registration.transform.matrix, aligned.registration.transform.matrix,
+                               atol=1e-3)
+
+
 def test_streamed_upload_of_a_fragment_over_the_unary_limit(tmp_path, baseline_encoder) -> None:
     limit = 256 * 1024
     rng = np.random.default_rng(0)

@@ -9,8 +9,16 @@ Order independence: a new fragment is verified against every stored fragment who
 alignment score (the larger of the two directions) reaches ``candidate_score`` (capped at
 ``max_candidates``, best first), and each pair is always verified in one direction, from the
 fragment with the smaller ``order_key`` (a content-derived key) to the other. So the set of links,
-and with it the clusters, does not depend on the upload order; only the map frame does (the first
-fragment anchors it).
+and with it the clusters, does not depend on the upload order while a fragment has fewer than
+``max_links`` links to make; only the map frame does (the first fragment anchors it).
+
+Links enough: once an upload has made ``max_links`` links (2) it verifies no more candidates. A
+scene revisited many times would otherwise verify ``max_candidates`` pairs per upload (the bulk of
+an upload's CPU) to add loops the pose graph does not need; the candidates left are reported with
+the transform the map's poses give (:attr:`Placement.posed`), which the overlap summary checks
+instead of registering the pair (``verify.verify_posed``). On the merge scenarios (each slab
+overlaps its neighbours only) it changed no figure by more than a few pairs (docs/RESULTS.md,
+section 7, session 16).
 """
 
 from __future__ import annotations
@@ -24,7 +32,6 @@ from sgalign_client.fragment import Box, Fragment
 from sgalign_client.geometry import invert
 from sgalign_server.matching.box_registration import NodeGeometry, node_geometry
 from sgalign_server.matching.merge import NodeLink, NodeRef, UnifiedGraph, build_unified_graph, cluster_nodes
-from sgalign_server.matching.metrics import alignment_score
 from sgalign_server.matching.poses import MapPoses, PoseConfig, PoseLink, solve_poses
 from sgalign_server.matching.similarity import Match, l2_normalise
 from sgalign_server.matching.verify import (
@@ -38,6 +45,7 @@ class MergeConfig:
 
     candidate_score: float = 0.4  # symmetric alignment score a stored fragment needs to be verified
     max_candidates: int = 4  # stored fragments verified per upload (best scores first)
+    max_links: int | None = 2  # stop verifying an upload's candidates once it made this many links (None: all)
     voxel: float = 0.02  # metres, fused point clouds
     verify: VerifyConfig = MERGE_VERIFY  # stricter than the overlap question's (verify.py)
     poses: PoseConfig = field(default_factory=PoseConfig)
@@ -67,6 +75,10 @@ class Placement:
     in_map_frame: bool
     links: tuple[PairLink, ...]
     checked: tuple[PairLink, ...] = ()
+    #: The candidates left unverified once ``MergeConfig.max_links`` links were made, which the
+    #: map's poses put in this fragment's component: other fragment -> float64 (4, 4)
+    #: ``T_other_from_fragment`` from those poses (the overlap summary checks it, verify_posed).
+    posed: dict[str, np.ndarray] = field(default_factory=dict)
 
 
 @dataclass
@@ -113,18 +125,44 @@ class MapState:
         """Add a fragment with its node embeddings float32 (N, D); verify it against the map."""
         entry = self._new_entry(name, fragment, vectors, order_key)
         new_links, checked = [], []
-        for other in self._candidates(entry):
+        candidates = self._candidates(entry)
+        for other in candidates:
             link = self._verify(name, entry, other)
             checked.append(link)
             if link.verification.overlaps:
                 self._links[(link.source, link.reference)] = link
                 new_links.append(link)
+                if self.config.max_links is not None and len(new_links) >= self.config.max_links:
+                    break
         self._entries[name] = entry
         self._touched.add(name)  # only its component (and those its links join) need new poses
         self._graphs = {}
         placed = self.poses()
         return Placement(name, np.asarray(placed.poses[name]), placed.components[name],
-                         placed.in_map_frame(name), tuple(new_links), tuple(checked))
+                         placed.in_map_frame(name), tuple(new_links), tuple(checked),
+                         self._posed(name, candidates[len(checked):], placed))
+
+    def posed_candidates(self, name: str) -> dict[str, np.ndarray]:
+        """For a fragment already added (a replayed upload): what :attr:`Placement.posed` holds,
+        as the map stands now, over its candidates among the other fragments that it has no link
+        with (:meth:`links_of`)."""
+        linked = {lk.reference if lk.source == name else lk.source for lk in self.links_of(name)}
+        others = [o for o in self._candidates(self._entries[name], limit=self.config.max_candidates + 1)
+                  if o != name and o not in linked][: self.config.max_candidates]
+        return self._posed(name, others, self.poses())
+
+    def links_of(self, name: str) -> list[PairLink]:
+        """The links of one fragment (made at its upload or at later ones), in the order they were made."""
+        return [lk for lk in self._links.values() if name in (lk.source, lk.reference)]
+
+    @staticmethod
+    def _posed(name: str, others: Sequence[str], placed: MapPoses) -> dict[str, np.ndarray]:
+        out = {}
+        for other in others:
+            T = relative_pose(placed, name, other)
+            if T is not None:
+                out[other] = T
+        return out
 
     def add_known(self, name: str, fragment: Fragment, vectors: np.ndarray, links: Sequence[PairLink],
                   order_key: str | None = None) -> None:
@@ -323,7 +361,7 @@ class MapState:
         return graph
 
     # -- internals ----------------------------------------------------------------------------
-    def _candidates(self, entry: _Entry) -> list[str]:
+    def _candidates(self, entry: _Entry, limit: int | None = None) -> list[str]:
         """The stored fragments to verify ``entry`` against: symmetric alignment score (the larger
         of the two directions, :func:`~sgalign_server.matching.metrics.alignment_score`) at least
         ``candidate_score``, best first, at most ``max_candidates``. All stored fragments are scored
@@ -345,7 +383,7 @@ class MapState:
         score = np.maximum(np.minimum(1.0, hits_xy / counts), np.minimum(1.0, hits_yx / len(x)))
         scored = sorted((-float(sc), e.order_key, name) for (name, e), sc in zip(stored, score)
                         if sc >= self.config.candidate_score)
-        return [name for _, _, name in scored[: self.config.max_candidates]]
+        return [name for _, _, name in scored[: self.config.max_candidates if limit is None else limit]]
 
     def _stored_matrix(self, stored: list[tuple[str, _Entry]]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(float32 (Ntot, D) normalised node embeddings of ``stored`` stacked, float32 (Ntot,) each

@@ -264,6 +264,42 @@ def verify_pair(source: Fragment, reference: Fragment, sim: np.ndarray, config: 
     return Verification(cands, verified, reg, score, evidence, overlaps, overlay)
 
 
+def verify_posed(source: Fragment, reference: Fragment, sim: np.ndarray, T: np.ndarray,
+                 config: VerifyConfig = VerifyConfig(), *, src_embeddings: np.ndarray | None = None,
+                 ref_embeddings: np.ndarray | None = None, src_geometry: NodeGeometry | None = None,
+                 ref_geometry: NodeGeometry | None = None) -> Verification:
+    """Verify a transform known from elsewhere instead of registering: ``T`` (4, 4) reference-from-
+    source (the map's poses of two fragments it placed in one component, say). The verified
+    matches, the evidence and the verdict are :func:`verify_pair`'s under ``T`` (hand-set rules,
+    checks as ``config`` sets them); the registration carries ``T`` itself, its inliers are the
+    verified matches (``residuals`` and ``rmse`` their face residuals) and its confidence is
+    :func:`~sgalign_server.matching.box_registration.register_boxes`' over the source nodes that
+    have an alike partner. No candidates: no search was made."""
+    sim = np.asarray(sim, dtype=np.float64)
+    T = np.asarray(T, dtype=np.float64)
+    src = src_geometry or node_geometry(source)
+    ref = ref_geometry or node_geometry(reference)
+    score = float("nan") if src_embeddings is None else alignment_score(src_embeddings, ref_embeddings)
+    reg_cfg = config.registration
+    verified = tuple(verified_assignment(T, src, ref, sim, reg_cfg.inlier_threshold, config.min_similarity))
+    if len(verified) < reg_cfg.min_inliers:
+        return Verification((), verified, None, score, 0.0, False)
+    pairs = np.array([[m.source, m.reference] for m in verified], dtype=np.int64)
+    res, _, _ = face_residuals(T[None, :3, :3], T[None, :3, 3], src, ref, pairs, long_slack=False)
+    alike = (sim >= config.min_similarity) & src.placed[:, None] & ref.placed[None, :]
+    k, n_src = len(verified), max(int(alike.any(axis=1).sum()), 1)
+    T_ro = T.copy()
+    inliers, residuals = np.arange(k, dtype=np.int64), np.asarray(res[0], dtype=np.float64).copy()
+    for arr in (T_ro, inliers, residuals):
+        arr.setflags(write=False)
+    reg = Registration(T=T_ro, inliers=inliers, rmse=float(np.sqrt(np.mean(residuals ** 2))), residuals=residuals,
+                       confidence=float(min(k / n_src, 1.0) * (1.0 - 2.0 ** -(k - 2))))
+    distinct = dual_softmax(sim, config.temperature)
+    evidence = float(sum(distinct[m.source, m.reference] for m in verified))
+    v = Verification((), verified, reg, score, evidence, False)
+    return replace(v, overlaps=evidence_verdict(v, config))
+
+
 def verdict_measurements(v: Verification, source: Fragment, reference: Fragment, src: NodeGeometry,
                          ref: NodeGeometry, sim: np.ndarray, reverse_score: float,
                          config: VerifyConfig = VerifyConfig()) -> tuple[np.ndarray, tuple[int, int]]:

@@ -12,7 +12,8 @@
   observed by ``Maps.upload``)
 * ``sgalign_pair_registrations_total{source}``: stored fragment pairs an overlap question
   (ScoreOverlap, AlignFragments, an upload's summary) answered, by where their registration came
-  from: ``merge`` (the upload's own merge), ``kept`` (registered before, ``Maps._pairs``) or
+  from: ``merge`` (the upload's own merge), ``kept`` (registered before, ``Maps._pairs``),
+  ``posed`` (the map's poses checked, not registered: ``MergeConfig.max_links``) or
   ``registered`` (made for this question)
 
 A registry per server (not the process-wide default) so tests may run several servers.

@@ -1,0 +1,77 @@
+"""An upload stops verifying once it has ``MergeConfig.max_links`` links; the map's poses answer
+for the candidates it left (``Placement.posed``), checked by ``verify_posed``."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+from sgalign_client.geometry import invert, transform_fragment, yaw_transform
+from sgalign_server.data.synthetic import generate_scenes
+from sgalign_server.matching.baseline import BaselineEncoder
+from sgalign_server.matching.global_map import MapState, MergeConfig
+from sgalign_server.matching.similarity import cosine_similarity
+from sgalign_server.matching.verify import VerifyConfig, verify_pair, verify_posed
+
+
+def _copies(n: int = 5):
+    """One generated room seen whole ``n`` times, each in its own frame: (fragments, T_copy_from_room)."""
+    room = generate_scenes(1, 3)[0]
+    rng = np.random.default_rng(0)
+    Ts = [yaw_transform(float(rng.uniform(-np.pi, np.pi)), [*rng.uniform(-4, 4, 2), 0.0]) for _ in range(n)]
+    return [transform_fragment(T, room).replace(key=f"copy{i}") for i, T in enumerate(Ts)], Ts
+
+
+def test_an_upload_stops_verifying_at_max_links_and_the_map_poses_the_rest():
+    frags, Ts = _copies(5)
+    enc = BaselineEncoder()
+    vecs = [enc.encode(f) for f in frags]
+    state = MapState(MergeConfig(max_links=2))
+    every = MapState(MergeConfig(max_links=None))
+    for i, (f, v) in enumerate(zip(frags, vecs)):
+        p = state.add(f"c{i}", f, v, order_key=f.key)
+        q = every.add(f"c{i}", f, v, order_key=f.key)
+        assert len(q.checked) == min(i, 4) and len(q.links) == min(i, 4)  # every copy overlaps every other
+        assert len(p.links) == min(i, 2) and len(p.checked) == min(i, 2)  # none refused: it stopped at two
+        # the candidates it did not verify are the ones `every` verified after those two, each with
+        # the transform the map's poses give, which is the truth (all copies are of one room)
+        assert set(p.posed) == {lk.reference if lk.source == f"c{i}" else lk.source for lk in q.links[2:]}
+        for other, T in p.posed.items():
+            truth = Ts[int(other[1:])] @ invert(Ts[i])
+            np.testing.assert_allclose(T, truth, atol=1e-4)
+    assert len(state.links) == 1 + 2 + 2 + 2 < len(every.links)
+    # fewer links, the same map: every fragment in one frame, the same clusters
+    assert all(state.poses().in_map_frame(f"c{i}") for i in range(5))
+    assert state.clusters() == every.clusters()
+    # a replayed upload asks for its links and posed candidates as the map stands now: two each
+    linked = {lk.reference if lk.source == "c4" else lk.source for lk in state.links_of("c4")}
+    again = state.posed_candidates("c4")
+    assert len(linked) == 2 and set(again) == {"c0", "c1", "c2", "c3"} - linked
+    for other, T in again.items():
+        np.testing.assert_allclose(T, Ts[int(other[1:])] @ invert(Ts[4]), atol=1e-4)
+
+
+def test_verify_posed_verifies_a_right_transform_and_refuses_a_wrong_one():
+    frags, Ts = _copies(2)
+    a, b = frags
+    enc = BaselineEncoder()
+    va, vb = enc.encode(a), enc.encode(b)
+    sim = cosine_similarity(va, vb)
+    cfg = VerifyConfig()
+    truth = Ts[1] @ invert(Ts[0])
+    registered = verify_pair(a, b, sim, cfg, src_embeddings=va, ref_embeddings=vb)
+    posed = verify_posed(a, b, sim, truth, cfg, src_embeddings=va, ref_embeddings=vb)
+    assert registered.overlaps and posed.overlaps
+    assert [(m.source, m.reference) for m in posed.verified] == [(m.source, m.reference) for m in registered.verified]
+    assert posed.evidence == registered.evidence and posed.alignment_score == registered.alignment_score
+    np.testing.assert_array_equal(posed.registration.T, truth)
+    assert len(posed.registration.inliers) == len(posed.verified) and posed.registration.rmse < 1e-3
+    assert 0.9 < posed.registration.confidence <= 1.0 and posed.candidates == ()
+    # two metres off: nothing lands on its partner, no registration, no overlap
+    wrong = yaw_transform(0.0, (2.0, 0.0, 0.0)) @ truth
+    off = verify_posed(a, b, sim, wrong, cfg)
+    assert off.registration is None and not off.overlaps and np.isnan(off.alignment_score)
+    # the verdict is the hand-set rules': more evidence required than there is -> refused
+    strict = dataclasses.replace(cfg, min_evidence=posed.evidence + 1.0)
+    assert not verify_posed(a, b, sim, truth, strict).overlaps
