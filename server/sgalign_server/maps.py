@@ -302,6 +302,19 @@ class Maps:
         candidates, :meth:`_summary_candidates`, if already made."""
         if prepared is None:
             prepared = self._summary_candidates(loaded.stored, loaded.vectors)
+        # The fragments the merge verified or posed compete too, scored here: the index's
+        # preselection (nearest-neighbour votes) can miss some of them among look-alikes or copies.
+        have = {c[2].stored.fragment_id for c in prepared}
+        extra = sorted((set(checked) | set(posed or ())) - have - {loaded.stored.fragment_id})
+        if extra:
+            query = AlignmentQuery(loaded.vectors)
+            prepared = list(prepared)
+            for fid in extra:
+                try:
+                    ref = self._load(fid)
+                except NotFound:  # deleted since
+                    continue
+                prepared.append((*self._similarity(loaded.vectors, ref, None, query), ref))
         return tuple(self._rank(prepared, loaded.fragment, loaded.vectors, self.config.summary_size,
                                 icp=self.config.summary_icp, known=checked, register_below=False, query=loaded,
                                 posed=posed))

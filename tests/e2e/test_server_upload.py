@@ -96,6 +96,32 @@ def test_summary_answers_from_the_maps_poses_where_the_merge_had_links_enough(se
                                atol=1e-3)
 
 
+def test_summary_lists_the_merges_pairs_that_the_index_preselection_missed(tmp_path, baseline_encoder) -> None:
+    """Six scans of one room with the index asked for one neighbour per node (its votes go to few
+    stored scans, tied on everything): the summary still lists the pairs the merge verified or
+    posed, and registers none itself (the metrics count where each answer came from)."""
+    import dataclasses
+    import urllib.request
+
+    from sgalign_server.service.security import Security
+
+    settings = dataclasses.replace(sqlite_settings(tmp_path / "d"), security=Security(metrics_port=0))
+    with running_server(settings, baseline_encoder) as r:
+        maps = r.server.maps
+        maps.config = dataclasses.replace(maps.config, candidate_k=1, max_candidates=1)
+        room = make_room(6)
+        ups = [r.client.upload(make_fragment(room, range(20), session=f"r{k}", seed=20 + k, prefix=f"t{k}", key=f"t{k}"))
+               for k in range(6)]
+        text = urllib.request.urlopen(f"http://127.0.0.1:{r.server.security.metrics_port}/metrics", timeout=10).read()
+    assert [len(u.overlaps) for u in ups] == [0, 1, 2, 3, 3, 3]
+    assert all(o.overlaps and o.registration.inliers == 20 for u in ups for o in u.overlaps)
+    text = text.decode()
+    # uploads 2-6 list 1, 2, 3, 3, 3 stored scans: the merge's links (1, 2, 2, 2, 2), then one posed
+    assert 'sgalign_pair_registrations_total{source="merge"} 9.0' in text
+    assert 'sgalign_pair_registrations_total{source="posed"} 3.0' in text
+    assert 'source="registered"' not in text
+
+
 def test_streamed_upload_of_a_fragment_over_the_unary_limit(tmp_path, baseline_encoder) -> None:
     limit = 256 * 1024
     rng = np.random.default_rng(0)
