@@ -17,6 +17,7 @@ import dataclasses
 import hashlib
 import logging
 import os
+import pickle
 import threading
 import time
 from dataclasses import dataclass
@@ -71,6 +72,22 @@ def serialized(fragment: Fragment) -> bytes:
 
 def hashed(data: bytes) -> str:
     return hashlib.sha256(data).hexdigest()
+
+
+def packed(fragment: Fragment) -> bytes:
+    """A validated fragment as the server hands it to its child processes (encoder, merge): a
+    pickle of the object itself. They get the very values the server stores (the store's codec is
+    lossless) for a tenth of the CPU of decoding protobuf bytes again (:func:`deserialized`), and
+    one packing serves both children."""
+    return pickle.dumps(fragment, protocol=pickle.HIGHEST_PROTOCOL)
+
+
+def unpacked(data: bytes) -> Fragment:
+    """The fragment of :func:`packed` bytes (a child process's side; they come from its parent only)."""
+    fragment = pickle.loads(data)
+    if not isinstance(fragment, Fragment):
+        raise TypeError(f"expected a packed Fragment, got {type(fragment).__name__}")
+    return fragment
 
 
 def deserialized(data: bytes) -> Fragment:
@@ -168,8 +185,8 @@ class Maps:
             raise ValidationError("session", "must not be empty")
         if not fragment.nodes:
             raise ValidationError("nodes", "a fragment needs at least one node")
-        data = serialized(fragment)  # also what child processes (encoder, merge) decode
-        digest = hashed(data)
+        digest = hashed(serialized(fragment))
+        data = packed(fragment) if self._encoder_elsewhere or self._merger_elsewhere else None  # for the children
         if fragment.key:
             existing = self.store.find_by_key(fragment.map_id, fragment.key)
             if existing is not None:
@@ -432,8 +449,8 @@ class Maps:
 
     # -- internals ----------------------------------------------------------------------------
     def _encode(self, fragment: Fragment, data: bytes | None = None) -> np.ndarray:
-        """float32 (N, D); ``data``: the fragment's protobuf bytes, which an encoder in a child
-        process (service/encode_process.py) takes instead of serializing it again."""
+        """float32 (N, D); ``data``: the fragment :func:`packed`, which an encoder in a child
+        process (service/encode_process.py) takes instead of packing it again."""
         if data is not None and self._encoder_elsewhere:
             vectors = np.asarray(self.encoder.encode(fragment, data), dtype=np.float32)
         else:

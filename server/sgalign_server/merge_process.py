@@ -8,8 +8,8 @@ turns with it on one core, and every small numpy call of the merge handed the GI
 request thread (16 uploads in flight: the merge's wall time 42 -> 75 ms, docs/BENCHMARKS.md,
 Upload). In its own process it runs on the other core, on one thread, at its sequential speed.
 
-What crosses the socket: for ``add`` the stored record, the fragment's protobuf bytes (made
-anyway for the content hash) and its embeddings, or only its id (a replay: the child reads the
+What crosses the socket: for ``add`` the stored record, the fragment as ``maps.packed`` makes it
+(one packing for both children) and its embeddings, or only its id (a replay: the child reads the
 committed fragment from the store, bit-identical: store/codec.py); back the
 :class:`~sgalign_server.map_merge.Merged` (pose and verifications, without candidate lists). The child's merge
 state is built from the store as the in-process one is (map_merge.py: merge records replayed;
@@ -58,7 +58,7 @@ def _init(setup: dict):  # noqa: ANN202 - the child's side (service/child.py)
             cache.put(fragment_id, hit)
         return hit
 
-    from sgalign_server.maps import deserialized
+    from sgalign_server.maps import unpacked
     from sgalign_server.merge_records import RecordBook, fingerprint
 
     records = RecordBook(store, fingerprint(setup["config"], version))
@@ -70,12 +70,12 @@ def _init(setup: dict):  # noqa: ANN202 - the child's side (service/child.py)
 
     def handle(request: tuple):  # noqa: ANN202
         method, args = request
-        if method == "add":  # (fragment id,) or (stored, serialized fragment, vectors): see ProcessMerger.add
+        if method == "add":  # (fragment id,) or (stored, packed fragment, vectors): see ProcessMerger.add
             if len(args) == 1:
                 stored, fragment, vectors = load(int(args[0]))
             else:
                 stored, data, vectors = args
-                fragment = deserialized(data)
+                fragment = unpacked(data)
                 cache.put(int(stored.fragment_id), (stored, fragment, vectors))
             return merger.add(stored, fragment, vectors)
         if method == "remove":
@@ -139,8 +139,8 @@ class ProcessMerger:
     # -- MapMerger's interface ----------------------------------------------------------------
     def add(self, stored: "StoredFragment", fragment: Fragment, vectors: np.ndarray, *,
             serialized: bytes | None = None) -> Merged:
-        """Merge a committed fragment. With ``serialized`` (the fragment's protobuf bytes, which
-        the upload has made for its content hash) the child decodes those and takes ``vectors``;
+        """Merge a committed fragment. With ``serialized`` (the fragment ``maps.packed``, which
+        the upload has made for the encoder too) the child unpacks it and takes ``vectors``;
         without, it reads both from the store. Either way the values the store holds (lossless,
         store/codec.py). The verifications in the reply carry no candidate lists."""
         return self.submit_add(stored, fragment, vectors, serialized=serialized).result()

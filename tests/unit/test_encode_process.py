@@ -115,3 +115,18 @@ def test_server_encodes_in_a_child_and_stops_it(tmp_path: Path) -> None:
         server.stop(0)
     for pid in pids:  # the child is gone with the server
         wait_gone(pid, "encoder process")
+
+
+def test_a_packed_fragment_unpacks_to_the_same_values_and_nothing_else_unpacks():
+    import pickle
+
+    from sgalign_server.maps import deserialized, packed, serialized, unpacked
+
+    f = _fragments(1, "PMSTR")[0]
+    back = unpacked(packed(f))
+    assert back == f and back == deserialized(serialized(f))  # what the store would give back, too
+    for a, b in zip(back.nodes, f.nodes):
+        if a.points is not None:
+            assert a.points.dtype == b.points.dtype and np.array_equal(a.points, b.points)
+    with pytest.raises(TypeError, match="packed Fragment"):
+        unpacked(pickle.dumps({"not": "a fragment"}))

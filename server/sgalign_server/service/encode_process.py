@@ -4,7 +4,7 @@ An upload's CPU is mostly Python (the encoder's featurization and farthest point
 merge's verifications): threads of one process share one GIL, so before this the encode of one
 upload and the merge of another took turns on one core of two. :class:`ProcessEncoder`
 implements :class:`~sgalign_server.encoding.FragmentEncoder` by sending each fragment (its
-protobuf bytes) to one of ``processes`` child processes that load the model themselves
+``maps.packed``) to one of ``processes`` child processes that load the model themselves
 (each a fresh interpreter: no gRPC or lock state is forked) and reply with the embeddings.
 
 Micro-batching (one ``encode_many`` call over the uploads waiting in a child's socket) was tried
@@ -33,7 +33,7 @@ log = logging.getLogger(__name__)
 
 
 def _init(setup: dict):  # noqa: ANN202 - the child's side (service/child.py)
-    """Load the model; requests are serialized protobuf fragments, replies float32 (N, dim)."""
+    """Load the model; requests are fragments as ``maps.packed`` makes them, replies float32 (N, dim)."""
     from sgalign_server.process_tuning import one_blas_thread
 
     one_blas_thread()
@@ -47,14 +47,14 @@ def _init(setup: dict):  # noqa: ANN202 - the child's side (service/child.py)
     warm_up = getattr(encoder, "warm_up", None)
     if callable(warm_up):  # before the child reports ready: the first upload finds it done
         warm_up()
-    from sgalign_server.maps import deserialized
+    from sgalign_server.maps import unpacked
 
     info = {"name": encoder.name, "version": encoder.version, "dim": int(encoder.dim),
             "meta": dict(getattr(encoder, "meta", None) or {}),
             "overlap_threshold": getattr(encoder, "overlap_threshold", None)}
 
     def handle(data: bytes) -> np.ndarray:
-        return np.asarray(encoder.encode(deserialized(data)), dtype=np.float32)
+        return np.asarray(encoder.encode(unpacked(data)), dtype=np.float32)
 
     return info, handle
 
@@ -118,11 +118,11 @@ class ProcessEncoder:
             return min(self._children, key=Child.load)  # type: ignore[arg-type]
 
     def submit(self, fragment: Fragment, data: bytes | None = None) -> Future:
-        """Start encoding ``fragment`` (``data``: its serialized protobuf, if the caller has it)."""
+        """Start encoding ``fragment`` (``data``: it ``maps.packed``, if the caller has it)."""
         if data is None:
-            from sgalign_client.convert import fragment_to_proto
+            from sgalign_server.maps import packed
 
-            data = fragment_to_proto(fragment).SerializeToString()
+            data = packed(fragment)
         return self._child().submit(data)
 
     def encode(self, fragment: Fragment, data: bytes | None = None) -> np.ndarray:
