@@ -179,7 +179,6 @@ def stage_breakdown(fragments: list[Fragment], model: str, uploads: int, threads
             st.wrap(maps, "_encode", "encode")
             st.wrap(maps.store, "add_fragment", "store transaction")
             st.wrap(maps.index, "sync", "index catch-up")
-            st.wrap(maps, "_summary_candidates", "summary: candidates")
             st.wrap(maps, "_summary", "overlap summary")
             st.wrap(maps, "_verify", "  of it: registrations")
             st.wrap(maps.index, "search", "  of it: index searches")

@@ -70,6 +70,9 @@ class Merged:
     #: this fragment's component: other fragment id -> float64 (4, 4) ``T_other_from_this`` from
     #: the map's poses (:attr:`Placement.posed`; for a replayed upload, as the map stands now).
     posed: dict[int, np.ndarray] = dataclasses.field(default_factory=dict)
+    #: The stored fragments of best alignment score from this fragment's side, best first, as
+    #: (fragment id, score) (:attr:`Placement.ranked`; as many as ``add`` was asked for).
+    ranked: tuple[tuple[int, float], ...] = ()
 
 
 def oriented(link: PairLink, source: str, *, candidates: bool = True) -> Verification:
@@ -187,24 +190,26 @@ class MapMerger:
         progress.done()
 
     def _add_locked(self, entry: _MapEntry, stored: "StoredFragment", fragment: Fragment, vectors: np.ndarray,
-                    defer: bool = False) -> tuple[dict[int, PairLink], tuple[int, int, bytes] | None,
-                                                  dict[int, np.ndarray]]:
+                    defer: bool = False, ranked: int = 0) -> tuple[dict[int, PairLink], tuple[int, int, bytes] | None,
+                                                                   dict[int, np.ndarray], tuple[tuple[int, float], ...]]:
         """Merge one fragment: (its verifications, :attr:`Merged.checked`; its record when ``defer``;
-        :attr:`Merged.posed`). One merged before (a replayed upload) gives its links instead of
-        its verifications, and its posed candidates, both as the map stands now."""
+        :attr:`Merged.posed`; :attr:`Merged.ranked`). One merged before (a replayed upload) gives
+        its links instead of its verifications, its posed candidates and ranking as the map stands now."""
         name = str(stored.fragment_id)
         if name in entry.stored:
             links = {int(lk.reference if lk.source == name else lk.source):
                      dataclasses.replace(lk, verification=dataclasses.replace(lk.verification, candidates=()))
                      for lk in entry.state.links_of(name)}
-            return links, None, {int(k): T for k, T in entry.state.posed_candidates(name).items()}
-        placement = entry.state.add(name, fragment, vectors, order_key=stored.content_hash)
+            posed, best = entry.state.posed_candidates(name, ranked)
+            return links, None, {int(k): T for k, T in posed.items()}, tuple((int(n), sc) for n, sc in best)
+        placement = entry.state.add(name, fragment, vectors, order_key=stored.content_hash, ranked=ranked)
         entry.stored[name] = stored
         record = self._record_locked(entry, stored, placement.links, defer)
         # the candidate lists are the bulk of a verification and nobody reads them after the merge
         return ({int(lk.reference if lk.source == name else lk.source):
                  dataclasses.replace(lk, verification=dataclasses.replace(lk.verification, candidates=()))
-                 for lk in placement.checked}, record, {int(k): T for k, T in placement.posed.items()})
+                 for lk in placement.checked}, record, {int(k): T for k, T in placement.posed.items()},
+                tuple((int(n), sc) for n, sc in placement.ranked))
 
     def _record_locked(self, entry: _MapEntry, stored: "StoredFragment", links: Sequence[PairLink],
                        defer: bool) -> tuple[int, int, bytes] | None:
@@ -249,13 +254,14 @@ class MapMerger:
             return sorted(self._maps)
 
     # -- writes -------------------------------------------------------------------------------
-    def add(self, stored: "StoredFragment", fragment: Fragment, vectors: np.ndarray) -> Merged:
-        """Merge a committed fragment into its map: its pose in the map (or its component's) frame
-        and the verifications made on the way."""
+    def add(self, stored: "StoredFragment", fragment: Fragment, vectors: np.ndarray, ranked: int = 0) -> Merged:
+        """Merge a committed fragment into its map: its pose in the map (or its component's) frame,
+        the verifications made on the way and the ``ranked`` best-scoring stored fragments."""
         entry = self._entry(stored.map_id)
         with entry.lock:
-            checked, record, posed = self._add_locked(entry, stored, fragment, vectors, defer=self.defer_records)
-            return Merged(self._pose_locked(entry, str(stored.fragment_id)), checked, record, posed)
+            checked, record, posed, best = self._add_locked(entry, stored, fragment, vectors,
+                                                            defer=self.defer_records, ranked=ranked)
+            return Merged(self._pose_locked(entry, str(stored.fragment_id)), checked, record, posed, best)
 
     def remove(self, fragment_ids: Sequence[int]) -> None:
         """Drop deleted fragments from whichever loaded map holds them (clusters rebuild on read)."""

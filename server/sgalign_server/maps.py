@@ -210,13 +210,13 @@ class Maps:
             self.index.sync(self.store)
             loaded = _Loaded(stored, fragment, vectors, _centroids(fragment), tuple(n.points for n in fragment.nodes))
             self._remember(loaded)
-            prepared = None
+            ranked = self._summary_ranked()
             with contextlib.ExitStack() as locked:
                 locked.enter_context(map_lock(self.store, stored.map_id))  # across processes
                 self._follow_other_processes()
                 merge_started = time.perf_counter()
                 if self._merger_elsewhere:  # merge_process.py
-                    in_flight = self.merger.submit_add(stored, fragment, vectors, serialized=data)
+                    in_flight = self.merger.submit_add(stored, fragment, vectors, ranked, serialized=data)
                     if self.store.dialect != "postgresql":
                         # The child merges one request at a time in the order they were sent, so
                         # on an embedded store (one server process) the lock has only to order the
@@ -224,20 +224,16 @@ class Maps:
                         # one instead of waiting for this reply to come back through the GIL.
                         # (On PostgreSQL the lock also holds off other replicas until merged.)
                         locked.close()
-                    try:  # while the child merges: the summary's search and scoring (index, store)
-                        with self._compute:  # taken inside the map lock, never the other way round
-                            prepared = self._summary_candidates(stored, vectors)
-                    finally:
-                        merged = in_flight.result()
+                    merged = in_flight.result()
                 else:
                     with self._compute:  # taken inside the map lock, never the other way round
-                        merged = self.merger.add(stored, fragment, vectors)
+                        merged = self.merger.add(stored, fragment, vectors, ranked)
                 if self.metrics is not None:
                     self.metrics.merge.observe(time.perf_counter() - merge_started)
             self._keep_record(merged)
         self._keep_pairs(merged.checked.values())
         with self._compute:  # the merge's verifications of this fragment are reused, not redone
-            overlaps = self._summary(loaded, merged.checked, prepared, posed=merged.posed)
+            overlaps = self._summary(loaded, merged)
         log.info("stored fragment %s (%d nodes) in map %r", stored.fragment_id, len(stored.node_ids), stored.map_id)
         return UploadResult(stored, True, overlaps, merged.pose)
 
@@ -250,10 +246,10 @@ class Maps:
         with map_lock(self.store, existing.map_id):
             self._follow_other_processes()
             with self._merge_slot():
-                merged = self.merger.add(existing, loaded.fragment, loaded.vectors)
+                merged = self.merger.add(existing, loaded.fragment, loaded.vectors, self._summary_ranked())
             self._keep_record(merged)
         with self._compute:
-            overlaps = self._summary(loaded, merged.checked, posed=merged.posed)
+            overlaps = self._summary(loaded, merged)
         return UploadResult(existing, False, overlaps, merged.pose)
 
     def _keep_record(self, merged) -> None:  # noqa: ANN001 - a map_merge.Merged
@@ -311,34 +307,28 @@ class Maps:
         if watcher is not None:
             watcher.poll()
 
-    def _summary(self, loaded: _Loaded, checked: dict[int, PairLink], prepared: list | None = None,
-                 posed: dict[int, np.ndarray] | None = None) -> tuple[OverlapScore, ...]:
-        """The upload's overlap summary of a stored fragment: :meth:`_rank` against its map, reusing
-        the merge's verifications (``checked``: ``Merged.checked``), the pairs' kept ones and the
-        transforms the map's poses give (``posed``: ``Merged.posed``); ``prepared``: its
-        candidates, :meth:`_summary_candidates`, if already made."""
-        if prepared is None:
-            prepared = self._summary_candidates(loaded.stored, loaded.vectors)
-        # The fragments the merge verified or posed compete too, scored here: the index's
-        # preselection (nearest-neighbour votes) can miss some of them among look-alikes or copies.
-        have = {c[2].stored.fragment_id for c in prepared}
-        extra = sorted((set(checked) | set(posed or ())) - have - {loaded.stored.fragment_id})
-        if extra:
-            query = AlignmentQuery(loaded.vectors)
-            prepared = list(prepared)
-            for fid in extra:
-                try:
-                    ref = self._load(fid)
-                except NotFound:  # deleted since
-                    continue
-                prepared.append((*self._similarity(loaded.vectors, ref, None, query), ref))
-        return tuple(self._rank(prepared, loaded.fragment, loaded.vectors, self.config.summary_size,
-                                icp=self.config.summary_icp, known=checked, register_below=False, query=loaded,
-                                posed=posed))
+    def _summary_ranked(self) -> int:
+        """How many best-scoring stored fragments an upload asks its merge for (``Merged.ranked``):
+        the summary's size, and room for those tied with them that the merge verified or posed."""
+        return self.config.summary_size + self.merger.config.max_candidates
 
-    def _summary_candidates(self, stored: StoredFragment, vectors: np.ndarray) -> list:
-        """The first half of the summary (:meth:`_candidates`), which needs nothing of the merge."""
-        return self._candidates(vectors, Scope(map_id=stored.map_id), stored.fragment_id, self.config.summary_size)
+    def _summary(self, loaded: _Loaded, merged) -> tuple[OverlapScore, ...]:  # noqa: ANN001 - a map_merge.Merged
+        """The upload's overlap summary: the stored fragments of its map with the best alignment
+        scores, as the merge ranked them over the whole map (``Merged.ranked``, exact: no index
+        preselection), scored again here, then :meth:`_rank`, which takes the merge's verifications
+        (``Merged.checked``), the pairs' kept ones or the transforms the map's poses give
+        (``Merged.posed``) before registering anything."""
+        query = AlignmentQuery(loaded.vectors)
+        prepared = []
+        for fid, _ in merged.ranked:
+            try:
+                ref = self._load(fid)
+            except NotFound:  # deleted since
+                continue
+            prepared.append((*self._similarity(loaded.vectors, ref, None, query), ref))
+        return tuple(self._rank(prepared, loaded.fragment, loaded.vectors, self.config.summary_size,
+                                icp=self.config.summary_icp, known=merged.checked, register_below=False, query=loaded,
+                                posed=merged.posed))
 
     def delete_fragment(self, fragment_id: str) -> int:
         """Delete one fragment; returns the store's sequence number of the deletion."""

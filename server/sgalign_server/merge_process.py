@@ -70,14 +70,15 @@ def _init(setup: dict):  # noqa: ANN202 - the child's side (service/child.py)
 
     def handle(request: tuple):  # noqa: ANN202
         method, args = request
-        if method == "add":  # (fragment id,) or (stored, packed fragment, vectors): see ProcessMerger.add
+        if method == "add":  # (ranked, fragment id) or (ranked, stored, packed fragment, vectors): ProcessMerger.add
+            ranked, *args = args
             if len(args) == 1:
                 stored, fragment, vectors = load(int(args[0]))
             else:
                 stored, data, vectors = args
                 fragment = unpacked(data)
                 cache.put(int(stored.fragment_id), (stored, fragment, vectors))
-            return merger.add(stored, fragment, vectors)
+            return merger.add(stored, fragment, vectors, ranked=int(ranked))
         if method == "remove":
             for fid in args:
                 cache.pop(int(fid))
@@ -137,21 +138,21 @@ class ProcessMerger:
         return child.submit((method, args))
 
     # -- MapMerger's interface ----------------------------------------------------------------
-    def add(self, stored: "StoredFragment", fragment: Fragment, vectors: np.ndarray, *,
+    def add(self, stored: "StoredFragment", fragment: Fragment, vectors: np.ndarray, ranked: int = 0, *,
             serialized: bytes | None = None) -> Merged:
         """Merge a committed fragment. With ``serialized`` (the fragment ``maps.packed``, which
         the upload has made for the encoder too) the child unpacks it and takes ``vectors``;
         without, it reads both from the store. Either way the values the store holds (lossless,
         store/codec.py). The verifications in the reply carry no candidate lists."""
-        return self.submit_add(stored, fragment, vectors, serialized=serialized).result()
+        return self.submit_add(stored, fragment, vectors, ranked, serialized=serialized).result()
 
-    def submit_add(self, stored: "StoredFragment", fragment: Fragment, vectors: np.ndarray, *,
+    def submit_add(self, stored: "StoredFragment", fragment: Fragment, vectors: np.ndarray, ranked: int = 0, *,
                    serialized: bytes | None = None) -> Future:
         """:meth:`add` started: a Future of its :class:`Merged` (the caller holds the map's lock
         until it is done)."""
         if serialized is None:
-            return self._submit("add", (int(stored.fragment_id),))
-        return self._submit("add", (stored, serialized, np.ascontiguousarray(vectors, dtype=np.float32)))
+            return self._submit("add", (int(ranked), int(stored.fragment_id)))
+        return self._submit("add", (int(ranked), stored, serialized, np.ascontiguousarray(vectors, dtype=np.float32)))
 
     def remove(self, fragment_ids: Sequence[int]) -> None:
         self._call("remove", [int(f) for f in fragment_ids])

@@ -96,10 +96,11 @@ def test_summary_answers_from_the_maps_poses_where_the_merge_had_links_enough(se
                                atol=1e-3)
 
 
-def test_summary_lists_the_merges_pairs_that_the_index_preselection_missed(tmp_path, baseline_encoder) -> None:
-    """Six scans of one room with the index asked for one neighbour per node (its votes go to few
-    stored scans, tied on everything): the summary still lists the pairs the merge verified or
-    posed, and registers none itself (the metrics count where each answer came from)."""
+def test_summary_takes_the_merges_ranking_and_registers_nothing_itself(tmp_path, baseline_encoder) -> None:
+    """Six scans of one room, tied on every score: the summary lists the pairs the merge verified
+    or posed and registers none itself (the metrics count where each answer came from). The
+    merge ranks the whole map: the overlap queries' index settings (one neighbour per node, one
+    fragment scored) do not narrow the summary."""
     import dataclasses
     import urllib.request
 

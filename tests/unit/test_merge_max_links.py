@@ -30,7 +30,7 @@ def test_an_upload_stops_verifying_at_max_links_and_the_map_poses_the_rest():
     state = MapState(MergeConfig(max_links=2))
     every = MapState(MergeConfig(max_links=None))
     for i, (f, v) in enumerate(zip(frags, vecs)):
-        p = state.add(f"c{i}", f, v, order_key=f.key)
+        p = state.add(f"c{i}", f, v, order_key=f.key, ranked=3)
         q = every.add(f"c{i}", f, v, order_key=f.key)
         assert len(q.checked) == min(i, 4) and len(q.links) == min(i, 4)  # every copy overlaps every other
         assert len(p.links) == min(i, 2) and len(p.checked) == min(i, 2)  # none refused: it stopped at two
@@ -40,14 +40,22 @@ def test_an_upload_stops_verifying_at_max_links_and_the_map_poses_the_rest():
         for other, T in p.posed.items():
             truth = Ts[int(other[1:])] @ invert(Ts[i])
             np.testing.assert_allclose(T, truth, atol=1e-4)
+        # the best-scoring stored copies for the summary: the verified ones first, then the posed
+        names = [n for n, _ in p.ranked]
+        assert len(names) == min(i, 3) and all(sc == 1.0 for _, sc in p.ranked)
+        verified = [lk.reference if lk.source == f"c{i}" else lk.source for lk in p.checked]
+        assert set(names[: len(verified)]) == set(verified[:3]) and set(names[len(verified):]) <= set(p.posed)
     assert len(state.links) == 1 + 2 + 2 + 2 < len(every.links)
     # fewer links, the same map: every fragment in one frame, the same clusters
     assert all(state.poses().in_map_frame(f"c{i}") for i in range(5))
     assert state.clusters() == every.clusters()
     # a replayed upload asks for its links and posed candidates as the map stands now: two each
     linked = {lk.reference if lk.source == "c4" else lk.source for lk in state.links_of("c4")}
-    again = state.posed_candidates("c4")
+    again, ranked = state.posed_candidates("c4", ranked=3)
     assert len(linked) == 2 and set(again) == {"c0", "c1", "c2", "c3"} - linked
+    # ... and its best-scoring others: copies all score 1, so the linked ones come first, then a posed one
+    assert [sc for _, sc in ranked] == [1.0, 1.0, 1.0] and {n for n, _ in ranked[:2]} == linked
+    assert ranked[2][0] in again
     for other, T in again.items():
         np.testing.assert_allclose(T, Ts[int(other[1:])] @ invert(Ts[4]), atol=1e-4)
 

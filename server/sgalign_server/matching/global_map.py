@@ -79,6 +79,9 @@ class Placement:
     #: map's poses put in this fragment's component: other fragment -> float64 (4, 4)
     #: ``T_other_from_fragment`` from those poses (the overlap summary checks it, verify_posed).
     posed: dict[str, np.ndarray] = field(default_factory=dict)
+    #: The stored fragments of best alignment score from this fragment's side, best first, as
+    #: (name, score): as many as ``MapState.add`` was asked for (the overlap summary's candidates).
+    ranked: tuple[tuple[str, float], ...] = ()
 
 
 @dataclass
@@ -121,11 +124,14 @@ class MapState:
         self._graphs: dict[bool, UnifiedGraph] = {}  # fuse_geometry -> the graph, until the next write
 
     # -- writes -------------------------------------------------------------------------------
-    def add(self, name: str, fragment: Fragment, vectors: np.ndarray, order_key: str | None = None) -> Placement:
-        """Add a fragment with its node embeddings float32 (N, D); verify it against the map."""
+    def add(self, name: str, fragment: Fragment, vectors: np.ndarray, order_key: str | None = None,
+            ranked: int = 0) -> Placement:
+        """Add a fragment with its node embeddings float32 (N, D); verify it against the map.
+        ``ranked``: how many stored fragments :attr:`Placement.ranked` lists."""
         entry = self._new_entry(name, fragment, vectors, order_key)
         new_links, checked = [], []
-        candidates = self._candidates(entry)
+        scores = self._scores(entry)
+        candidates = self._best(scores)
         for other in candidates:
             link = self._verify(name, entry, other)
             checked.append(link)
@@ -138,18 +144,23 @@ class MapState:
         self._touched.add(name)  # only its component (and those its links join) need new poses
         self._graphs = {}
         placed = self.poses()
+        posed = self._posed(name, candidates[len(checked):], placed)
+        known = {lk.reference if lk.source == name else lk.source for lk in checked} | set(posed)
         return Placement(name, np.asarray(placed.poses[name]), placed.components[name],
-                         placed.in_map_frame(name), tuple(new_links), tuple(checked),
-                         self._posed(name, candidates[len(checked):], placed))
+                         placed.in_map_frame(name), tuple(new_links), tuple(checked), posed,
+                         self._ranked(scores, ranked, known))
 
-    def posed_candidates(self, name: str) -> dict[str, np.ndarray]:
-        """For a fragment already added (a replayed upload): what :attr:`Placement.posed` holds,
-        as the map stands now, over its candidates among the other fragments that it has no link
-        with (:meth:`links_of`)."""
+    def posed_candidates(self, name: str, ranked: int = 0) -> tuple[dict[str, np.ndarray], tuple[tuple[str, float], ...]]:
+        """For a fragment already added (a replayed upload): what :attr:`Placement.posed` and
+        :attr:`Placement.ranked` hold, as the map stands now, over the other fragments; posed:
+        its candidates that it has no link with (:meth:`links_of`)."""
         linked = {lk.reference if lk.source == name else lk.source for lk in self.links_of(name)}
-        others = [o for o in self._candidates(self._entries[name], limit=self.config.max_candidates + 1)
-                  if o != name and o not in linked][: self.config.max_candidates]
-        return self._posed(name, others, self.poses())
+        names, sym, query = self._scores(self._entries[name])
+        keep = [i for i, n in enumerate(names) if n != name]
+        scores = ([names[i] for i in keep], sym[keep], query[keep])
+        others = [o for o in self._best(scores, limit=self.config.max_candidates + len(linked)) if o not in linked]
+        posed = self._posed(name, others[: self.config.max_candidates], self.poses())
+        return posed, self._ranked(scores, ranked, linked | set(posed))
 
     def links_of(self, name: str) -> list[PairLink]:
         """The links of one fragment (made at its upload or at later ones), in the order they were made."""
@@ -364,12 +375,34 @@ class MapState:
     def _candidates(self, entry: _Entry, limit: int | None = None) -> list[str]:
         """The stored fragments to verify ``entry`` against: symmetric alignment score (the larger
         of the two directions, :func:`~sgalign_server.matching.metrics.alignment_score`) at least
-        ``candidate_score``, best first, at most ``max_candidates``. All stored fragments are scored
-        at once against one matrix of the map's normalised node embeddings."""
+        ``candidate_score``, best first, at most ``max_candidates`` (or ``limit``)."""
+        return self._best(self._scores(entry), limit)
+
+    def _best(self, scores: tuple[list[str], np.ndarray, np.ndarray], limit: int | None = None) -> list[str]:
+        """:meth:`_candidates` from :meth:`_scores`."""
+        names, sym, _ = scores
+        scored = sorted((-float(sc), self._entries[n].order_key, n) for n, sc in zip(names, sym)
+                        if sc >= self.config.candidate_score)
+        return [n for _, _, n in scored[: self.config.max_candidates if limit is None else limit]]
+
+    def _ranked(self, scores: tuple[list[str], np.ndarray, np.ndarray], n: int,
+                known: set[str]) -> tuple[tuple[str, float], ...]:
+        """The ``n`` stored fragments of best alignment score from the new fragment's side (the
+        overlap question's score), equal scores: those in ``known`` (verified or posed) first."""
+        if n <= 0:
+            return ()
+        names, _, query = scores
+        order = sorted((-float(sc), nm not in known, self._entries[nm].order_key, nm) for nm, sc in zip(names, query))
+        return tuple((nm, -neg) for neg, _, _, nm in order[:n])
+
+    def _scores(self, entry: _Entry) -> tuple[list[str], np.ndarray, np.ndarray]:
+        """(stored fragment names, their symmetric alignment scores with ``entry`` float64 (F,),
+        the scores from ``entry``'s side (F,)). All stored fragments are scored at once against one
+        matrix of the map's normalised node embeddings."""
         x = entry.unit if len(entry.vectors) else entry.vectors
         stored = [(name, e) for name, e in self._entries.items() if len(e.vectors)]
         if not len(x) or not stored:
-            return []
+            return [], np.zeros(0), np.zeros(0)
         A, best_self, offsets = self._stored_matrix(stored)
         S = x @ A.T  # (Nx, Ntot)
         xx = x @ x.T
@@ -380,10 +413,8 @@ class MapState:
         to_y = np.maximum.reduceat(S, starts, axis=1)  # (Nx, F): each x node's best node of each fragment
         hits_xy = (to_y > best_x[:, None]).sum(axis=0)  # (F,)
         hits_yx = np.add.reduceat((S.max(axis=0) > best_self).astype(np.int64), starts)  # (F,)
-        score = np.maximum(np.minimum(1.0, hits_xy / counts), np.minimum(1.0, hits_yx / len(x)))
-        scored = sorted((-float(sc), e.order_key, name) for (name, e), sc in zip(stored, score)
-                        if sc >= self.config.candidate_score)
-        return [name for _, _, name in scored[: self.config.max_candidates if limit is None else limit]]
+        query = np.minimum(1.0, hits_xy / counts)
+        return [name for name, _ in stored], np.maximum(query, np.minimum(1.0, hits_yx / len(x))), query
 
     def _stored_matrix(self, stored: list[tuple[str, _Entry]]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(float32 (Ntot, D) normalised node embeddings of ``stored`` stacked, float32 (Ntot,) each
