@@ -83,3 +83,28 @@ def test_verify_posed_verifies_a_right_transform_and_refuses_a_wrong_one():
     # the verdict is the hand-set rules': more evidence required than there is -> refused
     strict = dataclasses.replace(cfg, min_evidence=posed.evidence + 1.0)
     assert not verify_posed(a, b, sim, truth, strict).overlaps
+
+
+def test_any_upload_order_gives_the_same_unified_graph_with_more_partners_than_links():
+    """Copies of one room, and one scan cut into five slabs that reach past their neighbours:
+    every fragment has three or four partners, more than the two links an upload makes, and the
+    order of the uploads still does not change the unified graph (the pairs left unlinked are
+    associated under the poses)."""
+    from sgalign_server.data.scenarios import cut_scenario
+
+    from test_merge import _signature
+
+    enc = BaselineEncoder()
+    copies, _ = _copies(5)
+    slabs = list(cut_scenario(generate_scenes(1, 7)[0], 5, np.random.default_rng(3), overlap=1.2).fragments)
+    for frags in (copies, slabs):
+        vecs = [enc.encode(f) for f in frags]
+        sigs, links = [], []
+        for order in ([0, 1, 2, 3, 4], [4, 3, 2, 1, 0], [2, 0, 4, 1, 3], [1, 3, 0, 4, 2]):
+            state = MapState(MergeConfig(max_links=2))
+            for k in order:
+                state.add(f"u{k}", frags[k], vecs[k], order_key=frags[k].key)
+            sigs.append(_signature(state))
+            links.append(len(state.links))
+        assert all(s == sigs[0] for s in sigs)
+        assert max(links) <= 1 + 2 * 3 and any(len(c) > 2 for c in sigs[0][0])  # capped, and merged
