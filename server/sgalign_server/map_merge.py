@@ -200,7 +200,7 @@ class MapMerger:
             links = {int(lk.reference if lk.source == name else lk.source):
                      dataclasses.replace(lk, verification=dataclasses.replace(lk.verification, candidates=()))
                      for lk in entry.state.links_of(name)}
-            posed, best = entry.state.posed_candidates(name, ranked)
+            posed, best = entry.state.posed_and_ranked(name, ranked)
             return links, None, {int(k): T for k, T in posed.items()}, tuple((int(n), sc) for n, sc in best)
         placement = entry.state.add(name, fragment, vectors, order_key=stored.content_hash, ranked=ranked)
         entry.stored[name] = stored

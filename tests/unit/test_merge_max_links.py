@@ -51,7 +51,7 @@ def test_an_upload_stops_verifying_at_max_links_and_the_map_poses_the_rest():
     assert state.clusters() == every.clusters()
     # a replayed upload asks for its links and posed candidates as the map stands now: two each
     linked = {lk.reference if lk.source == "c4" else lk.source for lk in state.links_of("c4")}
-    again, ranked = state.posed_candidates("c4", ranked=3)
+    again, ranked = state.posed_and_ranked("c4", ranked=3)
     assert len(linked) == 2 and set(again) == {"c0", "c1", "c2", "c3"} - linked
     # ... and its best-scoring others: copies all score 1, so the linked ones come first, then a posed one
     assert [sc for _, sc in ranked] == [1.0, 1.0, 1.0] and {n for n, _ in ranked[:2]} == linked

@@ -19,6 +19,10 @@ the transform the map's poses give (:attr:`Placement.posed`), which the overlap 
 instead of registering the pair (``verify.verify_posed``). On the merge scenarios (each slab
 overlaps its neighbours only) it changed no figure by more than a few pairs (docs/RESULTS.md,
 section 7, session 16).
+
+The candidate scoring covers every stored fragment of the map, so an upload also learns the
+fragments with the best alignment score from its side (:attr:`Placement.ranked`): the overlap
+summary's list, exact over the map.
 """
 
 from __future__ import annotations
@@ -150,7 +154,7 @@ class MapState:
                          placed.in_map_frame(name), tuple(new_links), tuple(checked), posed,
                          self._ranked(scores, ranked, known))
 
-    def posed_candidates(self, name: str, ranked: int = 0) -> tuple[dict[str, np.ndarray], tuple[tuple[str, float], ...]]:
+    def posed_and_ranked(self, name: str, ranked: int = 0) -> tuple[dict[str, np.ndarray], tuple[tuple[str, float], ...]]:
         """For a fragment already added (a replayed upload): what :attr:`Placement.posed` and
         :attr:`Placement.ranked` hold, as the map stands now, over the other fragments; posed:
         its candidates that it has no link with (:meth:`links_of`)."""
