@@ -69,6 +69,51 @@ def test_fps_compiled_equals_the_numpy_loop_on_real_objects():
         np.testing.assert_array_equal(f, s)
 
 
+@pytest.mark.skipif(point_encoder._fpsample is None, reason="fpsample is not installed (the numpy loop is used)")
+def test_fps_bucket_sampler_or_its_fallback_equals_the_plain_sampler():
+    """The compiled path tries fpsample's bucket sampler first (its start point read back off the
+    result) and falls back to the plain one. On the objects of ten generated rooms (one floor
+    takes the fallback) and on random clouds in many shapes, every result equals the plain
+    sampler from the same start."""
+    from sgalign_server.data.synthetic import generate_scenes
+    from sgalign_server.model.point_encoder import _fps_bucket, _fps_compiled, _presample
+
+    clouds = [n.points[_presample(len(n.points), 8192)] for sc in generate_scenes(10, 5) for n in sc.nodes
+              if n.points is not None and len(n.points) > 512]
+    for s in range(40):
+        rng = np.random.default_rng(s)
+        clouds.append((rng.normal(size=(513 + 37 * s, 3)) * rng.uniform(0.1, 2.0, 3)).astype(np.float32))
+    hits = misses = 0
+    for cloud in clouds:
+        pts = cloud.astype(np.float64) - cloud.astype(np.float64).mean(axis=0)
+        start = int(np.argmax(np.einsum("ij,ij->i", pts, pts)))
+        plain = point_encoder._fpsample.fps_sampling(np.ascontiguousarray(pts, dtype=np.float32), 512, start_idx=start)
+        np.testing.assert_array_equal(_fps_compiled(cloud, 512), plain)
+        if _fps_bucket(pts, start, 512) is None:
+            misses += 1
+        else:
+            hits += 1
+    assert hits >= 0.9 * len(clouds) and misses >= 1, (hits, misses)
+
+
+@pytest.mark.skipif(point_encoder._fpsample is None, reason="fpsample is not installed (the numpy loop is used)")
+def test_fps_compiled_is_farthest_point_sampling_on_a_voxel_grid():
+    """On a voxel grid distances tie exactly and the samplers may break ties differently; the
+    result is still farthest point sampling: every point taken is at the largest distance from
+    those taken before it, starting from the point farthest from the centroid."""
+    rng = np.random.default_rng(5)
+    cloud = np.unique(np.round(rng.normal(size=(5000, 3)) * [0.6, 0.3, 0.4] / 0.02) * 0.02, axis=0).astype(np.float32)
+    idx = farthest_point_sample(cloud, 512)
+    pts = cloud.astype(np.float64) - cloud.astype(np.float64).mean(axis=0)
+    assert len(cloud) > 1000 and len(np.unique(idx)) == 512
+    assert np.isclose(np.linalg.norm(pts[idx[0]]), np.linalg.norm(pts, axis=1).max())
+    q = pts.astype(np.float32).astype(np.float64)  # the samplers' float32 coordinates
+    d = np.full(len(q), np.inf)
+    for i in range(1, 512):
+        d = np.minimum(d, ((q - q[idx[i - 1]]) ** 2).sum(axis=1))
+        assert d[idx[i]] >= d.max() - 1e-6
+
+
 def test_fps_rejects_empty_cloud():
     with pytest.raises(ValueError):
         farthest_point_sample(np.zeros((0, 3), np.float32), 8)

@@ -45,10 +45,12 @@ def farthest_point_sample_batch(clouds: list[np.ndarray], k: int, presample: int
     the first point is the one farthest from the centroid. With N <= k every point is kept and
     indices repeat (a PointNet max-pool ignores duplicates).
 
-    With ``compiled`` and the ``fpsample`` package installed, each cloud is sampled by its
-    ``fps_sampling`` (the same algorithm, the same start point; float32 distances): the same
-    indices as the numpy loop on real scans (all 67 objects of scene0000, test), 7x faster there.
-    Only exact distance ties (grids, duplicated points) may be broken differently.
+    With ``compiled`` and the ``fpsample`` package installed, each cloud is sampled by fpsample
+    (the same algorithm, the same start point; float32 distances; its bucket sampler where it
+    can start there, else ``fps_sampling``: :func:`_fps_compiled`): the same indices as the numpy
+    loop on real scans (all 67 objects of scene0000, test), 7x faster there and 3-4x more with
+    the bucket sampler. Only exact distance ties (grids, duplicated points) may be broken
+    differently; the result is farthest point sampling either way (test).
     """
     out: list[np.ndarray | None] = [None] * len(clouds)
     todo = []
@@ -90,13 +92,40 @@ def farthest_point_sample_batch(clouds: list[np.ndarray], k: int, presample: int
     return out  # type: ignore[return-value]
 
 
+#: Height of the k-d tree of fpsample's bucket sampler (buckets of 2**3 points: the fastest on
+#: objects of 512-2,000 points, docs/BENCHMARKS.md, Upload, session 16).
+BUCKET_HEIGHT = 3
+
+
 def _fps_compiled(points: np.ndarray, k: int) -> np.ndarray:
-    """Indices (k,) int64 into ``points`` (N > k, 3) by fpsample, from the point farthest from the centroid."""
+    """Indices (k,) int64 into ``points`` (N > k, 3) by fpsample, from the point farthest from the centroid.
+
+    First by its bucket sampler (QuickFPS: exact farthest point sampling, 3x faster here), which
+    starts from the point its k-d tree build leaves at ``start_idx`` (fpsample 1.0.2 indexes the
+    points after the build reorders them), not from the input's ``start_idx``. So the start point
+    goes first and the cloud is mirrored, axis by axis, to put it on the low side of the centroid:
+    a point at index 0 on the low side of every split stays at index 0. Whether it did is read off
+    the first index returned; where it did not (2 % of objects), the plain sampler runs."""
     pts = points.astype(np.float64)
     pts -= pts.mean(axis=0)  # centred: rounding independent of the frame
     start = int(np.argmax(np.einsum("ij,ij->i", pts, pts)))
+    got = _fps_bucket(pts, start, k)
+    if got is not None:
+        return got
     return np.asarray(_fpsample.fps_sampling(np.ascontiguousarray(pts, dtype=np.float32), k, start_idx=start),
                       dtype=np.int64)
+
+
+def _fps_bucket(pts: np.ndarray, start: int, k: int) -> np.ndarray | None:
+    """fpsample's bucket sampler from ``start`` on the centred float64 (N, 3) ``pts``, or None
+    when its k-d tree build moved the start point away from index 0 (see :func:`_fps_compiled`)."""
+    if len(pts) < 2 ** BUCKET_HEIGHT:
+        return None
+    order = np.r_[start, np.arange(start), np.arange(start + 1, len(pts))]
+    mirrored = pts[order] * np.where(pts[start] > 0, -1.0, 1.0)  # exact: sign flips
+    got = np.asarray(_fpsample.bucket_fps_kdline_sampling(np.ascontiguousarray(mirrored, dtype=np.float32), k,
+                                                          h=BUCKET_HEIGHT, start_idx=0), dtype=np.int64)
+    return order[got] if got[0] == 0 else None
 
 
 def farthest_point_sample(points: np.ndarray, k: int, presample: int = 8192) -> np.ndarray:
