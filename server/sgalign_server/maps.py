@@ -309,8 +309,9 @@ class Maps:
 
     def _summary_ranked(self) -> int:
         """How many best-scoring stored fragments an upload asks its merge for (``Merged.ranked``):
-        the summary's size, and room for those tied with them that the merge verified or posed."""
-        return self.config.summary_size + self.merger.config.max_candidates
+        the summary's size (the merge already puts those it verified or posed first among equal
+        scores, as :meth:`_rank` does)."""
+        return self.config.summary_size
 
     def _summary(self, loaded: _Loaded, merged) -> tuple[OverlapScore, ...]:  # noqa: ANN001 - a map_merge.Merged
         """The upload's overlap summary: the stored fragments of its map with the best alignment
