@@ -385,9 +385,10 @@ class MapState:
     def _best(self, scores: tuple[list[str], np.ndarray, np.ndarray], limit: int | None = None) -> list[str]:
         """:meth:`_candidates` from :meth:`_scores`."""
         names, sym, _ = scores
-        scored = sorted((-float(sc), self._entries[n].order_key, n) for n, sc in zip(names, sym)
-                        if sc >= self.config.candidate_score)
-        return [n for _, _, n in scored[: self.config.max_candidates if limit is None else limit]]
+        n = self.config.max_candidates if limit is None else limit
+        scored = sorted((-float(sym[i]), self._entries[names[i]].order_key, names[i]) for i in _leading(sym, n)
+                        if sym[i] >= self.config.candidate_score)
+        return [nm for _, _, nm in scored[:n]]
 
     def _ranked(self, scores: tuple[list[str], np.ndarray, np.ndarray], n: int,
                 known: set[str]) -> tuple[tuple[str, float], ...]:
@@ -396,7 +397,8 @@ class MapState:
         if n <= 0:
             return ()
         names, _, query = scores
-        order = sorted((-float(sc), nm not in known, self._entries[nm].order_key, nm) for nm, sc in zip(names, query))
+        order = sorted((-float(query[i]), names[i] not in known, self._entries[names[i]].order_key, names[i])
+                       for i in _leading(query, n))
         return tuple((nm, -neg) for neg, _, _, nm in order[:n])
 
     def _scores(self, entry: _Entry) -> tuple[list[str], np.ndarray, np.ndarray]:
@@ -455,6 +457,18 @@ class MapState:
         v = verify_pair(ea.fragment, eb.fragment, sim, self.config.verify, src_embeddings=ea.vectors,
                         ref_embeddings=eb.vectors, src_geometry=ea.geometry, ref_geometry=eb.geometry)
         return PairLink(a, b, v)
+
+
+def _leading(scores: np.ndarray, n: int) -> np.ndarray:
+    """Indices of the entries of ``scores`` (F,) that can be among the ``n`` best whatever breaks
+    ties: those at least the n-th largest score (all when F <= n), so a map's candidates and
+    ranking sort a few entries, not every fragment of the map."""
+    if n <= 0:
+        return np.zeros(0, dtype=np.int64)
+    if len(scores) <= n:
+        return np.arange(len(scores))
+    kth = np.partition(scores, len(scores) - n)[len(scores) - n]
+    return np.nonzero(scores >= kth)[0]
 
 
 def _combine(fragments: list[str], prev: MapPoses, part: MapPoses, affected: set[str], n_links: int) -> MapPoses:
