@@ -99,6 +99,13 @@ def oriented(link: PairLink, source: str, *, candidates: bool = True) -> Verific
                                registration=reg)
 
 
+def _by_other(name: str, links: Sequence[PairLink]) -> dict[int, PairLink]:
+    """``name``'s links by the other fragment's id, without candidate lists (the bulk of a
+    verification, which nobody reads after the merge)."""
+    return {int(lk.reference if lk.source == name else lk.source):
+            dataclasses.replace(lk, verification=dataclasses.replace(lk.verification, candidates=())) for lk in links}
+
+
 class _BuildProgress:
     """Log lines while a big map's state is built (every ``every_s`` seconds, then a summary when
     it took that long), so an operator sees a start working through it."""
@@ -197,18 +204,13 @@ class MapMerger:
         its links instead of its verifications, its posed candidates and ranking as the map stands now."""
         name = str(stored.fragment_id)
         if name in entry.stored:
-            links = {int(lk.reference if lk.source == name else lk.source):
-                     dataclasses.replace(lk, verification=dataclasses.replace(lk.verification, candidates=()))
-                     for lk in entry.state.links_of(name)}
             posed, best = entry.state.posed_and_ranked(name, ranked)
-            return links, None, {int(k): T for k, T in posed.items()}, tuple((int(n), sc) for n, sc in best)
+            return (_by_other(name, entry.state.links_of(name)), None, {int(k): T for k, T in posed.items()},
+                    tuple((int(n), sc) for n, sc in best))
         placement = entry.state.add(name, fragment, vectors, order_key=stored.content_hash, ranked=ranked)
         entry.stored[name] = stored
         record = self._record_locked(entry, stored, placement.links, defer)
-        # the candidate lists are the bulk of a verification and nobody reads them after the merge
-        return ({int(lk.reference if lk.source == name else lk.source):
-                 dataclasses.replace(lk, verification=dataclasses.replace(lk.verification, candidates=()))
-                 for lk in placement.checked}, record, {int(k): T for k, T in placement.posed.items()},
+        return (_by_other(name, placement.checked), record, {int(k): T for k, T in placement.posed.items()},
                 tuple((int(n), sc) for n, sc in placement.ranked))
 
     def _record_locked(self, entry: _MapEntry, stored: "StoredFragment", links: Sequence[PairLink],
