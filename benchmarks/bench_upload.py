@@ -10,7 +10,9 @@ Every upload carries a unique key and is acknowledged only after it is committed
         [--encode-processes N] [--merge-process 0|1]   (the server's; default serve's: 1 with two
         or more CPUs; 0 = in the server process)
 
-Prints one table row per level and, with --json FILE, writes the figures.
+Prints one table row per level and, with --json FILE, writes the figures. ``--cpu`` adds each
+level's CPU per upload of the server process and of its encoder and merge children (from /proc:
+what two cores allow is 2,000 ms over their sum).
 
 ``--stages N`` also times the stages of N sequential uploads in process (no gRPC): protobuf ->
 Fragment decoding, content hash, key lookup, encoder, store transaction, index catch-up, overlap
@@ -78,6 +80,23 @@ def start_server(data_dir: Path, model: str, workers: int, encode_processes: int
         proc.kill()
         raise RuntimeError(f"the server did not start: {line!r}")
     return proc, line.split()[-1]
+
+
+def process_cpu_s(pid: int) -> float:
+    """User + system CPU seconds of one process (all its threads) from /proc (Linux)."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def child_pids(pid: int) -> list[int]:
+    """The direct children of a process (the server's encoder and merge children), from /proc."""
+    out: list[int] = []
+    for task in sorted(os.listdir(f"/proc/{pid}/task")):
+        try:
+            out += [int(c) for c in Path(f"/proc/{pid}/task/{task}/children").read_text().split()]
+        except OSError:
+            pass
+    return out
 
 
 def run_level(target: str, fragments: list[Fragment], clients: int, tag: str) -> dict:
@@ -282,6 +301,8 @@ def main(argv: list[str] | None = None) -> int:
                     help="the server's --merge-process, also used by --stages (default: serve's, "
                          "1 with two or more CPUs)")
     ap.add_argument("--json", type=Path, default=None, help="also write the results here")
+    ap.add_argument("--cpu", action="store_true",
+                    help="also report the CPU per upload of the server and of each child process (Linux /proc)")
     ap.add_argument("--stages", type=int, default=0, metavar="N",
                     help="also time the stages of N in-process uploads (default: off)")
     ap.add_argument("--stage-threads", type=int, default=16, help="threads of the in-process group-commit run")
@@ -309,7 +330,14 @@ def main(argv: list[str] | None = None) -> int:
                                         args.merge_process)
             try:
                 run_level(target, fragments[:args.warmup], 1, "warm")
+                pids = [proc.pid] + child_pids(proc.pid) if args.cpu else []
+                before = [process_cpu_s(p) for p in pids]
                 r = run_level(target, fragments[args.warmup:], clients, "run")
+                if pids:  # CPU per acknowledged upload: server, then its children (encoder, merge)
+                    names = ["server"] + [Path(f"/proc/{p}/cmdline").read_text().split("\0")[2].rsplit(".", 1)[-1]
+                                          for p in pids[1:]]
+                    r["cpu_ms_per_upload"] = {n: round((process_cpu_s(p) - b) * 1000 / max(r["uploads"], 1), 2)
+                                              for n, p, b in zip(names, pids, before)}
             finally:
                 proc.terminate()
                 proc.wait(timeout=60)
@@ -317,6 +345,10 @@ def main(argv: list[str] | None = None) -> int:
         print(f"clients {clients:>3}: {r['fragments_per_s']:>7.1f} fragments/s ({r['nodes_per_s']:.0f} nodes/s), "
               f"latency p50 {r['p50_ms']} ms p99 {r['p99_ms']} ms, {r['uploads']} uploads in {r['seconds']} s, "
               f"{r['errors']} errors", flush=True)
+        if "cpu_ms_per_upload" in r:
+            cpu = r["cpu_ms_per_upload"]
+            print(f"             CPU per upload {sum(cpu.values()):.1f} ms: "
+                  + " + ".join(f"{n} {ms:.1f}" for n, ms in cpu.items()), flush=True)
     out: dict = {"model": args.model, "encode_processes": args.encode_processes, "merge_process": args.merge_process,
                  "results": results}
     if args.stages:
