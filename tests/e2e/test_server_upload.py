@@ -75,8 +75,9 @@ def test_upload_summary_finds_the_overlapping_fragment(server) -> None:
 
 
 def test_summary_answers_from_the_maps_poses_where_the_merge_had_links_enough(server) -> None:
-    """Four scans of one room: the fourth upload's merge stops at two links (MergeConfig.max_links)
-    and the summary checks the third stored scan under the transform the map's poses give."""
+    """Four scans of one room: the fourth upload's merge verifies one stored scan, every node
+    matched (a revisit, MergeConfig.revisit_share), and the summary checks the other two under
+    the transforms the map's poses give."""
     room = make_room(5)
     ups = [server.client.upload(make_fragment(room, range(20), session=f"r{k}", seed=10 + k, prefix=f"s{k}", key=f"s{k}"))
            for k in range(4)]
@@ -85,15 +86,15 @@ def test_summary_answers_from_the_maps_poses_where_the_merge_had_links_enough(se
     merge = server.server.maps.merger
     posed = [o for o in last.overlaps if o.fragment_id not in {
         str(k) for k in merge.add(*server.server.maps._merge_input(int(last.fragment.fragment_id))).checked}]
-    assert len(posed) == 1  # the replay's links are the two the merge made; the third: the map's
-    assert posed[0].registration.inliers == 20 and posed[0].registration.rmse < 0.01
+    assert len(posed) == 2  # the replay's links are the one the merge made; the others: the map's
     # an idempotent re-upload answers with the same summary
     again = server.client.upload(make_fragment(room, range(20), session="r3", seed=13, prefix="s3", key="s3"))
     assert not again.created and list(again.overlaps) == list(last.overlaps)
-    # the map's transform agrees with a registration of the pair made now (AlignFragments)
-    aligned = server.client.align(last.fragment.fragment_id, posed[0].fragment_id)
-    np.testing.assert_allclose(posed[0].registration.transform.matrix, aligned.registration.transform.matrix,
-                               atol=1e-3)
+    for o in posed:
+        assert o.registration.inliers == 20 and o.registration.rmse < 0.01
+        # the map's transform agrees with a registration of the pair made now (AlignFragments)
+        aligned = server.client.align(last.fragment.fragment_id, o.fragment_id)
+        np.testing.assert_allclose(o.registration.transform.matrix, aligned.registration.transform.matrix, atol=1e-3)
 
 
 def test_summary_takes_the_merges_ranking_and_registers_nothing_itself(tmp_path, baseline_encoder) -> None:
@@ -117,9 +118,10 @@ def test_summary_takes_the_merges_ranking_and_registers_nothing_itself(tmp_path,
     assert [len(u.overlaps) for u in ups] == [0, 1, 2, 3, 3, 3]
     assert all(o.overlaps and o.registration.inliers == 20 for u in ups for o in u.overlaps)
     text = text.decode()
-    # uploads 2-6 list 1, 2, 3, 3, 3 stored scans: the merge's links (1, 2, 2, 2, 2), then one posed
-    assert 'sgalign_pair_registrations_total{source="merge"} 9.0' in text
-    assert 'sgalign_pair_registrations_total{source="posed"} 3.0' in text
+    # uploads 2-6 list 1, 2, 3, 3, 3 stored scans: the merge's link (a revisit verifies one
+    # pair), then the map's poses for the rest (0, 1, 2, 2, 2)
+    assert 'sgalign_pair_registrations_total{source="merge"} 5.0' in text
+    assert 'sgalign_pair_registrations_total{source="posed"} 7.0' in text
     assert 'source="registered"' not in text
 
 

@@ -1,5 +1,6 @@
-"""An upload stops verifying once it has ``MergeConfig.max_links`` links; the map's poses answer
-for the candidates it left (``Placement.posed``), checked by ``verify_posed``."""
+"""An upload stops verifying once it has ``MergeConfig.max_links`` links, or once a link shows it
+revisits a place of the map (``MergeConfig.revisit_share``); the map's poses answer for the
+candidates it left (``Placement.posed``), checked by ``verify_posed``."""
 
 from __future__ import annotations
 
@@ -27,8 +28,8 @@ def test_an_upload_stops_verifying_at_max_links_and_the_map_poses_the_rest():
     frags, Ts = _copies(5)
     enc = BaselineEncoder()
     vecs = [enc.encode(f) for f in frags]
-    state = MapState(MergeConfig(max_links=2))
-    every = MapState(MergeConfig(max_links=None))
+    state = MapState(MergeConfig(max_links=2, revisit_share=None))
+    every = MapState(MergeConfig(max_links=None, revisit_share=None))
     for i, (f, v) in enumerate(zip(frags, vecs)):
         p = state.add(f"c{i}", f, v, order_key=f.key, ranked=3)
         q = every.add(f"c{i}", f, v, order_key=f.key)
@@ -58,6 +59,45 @@ def test_an_upload_stops_verifying_at_max_links_and_the_map_poses_the_rest():
     assert ranked[2][0] in again
     for other, T in again.items():
         np.testing.assert_allclose(T, Ts[int(other[1:])] @ invert(Ts[4]), atol=1e-4)
+
+
+def test_a_revisit_verifies_one_pair_and_the_map_poses_the_rest_of_its_place():
+    """Whole copies of one room: the first link verifies every node, so an upload verifies no other
+    copy (all in that link's component); the map is the one that verifying every pair builds."""
+    frags, Ts = _copies(5)
+    enc = BaselineEncoder()
+    vecs = [enc.encode(f) for f in frags]
+    state = MapState(MergeConfig())
+    every = MapState(MergeConfig(max_links=None, revisit_share=None))
+    for i, (f, v) in enumerate(zip(frags, vecs)):
+        p = state.add(f"c{i}", f, v, order_key=f.key, ranked=3)
+        every.add(f"c{i}", f, v, order_key=f.key)
+        assert len(p.checked) == len(p.links) == min(i, 1)
+        if i:
+            assert len(p.links[0].verification.verified) == len(f.nodes)  # a revisit: every node verified
+        linked = {lk.reference if lk.source == f"c{i}" else lk.source for lk in p.links}
+        assert set(p.posed) == {f"c{k}" for k in range(i)} - linked  # the rest of its place, posed
+        for other, T in p.posed.items():
+            np.testing.assert_allclose(T, Ts[int(other[1:])] @ invert(Ts[i]), atol=1e-4)
+    assert len(state.links) == 4
+    assert all(state.poses().in_map_frame(f"c{i}") for i in range(5))
+    assert state.clusters() == every.clusters()
+
+
+def test_partial_overlaps_are_no_revisit():
+    """Slabs of one scan, each overlapping its neighbours in part (the merge scenarios' cut): no
+    link covers most of a fragment, so the revisit rule changes no verification and no link."""
+    from sgalign_server.data.scenarios import cut_scenario
+
+    enc = BaselineEncoder()
+    slabs = list(cut_scenario(generate_scenes(1, 7)[0], 5, np.random.default_rng(3)).fragments)
+    states = [MapState(MergeConfig()), MapState(MergeConfig(revisit_share=None))]
+    for k, f in enumerate(slabs):
+        v = enc.encode(f)
+        a, b = (st.add(f"s{k}", f, v, order_key=f.key) for st in states)
+        assert [(lk.source, lk.reference) for lk in a.checked] == [(lk.source, lk.reference) for lk in b.checked]
+    assert sorted(states[0]._links) == sorted(states[1]._links) and len(states[0].links) >= 2
+    assert len(a.checked) == 3  # the last slab verified its three candidates, links or not
 
 
 def test_verify_posed_verifies_a_right_transform_and_refuses_a_wrong_one():

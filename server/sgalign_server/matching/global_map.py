@@ -20,6 +20,14 @@ instead of registering the pair (``verify.verify_posed``). On the merge scenario
 overlaps its neighbours only) it changed no figure by more than a few pairs (docs/RESULTS.md,
 section 7, session 16).
 
+A revisit verifies one pair: once a link's verified matches cover most of the smaller fragment's
+placed nodes (``revisit_share``, 0.8, and at least ``revisit_min``, 6), the upload and that
+fragment see one place, and the upload's other candidates in that fragment's component are
+posed by the map instead (candidates in other components are still verified, up to
+``max_links``). A robot that maps the same room again and again would otherwise register every
+upload twice; on the merge scenarios (slabs that overlap their neighbours in part) the rule
+changed no figure (docs/RESULTS.md, section 7, session 17).
+
 The candidate scoring covers every stored fragment of the map, so an upload also learns the
 fragments with the best alignment score from its side (:attr:`Placement.ranked`): the overlap
 summary's list, exact over the map.
@@ -50,6 +58,11 @@ class MergeConfig:
     candidate_score: float = 0.4  # symmetric alignment score a stored fragment needs to be verified
     max_candidates: int = 4  # stored fragments verified per upload (best scores first)
     max_links: int | None = 2  # stop verifying an upload's candidates once it made this many links (None: all)
+    # A revisit: a link whose verified matches cover at least revisit_share of the smaller fragment's
+    # placed nodes, and at least revisit_min of them, places the upload in that component; its other
+    # candidates there are not verified (None: off).
+    revisit_share: float | None = 0.8
+    revisit_min: int = 6
     voxel: float = 0.02  # metres, fused point clouds
     verify: VerifyConfig = MERGE_VERIFY  # stricter than the overlap question's (verify.py)
     poses: PoseConfig = field(default_factory=PoseConfig)
@@ -136,7 +149,12 @@ class MapState:
         new_links, checked = [], []
         scores = self._scores(entry)
         candidates = self._best(scores)
+        # the components (before this upload) that a revisit link placed it in
+        before = self.poses() if self.config.revisit_share is not None and len(candidates) > 1 else None
+        revisited: set[int] = set()
         for other in candidates:
+            if before is not None and before.components[other] in revisited:
+                continue
             link = self._verify(name, entry, other)
             checked.append(link)
             if link.verification.overlaps:
@@ -144,15 +162,27 @@ class MapState:
                 new_links.append(link)
                 if self.config.max_links is not None and len(new_links) >= self.config.max_links:
                     break
+                if before is not None and self._revisit(entry, other, link):
+                    revisited.add(before.components[other])
         self._entries[name] = entry
         self._touched.add(name)  # only its component (and those its links join) need new poses
         self._graphs = {}
         placed = self.poses()
-        posed = self._posed(name, candidates[len(checked):], placed)
-        known = {lk.reference if lk.source == name else lk.source for lk in checked} | set(posed)
+        verified = {lk.reference if lk.source == name else lk.source for lk in checked}
+        posed = self._posed(name, [c for c in candidates if c not in verified], placed)
+        known = verified | set(posed)
         return Placement(name, np.asarray(placed.poses[name]), placed.components[name],
                          placed.in_map_frame(name), tuple(new_links), tuple(checked), posed,
                          self._ranked(scores, ranked, known))
+
+    def _revisit(self, entry: _Entry, other: str, link: PairLink) -> bool:
+        """``link`` (of a new fragment ``entry`` with ``other``) verifies most of the smaller
+        fragment's placed nodes (``MergeConfig.revisit_share``, ``revisit_min``): the two cover
+        one place, so the map's poses place the new fragment against the rest of that component
+        as well as another registration would."""
+        smaller = min(int(entry.geometry.placed.sum()), int(self._entries[other].geometry.placed.sum()))
+        n = len(link.verification.verified)
+        return n >= self.config.revisit_min and n >= self.config.revisit_share * smaller
 
     def posed_and_ranked(self, name: str, ranked: int = 0) -> tuple[dict[str, np.ndarray], tuple[tuple[str, float], ...]]:
         """For a fragment already added (a replayed upload): what :attr:`Placement.posed` and
