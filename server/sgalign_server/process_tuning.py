@@ -1,7 +1,9 @@
-"""Process-wide tuning of the C libraries under the server: the allocator and numpy's BLAS.
+"""Process-wide tuning of the C libraries under the server (the allocator, numpy's BLAS) and of
+Python's garbage collector.
 
-Called once at the start of every ``sgalign-server`` command (cli.py) and of every child
-process (service/child.py); both are idempotent and do nothing where they do not apply.
+The first two are called once at the start of every ``sgalign-server`` command (cli.py) and of
+every child process (service/child.py); both are idempotent and do nothing where they do not
+apply. :func:`settle_gc` runs once start-up is done: in ``serve`` and in each child.
 """
 
 from __future__ import annotations
@@ -71,3 +73,24 @@ def one_blas_thread() -> None:
     from threadpoolctl import threadpool_limits
 
     threadpool_limits(limits=1, user_api="blas")
+
+
+
+def settle_gc() -> None:
+    """Once a process has started (the model loaded, the gRPC stack, the store and the children
+    set up): collect, then move every object alive into the collector's permanent generation
+    (``gc.freeze``), where its full passes no longer walk them.
+
+    The server holds about 330,000 tracked objects after start-up (grpc, SQLAlchemy, FAISS,
+    numpy), the merge process 110,000; the uploads' allocations trigger a full pass every 150 or
+    so, and each walked all of them: 0.2 s of the server's CPU per pass (2 passes in 300 bench
+    uploads, 0.39 s; the merge process 0.11 s), a stop of every request thread meanwhile. Frozen,
+    the same passes took 0.035 and 0.041 s. What requests allocate is collected as before.
+    ``SGALIGN_GC_FREEZE=0`` leaves the collector as Python sets it."""
+    import gc
+
+    if os.environ.get("SGALIGN_GC_FREEZE", "1").strip().lower() in ("0", "false", "no", "off"):
+        return
+    gc.collect()
+    gc.freeze()
+

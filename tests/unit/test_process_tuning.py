@@ -63,3 +63,28 @@ def test_idempotent_in_process() -> None:
         a = [np.ones(1 << 20, np.float32) for _ in range(6)]
         del a
     assert (_minor_faults() - f0) / 10 < 50
+
+
+def _gc_after_settle(env: dict[str, str]) -> tuple[int, int]:
+    """(frozen objects, objects a full collection walks) after start-up objects and settle_gc, in
+    a new interpreter; then a cycle made after it is still collected."""
+    code = (
+        "import gc, numpy, sqlalchemy, grpc\n"
+        "from sgalign_server.process_tuning import settle_gc\n"
+        "settle_gc()\n"
+        "class A: pass\n"
+        "a = A(); a.me = a; del a\n"
+        "assert gc.collect() >= 1  # made after the freeze: collected as usual\n"
+        "print(gc.get_freeze_count(), len(gc.get_objects()))\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], env={**os.environ, **env}, capture_output=True, text=True,
+                         check=True)
+    frozen, walked = out.stdout.split()
+    return int(frozen), int(walked)
+
+
+def test_settle_gc_freezes_the_start_up_objects_and_the_switch_turns_it_off() -> None:
+    frozen, walked = _gc_after_settle({})
+    assert frozen > 20_000 and walked < frozen / 10  # numpy, SQLAlchemy and grpc out of the full passes
+    frozen_off, walked_off = _gc_after_settle({"SGALIGN_GC_FREEZE": "0"})
+    assert frozen_off == 0 and walked_off > 20_000

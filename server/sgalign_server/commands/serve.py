@@ -67,6 +67,7 @@ class _JsonFormatter(logging.Formatter):
 
 def run(args: argparse.Namespace) -> int:
     from sgalign_server.service.app import create_server
+    from sgalign_server.process_tuning import settle_gc
     from sgalign_server.service.settings import Settings
 
     if args.json_logs:
@@ -74,6 +75,7 @@ def run(args: argparse.Namespace) -> int:
             handler.setFormatter(_JsonFormatter())
     settings = Settings.from_args(args)
     server, port = create_server(settings)
+    settle_gc()  # start-up done (the model, the index, the children): see process_tuning
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())

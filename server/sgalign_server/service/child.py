@@ -147,7 +147,7 @@ def serve_child(init: Callable[[Any], tuple[Any, Callable[[Any], Any]]]) -> None
     """The child's main: ``init(setup)`` -> (info for the parent, handler of one request)."""
     import signal
 
-    from sgalign_server.process_tuning import keep_freed_memory
+    from sgalign_server.process_tuning import keep_freed_memory, settle_gc
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C reaches the process group: the server drains first
     keep_freed_memory()
@@ -158,6 +158,7 @@ def serve_child(init: Callable[[Any], tuple[Any, Callable[[Any], Any]]]) -> None
     try:
         setup = conn.recv()
         info, handle = init(setup)
+        settle_gc()  # after the model and the rest of the start-up: see process_tuning
         conn.send(("ready", info))
         log.info("%s process %d ready", name, os.getpid())
     except BaseException:  # noqa: BLE001 - reported to the parent
