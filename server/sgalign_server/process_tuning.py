@@ -75,7 +75,6 @@ def one_blas_thread() -> None:
     threadpool_limits(limits=1, user_api="blas")
 
 
-
 def settle_gc() -> None:
     """Once a process has started (the model loaded, the gRPC stack, the store and the children
     set up): collect, then move every object alive into the collector's permanent generation
@@ -93,4 +92,3 @@ def settle_gc() -> None:
         return
     gc.collect()
     gc.freeze()
-

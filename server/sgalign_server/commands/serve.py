@@ -66,8 +66,8 @@ class _JsonFormatter(logging.Formatter):
 
 
 def run(args: argparse.Namespace) -> int:
-    from sgalign_server.service.app import create_server
     from sgalign_server.process_tuning import settle_gc
+    from sgalign_server.service.app import create_server
     from sgalign_server.service.settings import Settings
 
     if args.json_logs:

@@ -26,7 +26,7 @@ fragment see one place, and the upload's other candidates in that fragment's com
 posed by the map instead (candidates in other components are still verified, up to
 ``max_links``). A robot that maps the same room again and again would otherwise register every
 upload twice; on the merge scenarios (slabs that overlap their neighbours in part) the rule
-changed no figure (docs/RESULTS.md, section 7, session 17).
+moved the figures by a few pairs at most (docs/RESULTS.md, section 7, session 17).
 
 The candidate scoring covers every stored fragment of the map, so an upload also learns the
 fragments with the best alignment score from its side (:attr:`Placement.ranked`): the overlap
