@@ -25,8 +25,15 @@ MMAP_THRESHOLD_BYTES = 32 << 20  # glibc's largest accepted value on 64-bit (HEA
 TRIM_THRESHOLD_BYTES = 128 << 20
 #: ``SGALIGN_MALLOC_TUNING=0`` leaves glibc's defaults.
 ENV_SWITCH = "SGALIGN_MALLOC_TUNING"
+#: ``SGALIGN_GC_FREEZE=0`` leaves Python's collector as it is (:func:`settle_gc`).
+GC_SWITCH = "SGALIGN_GC_FREEZE"
 
 _tuned = False
+
+
+def _switched_off(name: str) -> bool:
+    """The environment variable ``name`` turns a tuning off (0, false, no, off; on by default)."""
+    return os.environ.get(name, "1").strip().lower() in ("0", "false", "no", "off")
 
 
 def keep_freed_memory() -> bool:
@@ -47,7 +54,7 @@ def keep_freed_memory() -> bool:
     global _tuned
     if _tuned:
         return True
-    if os.environ.get(ENV_SWITCH, "1").strip().lower() in ("0", "false", "no", "off"):
+    if _switched_off(ENV_SWITCH):
         return False
     if not sys.platform.startswith("linux"):
         return False
@@ -88,7 +95,7 @@ def settle_gc() -> None:
     ``SGALIGN_GC_FREEZE=0`` leaves the collector as Python sets it."""
     import gc
 
-    if os.environ.get("SGALIGN_GC_FREEZE", "1").strip().lower() in ("0", "false", "no", "off"):
+    if _switched_off(GC_SWITCH):
         return
     gc.collect()
     gc.freeze()
