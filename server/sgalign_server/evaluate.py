@@ -323,6 +323,7 @@ def score_pairs(pairs: Sequence[ScenePair], encoder: FragmentEncoder, *, thresho
     frags = [f for p in pairs for f in (p.source, p.reference)]
     embs, encode_s = _encode_all(encoder, frags)
     sg_ranks, pgm, scores, labels, reg_errors, per_pair, verdicts, checks = [], [], [], [], [], [], [], []
+    verify_config = VerifyConfig(registration=registration, skip_registration_below_score=False)
     t_reg = 0.0
     for k, p in enumerate(pairs):
         es, er = embs[2 * k], embs[2 * k + 1]
@@ -341,8 +342,9 @@ def score_pairs(pairs: Sequence[ScenePair], encoder: FragmentEncoder, *, thresho
                "mrr": round(float(np.mean(1.0 / r1)), 4) if len(r1) else None}
         # The service's verdict (issue 5): the alignment score AND a geometric verification that
         # the matches can be put into one frame; run on every pair, positives and negatives alike.
+        # The registration is what AlignFragments returns: made below the verdict's score gate too.
         t0 = time.perf_counter()
-        check = verify_pair(p.source, p.reference, cosine_similarity(es, er), VerifyConfig(registration=registration),
+        check = verify_pair(p.source, p.reference, cosine_similarity(es, er), verify_config,
                             src_embeddings=es, ref_embeddings=er)
         t_reg += time.perf_counter() - t0
         verdict = bool(check.overlaps) and a >= threshold  # what ScoreOverlap answers

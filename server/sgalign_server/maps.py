@@ -418,9 +418,14 @@ class Maps:
         else:
             check = self._verify(src.fragment, src.vectors, ref)
             overlaps = check.overlaps
+        registration = check.registration
+        if registration is None:  # the verdict's score gate skipped it, say: the caller asked for the transform
+            cfg = dataclasses.replace(self.config.verify, skip_registration_below_score=False)
+            registration = verify_pair(src.fragment, ref.fragment, cosine_similarity(src.vectors, ref.vectors), cfg,
+                                       src_embeddings=src.vectors, ref_embeddings=ref.vectors).registration
         matches = tuple(Correspondence(m.source, m.reference, m.similarity) for m in mutual)
         return Alignment(src.stored, ref.stored, matches, score, score >= self.config.overlap_threshold and overlaps,
-                         check.registration)
+                         registration)
 
     def unified_graph(self, map_id: str, page_size: int = 1000, include_points: bool = False) -> Iterator[GraphPage]:
         """The map's fused graph in pages of ``page_size`` nodes (see :class:`MapMerger`): nodes

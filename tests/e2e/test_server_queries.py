@@ -160,6 +160,37 @@ def test_score_overlap_and_align(lab) -> None:  # noqa: ANN001
     assert far.alignment_score < aligned.alignment_score
 
 
+def test_align_returns_the_transform_of_a_pair_below_the_verdicts_score_gate(tmp_path, baseline_encoder) -> None:  # noqa: ANN001
+    """A service whose verdict needs an alignment score of 0.95: the two halves of a room do not
+    overlap by it, and no registration is made for the overlap question, yet AlignFragments
+    still registers them when asked, and the transform puts the shared objects where they are."""
+    from sgalign_server.index.faiss_index import FaissIndex
+    from sgalign_server.map_values import MapsConfig, Scope
+    from sgalign_server.maps import Maps
+    from sgalign_server.matching.verify import VerifyConfig
+    from sgalign_server.store.repository import Store
+
+    store = Store.open(Store.sqlite_url(tmp_path))
+    index = FaissIndex.open(store, tmp_path / "index.faiss", baseline_encoder.dim, baseline_encoder.version)
+    maps = Maps(store, index, baseline_encoder, MapsConfig(verify=VerifyConfig(min_alignment_score=0.95)))
+    try:
+        room = make_room(0)
+        a = maps.upload(make_fragment(room, range(0, 18), session="robot1", seed=1, prefix="a")).fragment
+        b = maps.upload(make_fragment(room, range(10, 30), session="robot2", seed=2, prefix="b")).fragment
+        answer = maps.score_overlap(str(b.fragment_id), Scope(map_id="lab"))[0]
+        assert not answer.overlaps and answer.registration is None  # below the gate: not registered
+        aligned = maps.align(str(b.fragment_id), str(a.fragment_id))
+        assert aligned.alignment_score < 0.95 and not aligned.overlaps
+        T = np.asarray(aligned.registration.T)
+        frag_a, frag_b = maps._load(a.fragment_id).fragment, maps._load(b.fragment_id).fragment
+        for k in range(8):  # b0..b7 are a10..a17
+            pa, pb = frag_a.node(f"a{10 + k}").box.center, frag_b.node(f"b{k}").box.center
+            np.testing.assert_allclose(T[:3, :3] @ pb + T[:3, 3], pa, atol=1e-3)
+    finally:
+        maps.close_records()
+        store.close()
+
+
 def test_list_get_and_delete(lab) -> None:  # noqa: ANN001
     c = lab.client
     assert [(m.map_id, m.num_sessions, m.num_fragments, m.num_nodes) for m in c.list_maps()] == [

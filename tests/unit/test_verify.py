@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -13,7 +15,7 @@ from sgalign_server.matching.baseline import BaselineEncoder
 from sgalign_server.matching.box_registration import face_residuals, node_geometry, register_boxes
 from sgalign_server.matching.registration import Registration, RegistrationConfig
 from sgalign_server.matching.similarity import Match, cosine_similarity
-from sgalign_server.matching.verify import dual_softmax, verify_pair
+from sgalign_server.matching.verify import VerifyConfig, dual_softmax, verify_pair
 
 
 def room(n: int = 12, seed: int = 0) -> list[Box]:
@@ -118,6 +120,28 @@ def test_verify_pair_registers_sub_scans_and_refuses_different_rooms():
         v = verify_pair(neg.source, neg.reference, cosine_similarity(es, er), src_embeddings=es, ref_embeddings=er)
         refused += int(not v.overlaps)
     assert refused == 3
+
+
+def test_below_the_score_gate_the_registration_is_skipped_unless_asked_for_and_the_verdict_stays_no():
+    """A pair whose alignment score misses the gate: by default no registration is made (the
+    verdict is no whatever it finds); ``skip_registration_below_score=False`` makes it and reports
+    the transform (what AlignFragments and evaluate's registration need), the verdict still no."""
+    scan = generate_scenes(1, 0)[0]
+    pair = make_subscan_pair(scan, np.random.default_rng(0))
+    enc = BaselineEncoder()
+    es, er = enc.encode(pair.source), enc.encode(pair.reference)
+    sim = cosine_similarity(es, er)
+    passing = verify_pair(pair.source, pair.reference, sim, src_embeddings=es, ref_embeddings=er)
+    assert passing.overlaps and passing.registration is not None
+    gate = VerifyConfig(min_alignment_score=passing.alignment_score + 0.01)
+    skipped = verify_pair(pair.source, pair.reference, sim, gate, src_embeddings=es, ref_embeddings=er)
+    assert skipped.registration is None and not skipped.overlaps and not skipped.verified
+    asked = verify_pair(pair.source, pair.reference, sim, dataclasses.replace(gate, skip_registration_below_score=False),
+                        src_embeddings=es, ref_embeddings=er)
+    assert not asked.overlaps and asked.alignment_score == passing.alignment_score
+    np.testing.assert_array_equal(asked.registration.T, passing.registration.T)
+    assert asked.verified == passing.verified and asked.evidence == passing.evidence
+    assert np.linalg.norm(np.asarray(asked.registration.T)[:3, 3] - pair.T_ref_from_src[:3, 3]) < 0.2
 
 
 def test_geometric_assignment_pairs_overlapping_crops_and_leaves_look_alikes_apart():

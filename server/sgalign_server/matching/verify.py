@@ -55,6 +55,11 @@ class VerifyConfig:
     min_verified: int = 3  # verified matches needed to call the pair overlapping
     min_evidence: float = 2.0  # summed dual-softmax weight of the verified matches needed as well
     min_alignment_score: float = 0.4  # embedding alignment score needed too (when embeddings are given)
+    # Below that score the verdict is no whatever the geometry says, so the registration is skipped
+    # (the merge and the overlap summary verify many such candidates); False registers anyway and
+    # reports the transform and its verified matches, the verdict still no (a caller that asked
+    # for the transform of two given fragments: ``AlignFragments``, ``evaluate``'s registration).
+    skip_registration_below_score: bool = True
     # ... in the source-to-reference direction only (SGAligner's score, normalised by the reference's
     # nodes), or with ``symmetric_score`` the larger of the two directions, so a small fragment
     # whose every object is in a big one is not refused for the big one's size.
@@ -229,7 +234,8 @@ def verify_pair(source: Fragment, reference: Fragment, sim: np.ndarray, config: 
     src_placed, ref_placed = src.placed, ref.placed
     cands = tuple(m for m in top_k_matches(sim, config.top_k, config.min_candidate_similarity)
                   if src_placed[m.source] and ref_placed[m.reference])
-    if not cands or gate < config.min_alignment_score:  # cannot overlap: skip the registration
+    below = gate < config.min_alignment_score  # cannot overlap (False for a NaN score)
+    if not cands or (below and config.skip_registration_below_score):
         return Verification((), (), None, score, 0.0, False)
     pairs = np.array([[m.source, m.reference] for m in cands], dtype=np.int64)
     distinct = dual_softmax(sim, config.temperature)
@@ -245,12 +251,14 @@ def verify_pair(source: Fragment, reference: Fragment, sim: np.ndarray, config: 
     verified = tuple(verified_assignment(np.asarray(reg.T), src, ref, sim, reg_cfg.inlier_threshold,
                                          config.min_similarity))
     evidence = float(sum(distinct[m.source, m.reference] for m in verified))
+    if below:  # registered only to report the transform (skip_registration_below_score off)
+        return Verification(cands, verified, reg, score, evidence, False)
     if config.verdict is not None and src_embeddings is not None:
         v = Verification(cands, verified, reg, score, evidence, False)
         x, overlay = verdict_measurements(v, source, reference, src, ref, sim, reverse, config)
         return replace(v, overlaps=config.verdict.accepts(x, len(verified)), overlay=overlay)
-    overlaps = (len(verified) >= config.min_verified and evidence >= config.min_evidence
-                and not gate < config.min_alignment_score)  # NaN score (no embeddings): geometry decides
+    overlaps = (len(verified) >= config.min_verified
+                and evidence >= config.min_evidence)  # NaN score (no embeddings): geometry decides
     overlay = (0, 0)
     if overlaps and config.max_conflict_share < 1.0:
         overlay = overlay_conflicts(np.asarray(reg.T), src, ref, sim, [n.label for n in source.nodes],
