@@ -137,7 +137,8 @@ class MapServiceServicer:
 
     def AlignFragments(self, request, context):
         """Two stored fragments: node correspondences, alignment score and transform (the pair's
-        registration, as for ScoreOverlap).
+        registration, as for ScoreOverlap; made also when the alignment score is too low for the
+        pair to overlap, which overlaps = false then says).
         """
         context.set_code(grpc.StatusCode.UNIMPLEMENTED)
         context.set_details('Method not implemented!')
