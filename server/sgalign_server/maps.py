@@ -207,7 +207,8 @@ class Maps:
                 stored = self.store.add_fragment(fragment, vectors, self.model_version, digest, before_commit=mark)
             except DuplicateKey as dup:  # a concurrent upload with the same key won the race
                 return self._replay(dup.existing, digest)
-            self.index.sync(self.store)
+            self.index.sync_own(self.store, stored.seq, stored.map_id, np.asarray(stored.node_ids, dtype=np.int64),
+                                vectors, self.model_version)
             loaded = _Loaded(stored, fragment, vectors, _centroids(fragment), tuple(n.points for n in fragment.nodes))
             self._remember(loaded)
             ranked = self._summary_ranked()

@@ -74,6 +74,29 @@ def test_sync_follows_adds_deletes_and_reindex(store):
     assert_mirrors(index, store)
 
 
+def test_sync_own_takes_the_callers_vectors_when_its_write_is_next_else_syncs(store):
+    rng = np.random.default_rng(1)
+    index = FaissIndex(D, model_version="v1")
+    upload(store, rng, "lab", "r0")
+    index.sync(store)
+
+    def own(stored) -> int:  # noqa: ANN001 - what an upload does right after its commit
+        ids, vecs = store.fragment_embeddings(stored.fragment_id, "v1")[:2]
+        return index.sync_own(store, stored.seq, stored.map_id, np.asarray(ids), vecs, "v1")
+
+    assert own(upload(store, rng, "lab", "r1")) == 1  # the next change: its vectors go in
+    assert_mirrors(index, store)
+    late = upload(store, rng, "lab", "r0")
+    assert index.sync(store) == 1 and own(late) == 0  # another upload's sync applied it already
+    upload(store, rng, "house", "r0")  # a write of someone else in between: a gap, so a full sync
+    assert own(upload(store, rng, "lab", "r1")) == 2
+    assert_mirrors(index, store)
+    other = upload(store, rng, "lab", "r0", version="v2")
+    assert index.sync_own(store, other.seq, other.map_id, np.asarray(other.node_ids),
+                          np.ones((5, D), np.float32), "v2") == 0  # not this index's version: a sync, which skips it
+    assert_mirrors(index, store)
+
+
 def test_snapshot_then_replay_equals_rebuild(store, tmp_path, caplog):
     rng = np.random.default_rng(1)
     path = tmp_path / "index.snapshot"

@@ -300,6 +300,22 @@ class FaissIndex:
             self.store_id = store.store_id
             return applied
 
+    def sync_own(self, store: "Store", seq: int, map_id: str, node_ids: np.ndarray, vectors: np.ndarray,
+                 model_version: str) -> int:
+        """:meth:`sync` after the caller's own add (change ``seq``, its vectors in hand): when every
+        change before it is applied and it is the next, its vectors go in with no read of the
+        store; when a sync (another upload's) applied it already, nothing is done; else a
+        :meth:`sync`. Either way the index holds every change up to ``seq`` on return."""
+        with self._sync_lock:
+            if self.store_id == store.store_id and model_version == self.model_version:
+                if self.applied_seq >= seq:
+                    return 0
+                if self.applied_seq == seq - 1:
+                    self.add(map_id, node_ids, vectors)
+                    self.applied_seq = seq
+                    return 1
+        return self.sync(store)
+
     def rebuild(self, store: "Store") -> None:
         """Replace everything with the store's embeddings of ``model_version``, then catch up."""
         with self._sync_lock:

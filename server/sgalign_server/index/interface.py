@@ -49,6 +49,12 @@ class VectorIndex(Protocol):
         """Apply the store's changes after ``applied_seq``; returns how many were applied."""
         ...
 
+    def sync_own(self, store: "Store", seq: int, map_id: str, node_ids: np.ndarray, vectors: np.ndarray,
+                 model_version: str) -> int:
+        """:meth:`sync` right after the caller's own add (change ``seq``, with its vectors), which
+        an index may apply from those vectors; on return every change up to ``seq`` is applied."""
+        ...
+
     def rebuild(self, store: "Store") -> None:
         """Replace the whole content with the store's embeddings of ``model_version``."""
         ...

@@ -212,6 +212,11 @@ class MilvusIndex:
                 self._write_meta()
             return applied
 
+    def sync_own(self, store: "Store", seq: int, map_id: str, node_ids: np.ndarray, vectors: np.ndarray,
+                 model_version: str) -> int:
+        """A plain :meth:`sync` (the caller's vectors are not taken: this backend is for comparison)."""
+        return self.sync(store)
+
     def rebuild(self, store: "Store") -> None:
         """Drop every map collection and reload the store's embeddings of ``model_version``."""
         with self._sync_lock, self._write_lock:
