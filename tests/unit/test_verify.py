@@ -136,8 +136,8 @@ def test_below_the_score_gate_the_registration_is_skipped_unless_asked_for_and_t
     gate = VerifyConfig(min_alignment_score=passing.alignment_score + 0.01)
     skipped = verify_pair(pair.source, pair.reference, sim, gate, src_embeddings=es, ref_embeddings=er)
     assert skipped.registration is None and not skipped.overlaps and not skipped.verified
-    asked = verify_pair(pair.source, pair.reference, sim, dataclasses.replace(gate, skip_registration_below_score=False),
-                        src_embeddings=es, ref_embeddings=er)
+    asked_for = dataclasses.replace(gate, skip_registration_below_score=False)
+    asked = verify_pair(pair.source, pair.reference, sim, asked_for, src_embeddings=es, ref_embeddings=er)
     assert not asked.overlaps and asked.alignment_score == passing.alignment_score
     np.testing.assert_array_equal(asked.registration.T, passing.registration.T)
     assert asked.verified == passing.verified and asked.evidence == passing.evidence

@@ -55,8 +55,12 @@ PER_AXIS = True
 YAW_AGREEMENT = math.radians(2.0)
 #: ICP correspondence distances (metres), coarse to fine.
 ICP_SCHEDULE = (0.3, 0.1)
-#: Reference points ICP searches (a seeded subsample of the inlier objects' points beyond it).
-ICP_MAX_REF_POINTS = 4000
+#: Reference points ICP searches and source points it moves (seeded subsamples of the inlier
+#: objects' points beyond them). 2,000 / 600 since session 18 (4,000 / 1,500 before): ICP took 40 %
+#: less time per verified pair, and every registration and merge figure of evaluate stayed within
+#: a few millimetres (docs/RESULTS.md, section 6).
+ICP_MAX_REF_POINTS = 2000
+ICP_MAX_SRC_POINTS = 600
 
 
 @dataclass(frozen=True)
@@ -584,9 +588,9 @@ def _icp(T: np.ndarray, src: NodeGeometry, ref: NodeGeometry, mt: np.ndarray, w:
     p_all, q_all = np.concatenate([a for a, _ in pairs]), np.concatenate([b for _, b in pairs])
     if len(q_all) > ICP_MAX_REF_POINTS:
         q_all = q_all[np.sort(np.random.default_rng(config.seed).choice(len(q_all), ICP_MAX_REF_POINTS, replace=False))]
-    refined = icp_refine(T, p_all, q_all, dataclasses.replace(
-        config, icp_iterations=min(config.icp_iterations, 10), icp_max_points=min(config.icp_max_points, 1500)),
-        distances=ICP_SCHEDULE)  # one k-d tree and one subsample for the whole schedule
+    budget = dataclasses.replace(config, icp_iterations=min(config.icp_iterations, 10),
+                                 icp_max_points=min(config.icp_max_points, ICP_MAX_SRC_POINTS))
+    refined = icp_refine(T, p_all, q_all, budget, distances=ICP_SCHEDULE)  # one k-d tree and one subsample for the whole schedule
     terms = terms if terms is not None else _MatchTerms(src, ref, mt)
     res, _, _ = terms.residuals(refined[None, :3, :3], refined[None, :3, 3], offsets=False)
     if len(_one_to_one(res[0], mt, w, thr)) < len(inl):
