@@ -148,3 +148,40 @@ def test_any_upload_order_gives_the_same_unified_graph_with_more_partners_than_l
             links.append(len(state.links))
         assert all(s == sigs[0] for s in sigs)
         assert max(links) <= 1 + 2 * 3 and any(len(c) > 2 for c in sigs[0][0])  # capped, and merged
+
+
+def test_a_fragment_with_one_link_into_a_tree_is_posed_as_the_whole_solve_would_pose_it():
+    """The map keeps its poses when an upload adds a leaf to an unoptimised component (one link) or
+    a component of its own (none); after every upload they equal, bit for bit, solve_poses over
+    all the map's fragments and links: with the new fragment on either side of its link (order
+    keys rising or falling), and where loops make it optimise (two links per upload), also for a
+    fragment then added with one link into that optimised component."""
+    from sgalign_server.matching.global_map import PairLink
+    from sgalign_server.matching.poses import solve_poses
+
+    def assert_solved(state: MapState) -> None:
+        got = state.poses()
+        want = solve_poses(state.fragments, state._pose_links(state._links.values()), state.config.poses)
+        assert (got.components, got.anchors, got.links_used) == (want.components, want.anchors, want.links_used)
+        assert (got.optimised, got.rejected) == (want.optimised, want.rejected)
+        for name in state.fragments:
+            np.testing.assert_array_equal(got.poses[name], want.poses[name])
+
+    frags, _ = _copies(4)
+    other = generate_scenes(1, 11)[0].replace(key="elsewhere")
+    enc = BaselineEncoder()
+    order = [frags[0], other, *frags[1:]]
+    vecs = [enc.encode(f) for f in order]
+    for config in (MergeConfig(), MergeConfig(max_links=2, revisit_share=None)):
+        for key in (lambda i: f"a{i}", lambda i: f"z{9 - i}"):  # the new fragment: the link's reference, its source
+            state = MapState(config)
+            for i, (f, v) in enumerate(zip(order, vecs)):
+                state.add(f"f{i}", f, v, order_key=key(i))
+                assert_solved(state)
+            placed = state.poses()
+            assert placed.components["f1"] == 1 and len(placed.anchors) == 2  # the other room alone
+            assert bool(placed.optimised) == (config.revisit_share is None)  # loops without the revisit rule
+            lk = state.links[0]  # a copy of its reference, added with that one link
+            state.add_known("dup", state.fragment(lk.reference), vecs[int(lk.reference[1:])],
+                            [PairLink(lk.source, "dup", lk.verification)], order_key="m")
+            assert_solved(state)

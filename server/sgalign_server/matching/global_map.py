@@ -263,7 +263,10 @@ class MapState:
         if self._poses is not None and not self._touched:
             return self._poses
         prev, touched = self._poses, self._touched
-        if prev is None:
+        leaf = self._leaf_poses(prev, touched) if prev is not None and len(touched) == 1 else None
+        if leaf is not None:
+            self._poses = leaf
+        elif prev is None:
             self._poses = solve_poses(self.fragments, self._pose_links(self._links.values()), self.config.poses)
         else:
             comps = {prev.components[f] for lk in self._links.values() for f in (lk.source, lk.reference)
@@ -275,6 +278,38 @@ class MapState:
             self._poses = _combine(self.fragments, prev, part, affected, len(self._links))
         self._touched = set()
         return self._poses
+
+    def _leaf_poses(self, prev: MapPoses, touched: set[str]) -> MapPoses | None:
+        """The poses :meth:`poses` would solve when the one fragment added since ``prev`` has at
+        most one link, into a component whose poses were not optimised (a spanning tree): the
+        others keep theirs bit for bit (the tree gains a leaf, which moves none of them) and the
+        new one gets its neighbour's pose times the link, as the tree's walk computes it; no
+        link: a component of its own. None where that does not hold (solve instead)."""
+        (name,) = touched
+        if name in prev.poses:
+            return None
+        links = [lk for lk in self._links.values() if name in (lk.source, lk.reference)]
+        if len(links) > 1:
+            return None
+        poses, components = dict(prev.poses), dict(prev.components)
+        anchors = prev.anchors
+        if links:
+            (lk,) = links
+            neighbour = lk.reference if lk.source == name else lk.source
+            if neighbour not in prev.poses or prev.components[neighbour] in prev.optimised:
+                return None
+            T = np.asarray(lk.verification.registration.T, dtype=np.float64)  # T_ref_from_src
+            T_neighbour_from_new = invert(T) if lk.reference == name else invert(invert(T))
+            pose = prev.poses[neighbour] @ T_neighbour_from_new
+            components[name] = prev.components[neighbour]
+        else:
+            pose = np.eye(4)
+            components[name] = len(anchors)
+            anchors = (*anchors, name)
+        pose = pose.copy()
+        pose.setflags(write=False)
+        poses[name] = pose
+        return MapPoses(poses, components, anchors, len(self._links) - len(prev.rejected), prev.optimised, prev.rejected)
 
     @staticmethod
     def _pose_links(links) -> list[PoseLink]:
