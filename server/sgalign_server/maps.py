@@ -416,14 +416,12 @@ class Maps:
         if self._pairs_answer:
             check = self._pair(src, ref)
             overlaps = self._pair_verdict(check, score)
+            registration = check.registration
+            if registration is None:  # the merge's score gate may have skipped it: the caller asked for the transform
+                registration = self._verify(src.fragment, src.vectors, ref).registration  # no embeddings: no gate
         else:
             check = self._verify(src.fragment, src.vectors, ref)
-            overlaps = check.overlaps
-        registration = check.registration
-        if registration is None:  # the verdict's score gate skipped it, say: the caller asked for the transform
-            cfg = dataclasses.replace(self.config.verify, skip_registration_below_score=False)
-            registration = verify_pair(src.fragment, ref.fragment, cosine_similarity(src.vectors, ref.vectors), cfg,
-                                       src_embeddings=src.vectors, ref_embeddings=ref.vectors).registration
+            overlaps, registration = check.overlaps, check.registration
         matches = tuple(Correspondence(m.source, m.reference, m.similarity) for m in mutual)
         return Alignment(src.stored, ref.stored, matches, score, score >= self.config.overlap_threshold and overlaps,
                          registration)

@@ -288,7 +288,7 @@ class MapState:
         (name,) = touched
         if name in prev.poses:
             return None
-        links = [lk for lk in self._links.values() if name in (lk.source, lk.reference)]
+        links = self.links_of(name)
         if len(links) > 1:
             return None
         poses, components = dict(prev.poses), dict(prev.components)

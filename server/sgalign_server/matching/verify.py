@@ -57,8 +57,9 @@ class VerifyConfig:
     min_alignment_score: float = 0.4  # embedding alignment score needed too (when embeddings are given)
     # Below that score the verdict is no whatever the geometry says, so the registration is skipped
     # (the merge and the overlap summary verify many such candidates); False registers anyway and
-    # reports the transform and its verified matches, the verdict still no (a caller that asked
-    # for the transform of two given fragments: ``AlignFragments``, ``evaluate``'s registration).
+    # reports the transform and its verified matches, the verdict still no (``evaluate``'s
+    # registration, which measures what ``AlignFragments`` returns: a verification without
+    # embeddings, as ``Maps.align`` makes, has no score gate at all).
     skip_registration_below_score: bool = True
     # ... in the source-to-reference direction only (SGAligner's score, normalised by the reference's
     # nodes), or with ``symmetric_score`` the larger of the two directions, so a small fragment
