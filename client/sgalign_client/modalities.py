@@ -22,10 +22,21 @@ def parse_modalities(spec: str | Iterable[str]) -> frozenset[str]:
 
 
 def restrict_node(node: Node, keep: frozenset[str]) -> Node | None:
-    """The node with only the modalities in ``keep`` (None when nothing is left)."""
-    if node.modalities <= keep:
-        return node
+    """The node with only the modalities in ``keep`` (None when nothing is left).
+
+    The class ``label`` is text (a caption's first words), so it goes with T; the free
+    ``attributes`` (colour, material, affordance) describe the annotated object, as the caption
+    (T) and the structure encoder's box features (S) do, so they stay only with S or T. A
+    "P only" or "M only" node thus carries no class name and no annotated colour: the semantic
+    class is never a P or M cue (method.md), for any matcher.
+    """
     changes: dict[str, object] = {}
+    if "T" not in keep and node.label is not None:
+        changes["label"] = None
+    if not keep & {"S", "T"} and node.attributes:
+        changes["attributes"] = {}
+    if node.modalities <= keep:
+        return node.replace(**changes) if changes else node
     if "P" not in keep:
         changes["points"] = None
         changes["colors"] = None

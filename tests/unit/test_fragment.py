@@ -132,3 +132,15 @@ def test_with_modalities_drops_empty_nodes_and_edges():
     assert parse_modalities("P+M,t") == {"P", "M", "T"}
     with pytest.raises(ValueError, match="unknown modalities"):
         parse_modalities("PX")
+
+
+def test_with_modalities_keeps_the_label_only_with_text_and_attributes_only_with_structure_or_text():
+    """The class label is text and the free attributes (colour, material) describe the annotated
+    object: a "P only" or "M only" node must not carry them, or a matcher reading them would
+    answer a P -> M query with the class name."""
+    node = full_node(0).replace(label="chair", attributes={"rgb": "10,20,30"})
+    frag = Fragment(nodes=(node,))
+    for keep, label, attrs in (("P", None, {}), ("P,M", None, {}), ("M", None, {}), ("P,S", None, {"rgb": "10,20,30"}),
+                               ("T", "chair", {"rgb": "10,20,30"}), ("P,M,S,T,R", "chair", {"rgb": "10,20,30"})):
+        got = frag.with_modalities(keep).nodes[0]
+        assert (got.label, dict(got.attributes)) == (label, attrs), keep
