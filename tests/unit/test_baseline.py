@@ -37,7 +37,7 @@ def room(seed: int = 0) -> Fragment:
 def test_is_a_fragment_encoder_with_unit_rows():
     enc = BaselineEncoder()
     assert isinstance(enc, FragmentEncoder)
-    assert (enc.name, enc.version) == ("baseline", "baseline-1")
+    assert (enc.name, enc.version) == ("baseline", "baseline-2")
     emb = enc.encode(room())
     assert emb.shape == (6, enc.dim) and emb.dtype == np.float32
     np.testing.assert_allclose(np.linalg.norm(emb, axis=1), 1.0, atol=1e-5)
@@ -80,3 +80,30 @@ def test_geometric_check_registers_and_rejects_an_inconsistent_match():
     assert (0, 4) not in {(m.source, m.reference) for m in check.verified}
     centroids = np.array([n.box.center for n in src.nodes])
     assert registration_error(check.registration.T, T, centroids).success
+
+
+def test_a_mesh_alone_gives_size_height_and_shape_that_match_its_scan():
+    """A CAD mesh with no box, points, label or attributes still gets the geometry blocks, from
+    samples of its surface; a box-shaped object's mesh lands nearer its own scan than a
+    differently sized object's mesh, in any frame."""
+    from sgalign_client.fragment import Mesh
+
+    def cuboid(centre, size):
+        corners = np.array([[x, y, z] for x in (-.5, .5) for y in (-.5, .5) for z in (-.5, .5)]) * size + centre
+        faces = np.array([[0, 1, 3], [0, 3, 2], [4, 6, 7], [4, 7, 5], [0, 4, 5], [0, 5, 1],
+                          [2, 3, 7], [2, 7, 6], [0, 2, 6], [0, 6, 4], [1, 5, 7], [1, 7, 3]])
+        return Mesh(vertices=corners.astype(np.float32), faces=faces.astype(np.int32))
+
+    rng = np.random.default_rng(0)
+    specs = [((0.0, 0.0, 0.4), (1.6, 0.9, 0.8)), ((2.0, 1.0, 0.8), (0.3, 0.3, 1.6)), ((-2.0, 1.0, 1.0), (0.4, 1.2, 2.0))]
+    scans = Fragment(nodes=tuple(
+        Node(id=f"p{i}", points=(np.asarray(c) + (rng.random((300, 3)) - 0.5) * s).astype(np.float32))
+        for i, (c, s) in enumerate(specs)), frame="scan")
+    meshes = transform_fragment(yaw_transform(0.9, (1.0, -2.0, 0.0)), Fragment(
+        nodes=tuple(Node(id=f"m{i}", mesh=cuboid(np.asarray(c), np.asarray(s))) for i, (c, s) in enumerate(specs)),
+        frame="cad"))
+    enc = BaselineEncoder()
+    src, ref = enc.encode(scans), enc.encode(meshes)
+    assert (np.linalg.norm(ref, axis=1) > 0.99).all()  # baseline-1 gave a mesh-only node a zero row
+    sim = cosine_similarity(src, ref)
+    assert (sim.argmax(axis=1) == np.arange(3)).all(), sim

@@ -9,18 +9,22 @@ weight-averaged cosine of the blocks both have (a block a node lacks is zero):
 block         from                                                              weight
 ============  ===============================================================  =========
 size          box extents (horizontal max, horizontal min, vertical), else the  1.0
-              point cloud's principal horizontal extents and z range; log-space
+              geometry's principal horizontal extents and z range; log-space
               soft bins
 height        object bottom and top above the fragment's floor (min z over all  0.7
-              nodes' boxes and points); linear soft bins over 0..3 m
+              nodes' boxes, points and meshes); linear soft bins over 0..3 m
 colour        mean colour: ``attributes["rgb"]`` ("r,g,b") or the mean point    0.5
               colour; soft bins per channel
-shape         point cloud principal-axis spreads (sorted) and linearity /       0.7
-              planarity / scattering; present only with a point cloud
+shape         the geometry's principal-axis spreads (sorted) and linearity /    0.7
+              planarity / scattering; present only with a point cloud or mesh
 text          hashed bag of words of the label hint and the caption             1.0
 referrals     hashed bag of words of the referrals                              0.6
 context       hashed labels of the 4 nearest other nodes, weighted exp(-d/1 m)  0.6
 ============  ===============================================================  =========
+
+A node's *geometry* is its point cloud, else :data:`MESH_SAMPLES` points drawn uniformly by area
+on its mesh (the learned encoder's sampler, deterministic), so a CAD mesh alone has a size, a
+height and a shape to compare with a scan's.
 
 Soft bins (Gaussian bumps one bin wide) make the cosine of two scalars' codes a smooth kernel of
 their difference. Everything is invariant to a rotation about +z plus any translation: sizes and
@@ -120,12 +124,27 @@ def _principal(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return horiz, spreads
 
 
-def _z_range(node: Node) -> tuple[float, float] | None:
+#: Points drawn on a mesh for a node's geometry when it has no point cloud.
+MESH_SAMPLES = 512
+
+
+def _geometry(node: Node) -> np.ndarray | None:
+    """The node's points float (N, 3): its point cloud, else samples of its mesh, else None."""
+    if node.points is not None and len(node.points):
+        return node.points
+    if node.mesh is not None:
+        from sgalign_server.model.point_encoder import sample_mesh_surface  # numpy only; lazily: it sits beside torch
+
+        return sample_mesh_surface(node.mesh.vertices, node.mesh.faces, MESH_SAMPLES)
+    return None
+
+
+def _z_range(node: Node, geometry: np.ndarray | None) -> tuple[float, float] | None:
     if node.box is not None:
         c, s = node.box.center, node.box.size
         return float(c[2] - s[2] / 2), float(c[2] + s[2] / 2)
-    if node.points is not None and len(node.points):
-        z = node.points[:, 2]
+    if geometry is not None:
+        z = geometry[:, 2]
         return float(z.min()), float(z.max())
     return None
 
@@ -139,7 +158,7 @@ class BaselineEncoder:
     """
 
     name = "baseline"
-    version = "baseline-1"
+    version = "baseline-2"  # 2: a mesh alone gives the geometry blocks (baseline-1: label and attributes only)
     dim = sum(_BLOCK_DIMS.values())
 
     def __init__(self, weights: BaselineWeights = BaselineWeights(), use_label: bool = True):
@@ -147,21 +166,21 @@ class BaselineEncoder:
         self.use_label = use_label
 
     # -- blocks ---------------------------------------------------------------------------------
-    def _size(self, node: Node) -> np.ndarray | None:
+    def _size(self, node: Node, geometry: np.ndarray | None) -> np.ndarray | None:
         if node.box is not None:
             sx, sy, sz = (float(v) for v in node.box.size)
             ext = [max(sx, sy), min(sx, sy), sz]
-        elif node.points is not None and len(node.points) >= 3:
-            horiz, _ = _principal(node.points)
-            z = node.points[:, 2]
+        elif geometry is not None and len(geometry) >= 3:
+            horiz, _ = _principal(geometry)
+            z = geometry[:, 2]
             ext = [float(horiz[0]), float(horiz[1]), float(z.max() - z.min())]
         else:
             return None
         width = _LOG_SIZE[1] - _LOG_SIZE[0]
         return np.concatenate([_soft_bins(np.log(max(e, 0.02)), _LOG_SIZE, width) for e in ext])
 
-    def _height(self, node: Node, floor: float | None) -> np.ndarray | None:
-        zr = _z_range(node)
+    def _height(self, node: Node, geometry: np.ndarray | None, floor: float | None) -> np.ndarray | None:
+        zr = _z_range(node, geometry)
         if zr is None or floor is None:
             return None
         width = _HEIGHT[1] - _HEIGHT[0]
@@ -174,10 +193,10 @@ class BaselineEncoder:
         width = _CHANNEL[1] - _CHANNEL[0]
         return np.concatenate([_soft_bins(c, _CHANNEL, width) for c in rgb])
 
-    def _shape(self, node: Node) -> np.ndarray | None:
-        if node.points is None or len(node.points) < 5:
+    def _shape(self, geometry: np.ndarray | None) -> np.ndarray | None:
+        if geometry is None or len(geometry) < 5:
             return None
-        _, spreads = _principal(node.points)
+        _, spreads = _principal(geometry)
         l1, l2, l3 = (max(float(v), 1e-6) for v in spreads)
         ratios = [(l1 - l2) / l1, (l2 - l3) / l1, l3 / l1]  # linearity, planarity, scattering
         w_size, w_ratio = _LOG_SIZE[1] - _LOG_SIZE[0], _SHAPE_RATIO[1] - _SHAPE_RATIO[0]
@@ -209,7 +228,8 @@ class BaselineEncoder:
     def encode(self, fragment: Fragment) -> np.ndarray:
         """float32 (N, dim), L2-normalised (a node with no usable block gets a zero row)."""
         nodes = fragment.nodes
-        zs = [zr[0] for n in nodes if (zr := _z_range(n)) is not None]
+        geometries = [_geometry(n) for n in nodes]
+        zs = [zr[0] for n, g in zip(nodes, geometries) if (zr := _z_range(n, g)) is not None]
         floor = min(zs) if zs else None
         cents = [node_centroid(n) for n in nodes]
         has = np.array([c is not None for c in cents], dtype=bool)
@@ -221,10 +241,10 @@ class BaselineEncoder:
             names.append(" ".join(words[-1:]) or None)  # the head noun, roughly
         w = self.weights
         out = np.zeros((len(nodes), self.dim), dtype=np.float64)
-        for i, n in enumerate(nodes):
+        for i, (n, g) in enumerate(zip(nodes, geometries)):
             blocks = {
-                "size": self._size(n), "height": self._height(n, floor), "colour": self._colour(n),
-                "shape": self._shape(n), "text": self._text(n), "referrals": self._referrals(n),
+                "size": self._size(n, g), "height": self._height(n, g, floor), "colour": self._colour(n),
+                "shape": self._shape(g), "text": self._text(n), "referrals": self._referrals(n),
                 "context": self._context(i, names, centres, has),
             }
             start = 0
