@@ -329,6 +329,51 @@ def check_figures(encoder, pair_sets: dict[str, list[ScenePair]]) -> dict:
 
 # -- the loop ------------------------------------------------------------------------------------
 
+def warm_start(model: torch.nn.Module, path: Path) -> dict[str, list[str]]:
+    """Load a checkpoint's tensors into ``model`` by name: equal shapes are copied; a 2-D weight
+    that has more input columns here (a first layer fed extra features, appended last) gets the
+    checkpoint's columns and zeros for the rest, so the network computes exactly what the
+    checkpoint did until training moves those columns. Returns the names by what happened
+    ("copied", "widened", "kept": not in the checkpoint); raises on any other shape mismatch."""
+    payload = torch.load(path, map_location="cpu", weights_only=True)
+    if not isinstance(payload, dict) or "state_dict" not in payload:
+        raise ValueError(f"init_weights: {path} is not an sgalign model checkpoint")
+    source = payload["state_dict"]
+    done: dict[str, list[str]] = {"copied": [], "widened": [], "kept": []}
+    with torch.no_grad():
+        for name, t in model.state_dict().items():
+            s = source.get(name)
+            if s is None:
+                done["kept"].append(name)
+            elif s.shape == t.shape:
+                t.copy_(s)
+                done["copied"].append(name)
+            elif s.dim() == 2 and t.dim() == 2 and s.shape[0] == t.shape[0] and s.shape[1] < t.shape[1]:
+                t.zero_()
+                t[:, :s.shape[1]] = s
+                done["widened"].append(name)
+            else:
+                raise ValueError(f"init_weights: {name} is {tuple(s.shape)} in {path}, {tuple(t.shape)} here")
+    unused = sorted(set(source) - set(model.state_dict()))
+    if unused:
+        raise ValueError(f"init_weights: {path} has tensors this network lacks: {unused[:5]}")
+    return done
+
+
+def freeze_except(model: torch.nn.Module, prefixes: Sequence[str]) -> list[str]:
+    """Only parameters under the module names ``prefixes`` keep ``requires_grad``; returns their names."""
+    names = [n for n, _ in model.named_parameters()]
+    bad = [p for p in prefixes if not any(n == p or n.startswith(p + ".") for n in names)]
+    if bad:
+        raise ValueError(f"train_only: no parameters under {bad}")
+    trained = []
+    for n, p in model.named_parameters():
+        p.requires_grad_(any(n == q or n.startswith(q + ".") for q in prefixes))
+        if p.requires_grad:
+            trained.append(n)
+    return trained
+
+
 def _lr_at(step: int, total: int, cfg: TrainConfig) -> float:
     if step < cfg.warmup_steps:
         return cfg.lr * (step + 1) / cfg.warmup_steps
@@ -369,10 +414,17 @@ def train(cfg: TrainConfig, out: Path, *, data_root: Path | None = None, resume:
     prep_s = time.perf_counter() - t0
     log.info("features: %d training pairs prepared in %.1f s", len(prepared), prep_s)
 
-    model = build_model(cfg.model).to(dev)
+    model = build_model(cfg.model)
+    if cfg.init_weights:
+        started = warm_start(model, Path(cfg.init_weights))
+        log.info("warm start from %s: %s", cfg.init_weights, {k: len(v) for k, v in started.items()})
+    if cfg.train_only:
+        trained = freeze_except(model, cfg.train_only)
+        log.info("training %d parameter tensors under %s; the rest stay as initialised", len(trained), list(cfg.train_only))
+    model = model.to(dev)
     cross = (("P", "M"),) if cfg.cross_pm > 0 and {"P", "M"} <= set(model.modalities) else ()
     weighting = UncertaintyWeighting(loss_names(model.modalities)).to(dev)
-    params = list(model.parameters()) + list(weighting.parameters())
+    params = [p for p in model.parameters() if p.requires_grad] + list(weighting.parameters())
     opt = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
     steps_per_epoch = math.ceil(len(prepared) / cfg.batch_pairs)
     total_steps = cfg.epochs * steps_per_epoch

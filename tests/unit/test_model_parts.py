@@ -479,3 +479,27 @@ def test_cross_modal_term_without_fixed_side_trains_both_and_masks_twins():
     masked = alignment_terms(*outs, anchors, mods, 0.1, 1.0, cross=(("P", "M"),), twins=twins)
     assert float(masked["icl_PM"]) < float(plain["icl_PM"]) and float(masked["icl_M"]) < float(plain["icl_M"])
     assert torch.allclose(masked["icl_P"], plain["icl_P"]) and torch.allclose(masked["icl_joint"], plain["icl_joint"])
+
+
+def test_context_features_are_rigid_invariant_and_agree_between_a_scan_and_its_mesh():
+    """The P / M context (bottom and top above the fragment's floor, log extents) does not move
+    with a rotation about +z and a translation of the whole fragment, and an object's partial-free
+    scan and its mesh give the same heights."""
+    from sgalign_client.fragment import Box, Fragment, Mesh, Node
+    from sgalign_client.geometry import transform_fragment, yaw_transform
+    from sgalign_server.model.point_encoder import context_features, fragment_floor
+
+    corners = np.array([[x, y, z] for x in (0.0, 1.2) for y in (0.0, 0.5) for z in (0.4, 1.1)])
+    faces = np.array([[0, 1, 3], [0, 3, 2], [4, 6, 7], [4, 7, 5], [0, 4, 5], [0, 5, 1],
+                      [2, 3, 7], [2, 7, 6], [0, 2, 6], [0, 6, 4], [1, 5, 7], [1, 7, 3]])
+    pts = np.random.default_rng(0).random((400, 3)) * [1.2, 0.5, 0.7] + [0, 0, 0.4]
+    frag = Fragment(nodes=(Node(id="floor", box=Box(center=[0, 0, -0.05], size=[5, 5, 0.1])),
+                           Node(id="obj", points=pts.astype(np.float32), mesh=Mesh(vertices=corners, faces=faces))))
+    moved = transform_fragment(yaw_transform(2.1, (3.0, -1.0, 0.7)), frag)
+    for f in (frag, moved):
+        floor = fragment_floor(f.nodes)
+        node = f.nodes[1]
+        p, m = context_features([node.points, node.mesh.vertices], floor)
+        np.testing.assert_allclose(p[:2], [0.5, 1.2], atol=0.01)  # bottom and top above the floor's bottom
+        np.testing.assert_allclose(m, [0.5, 1.2, np.log(1.2), np.log(0.5), np.log(0.7)], atol=1e-5)
+        np.testing.assert_allclose(p[2:], m[2:], atol=0.06)  # log extents: PCA axes of the samples tilt a little

@@ -110,3 +110,44 @@ def test_mesh_groups_join_rigid_copies_of_one_mesh_across_both_sides():
     b = transform_fragment(yaw_transform(-2.0, [5.0, 5.0, 0.0]), a)  # the other side, in its own frame
     ga, gb = mesh_groups(a, b)
     assert ga.tolist() == [0, 0, 1, -1] and gb.tolist() == [0, 0, 1, -1]
+
+
+def test_warm_start_into_a_wider_network_then_training_only_p_and_m_keeps_every_other_weight(cache):
+    """A run warm-started from a checkpoint computes exactly that checkpoint's embeddings at the
+    start (the context columns added to the P and M heads start at zero), and ``train_only``
+    leaves every other parameter bit for bit as it was: nodes without P or M embed as before."""
+    from test_model_encoder import make_fragment
+
+    from sgalign_server.train import freeze_except, warm_start
+
+    base = cache / "base.pt"
+    train(TINY, base, data_root=cache / "no-data", run_dir=cache / "run0", progress=False, check=False)
+    base_model, _, _, _ = load_checkpoint(base)
+    wide_cfg = dataclasses.replace(SMALL, point_context=True)
+    from sgalign_server.model.checkpoint import build_model
+
+    wide = build_model(wide_cfg)
+    done = warm_start(wide, base)
+    assert sorted(done["widened"]) == ["heads.M.net.0.weight", "heads.P.net.0.weight"] and not done["kept"]
+    wide.eval()
+    frag = make_fragment(6)
+    table = {s: np.random.default_rng(len(s)).random(384).astype(np.float32) for n in frag.nodes
+             for s in (n.caption, *n.referrals) if s}
+    with torch.no_grad():
+        before = base_model(featurize(frag, SMALL, table))["joint"]
+        after = wide(featurize(frag, wide_cfg, table))["joint"]
+    assert torch.equal(before, after)
+    with pytest.raises(ValueError, match="train_only"):
+        freeze_except(build_model(SMALL), ["no_such_module"])
+
+    tuned = cache / "tuned.pt"
+    cfg = dataclasses.replace(TINY, model=wide_cfg, init_weights=str(base), seed=1,
+                              train_only=("point_p", "point_m", "heads.P", "heads.M"))
+    train(cfg, tuned, data_root=cache / "no-data", run_dir=cache / "run1", progress=False, check=False)
+    new_model, new_cfg, _, _ = load_checkpoint(tuned)
+    assert new_cfg.point_context
+    old = base_model.state_dict()
+    moved = {n for n, t in new_model.state_dict().items()
+             if n in old and (t.shape != old[n].shape or not torch.equal(t, old[n]))}
+    assert moved and all(n.startswith(("point_p.", "point_m.", "heads.P.", "heads.M.")) for n in moved), moved
+    assert any(n.startswith("heads.M.") for n in moved) and any(n.startswith("point_p.") for n in moved)

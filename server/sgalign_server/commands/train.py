@@ -28,6 +28,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=int, help="overrides the config's seed")
     p.add_argument("--device", default="cpu", choices=("cpu", "cuda"))
     p.add_argument("--epochs", type=int, help="overrides the config's epochs")
+    p.add_argument("--init", type=Path, help="warm start from these weights (overrides the config's init_weights)")
     p.add_argument("--baseline", action="store_true", help="train the SGAligner baseline configuration")
     p.add_argument("--no-progress", action="store_true", help="no progress bar (one line per epoch still)")
     p.set_defaults(func=run)
@@ -45,6 +46,11 @@ def run(args: argparse.Namespace) -> int:
         changes["seed"] = args.seed
     if args.epochs is not None:
         changes["epochs"] = args.epochs
+    if args.init is not None:
+        if not args.init.is_file():
+            print(f"sgalign-server train: --init: no such file: {args.init}", file=sys.stderr)
+            return 2
+        changes["init_weights"] = str(args.init)
     if args.baseline:
         changes["model"] = dataclasses.replace(cfg.model, architecture="sgaligner", yaw_canonical=False)
     if changes:

@@ -11,7 +11,7 @@ MODALITY_ORDER: tuple[str, ...] = ("P", "M", "S", "T", "R")
 
 #: ModelConfig fields added after weights were shipped, with the value every checkpoint without
 #: them implies (ModelConfig.to_dict leaves them out at that value).
-_LATER_FIELDS: dict[str, object] = {"point_yaw_turns": 1}
+_LATER_FIELDS: dict[str, object] = {"point_yaw_turns": 1, "point_context": False}
 
 
 @dataclass(frozen=True)
@@ -30,6 +30,10 @@ class ModelConfig:
     # P and M PointNet features averaged over 1, 2 (+180 deg) or 4 (+-90 deg too) turns of the
     # canonical frame about +z: blind to the PCA frame's sign (and axis) choice (point_encoder.PointNet)
     point_yaw_turns: int = 1
+    # P and M features also get the object's place under gravity: its bottom and top above the
+    # fragment's floor and its log extents (point_encoder.context_features); a CAD mesh and a scan of
+    # one object then share their height and size, which their unit-sphere shapes do not say
+    point_context: bool = False
     use_color: bool = True  # feed per-point RGB (with a presence flag) to the P PointNet
     # -- S (structure graph) --
     gat_hidden: int = 128  # GAT hidden units (two layers)
@@ -98,6 +102,13 @@ class TrainConfig:
     # negatives of the M ICL and the P <-> M term; False leaves them out, since no M embedding can
     # tell two identical meshes apart (the pair's own partner stays the target)
     twin_negatives: bool = True
+    # warm start: a checkpoint whose weights initialise the network (tensors of the same name; the
+    # columns a wider first layer adds start at zero, so the start computes what that checkpoint did)
+    init_weights: str = ""
+    # train only the parameters under these module names (e.g. "point_p", "heads.P"); () = all.
+    # Everything else keeps the initial weights bit for bit, so nodes without those modalities embed
+    # exactly as they did
+    train_only: tuple[str, ...] = ()
     threads: int = 1  # torch.set_num_threads: on the shared 2-core machine 2 threads ran 30x slower (spin contention)
     val_every: int = 1  # epochs between validation runs
     synthetic_seed: int = 10_000  # synthetic training scenes come from this seed (+ seed); far from eval seeds
@@ -115,4 +126,6 @@ class TrainConfig:
         unknown = sorted(set(d) - known)
         if unknown:
             raise ValueError(f"train config: unknown fields {unknown}")
+        if "train_only" in d:
+            d["train_only"] = tuple(d["train_only"])
         return TrainConfig(model=model, **d)

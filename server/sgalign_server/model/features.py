@@ -18,7 +18,8 @@ import torch
 from sgalign_client.fragment import Fragment, Mesh
 from sgalign_server.model.config import MODALITY_ORDER, ModelConfig
 from sgalign_server.model.lru import LRUCache
-from sgalign_server.model.point_encoder import (POINT_CHANNELS, farthest_point_sample_batch, point_features_batch,
+from sgalign_server.model.point_encoder import (CONTEXT_DIM, POINT_CHANNELS, context_features,
+                                                farthest_point_sample_batch, fragment_floor, point_features_batch,
                                                 sample_mesh_surfaces)
 from sgalign_server.model.structure_encoder import relation_bucket, structure_inputs
 from sgalign_server.model.text_encoder import TEXT_DIM, TextEncoder
@@ -55,6 +56,9 @@ class FragmentTensors:
     m_pooled: torch.Tensor | None = None  # (Nm, W + 1) pooled M features; rows in m_todo not yet filled
     m_todo: torch.Tensor | None = None  # int64 (Nm',) rows of m_index whose inputs are m_points
     m_keys: tuple[bytes, ...] | None = None  # (Nm,) content keys of the meshes (mesh_key)
+    # With ModelConfig.point_context: the objects' place under gravity (point_encoder.context_features)
+    p_ctx: torch.Tensor | None = None  # (Np, CONTEXT_DIM)
+    m_ctx: torch.Tensor | None = None  # (Nm, CONTEXT_DIM)
 
     def to(self, device: torch.device | str) -> "FragmentTensors":
         return FragmentTensors(**{k: (v.to(device) if isinstance(v, torch.Tensor) else v) for k, v in self.__dict__.items()})
@@ -133,6 +137,13 @@ def featurize(fragment: Fragment, cfg: ModelConfig, text_vectors: dict[str, np.n
     if m_todo:
         surfaces = sample_mesh_surfaces([(nodes[m_idx[r]].mesh.vertices, nodes[m_idx[r]].mesh.faces) for r in m_todo], km)
         m_pts, m_lr = point_features_batch(surfaces, None, cfg.yaw_canonical)
+    p_ctx = m_ctx = None
+    if cfg.point_context:
+        floor = fragment_floor(nodes)
+        # P: the sampled points (farthest point sampling keeps the extremes); M: the mesh's vertices
+        p_ctx = context_features(list(xyz), floor) if p_idx else np.zeros((0, CONTEXT_DIM), np.float32)
+        m_ctx = (context_features([nodes[i].mesh.vertices for i in m_idx], floor) if m_idx
+                 else np.zeros((0, CONTEXT_DIM), np.float32))
     for i, node in enumerate(nodes):
         if node.caption is not None:
             t_idx.append(i), t_emb.append(text_vectors[node.caption])
@@ -171,6 +182,7 @@ def featurize(fragment: Fragment, cfg: ModelConfig, text_vectors: dict[str, np.n
         s_centroid=t(s_centroid), rel_count=t(rel), attr_count=t(attr),
         m_pooled=None if m_pooled is None else t(m_pooled),
         m_todo=None if m_pooled is None else t(m_todo, torch.int64), m_keys=m_keys,
+        p_ctx=None if p_ctx is None else t(p_ctx), m_ctx=None if m_ctx is None else t(m_ctx),
     )
 
 

@@ -7,6 +7,10 @@ matters for telling objects apart). With ``yaw_canonical`` each object is turned
 (principal horizontal axis along +x, sign fixed by the third moment), so a rotation of the
 fragment about gravity leaves the input unchanged. Sampling is deterministic (it depends on the
 point count and the geometry only) so a rigidly moved copy yields the same samples.
+
+With ``ModelConfig.point_context`` the P and M heads also read where the object stands under
+gravity (:func:`context_features`: bottom and top above the fragment's floor, log extents), which
+the unit-sphere shape drops and which a scan and a CAD mesh of one object share.
 """
 
 from __future__ import annotations
@@ -230,6 +234,53 @@ def sample_mesh_surfaces(meshes: list[tuple[np.ndarray, np.ndarray]], k: int) ->
             pts += g
             pts_out[s:s + _SAMPLE_CHUNK] = pts
         out[rows] = pts_out.reshape(n, k, 3)
+    return out
+
+
+#: Context features of one P or M object (``ModelConfig.point_context``): its bottom and top above
+#: the fragment's floor (metres) and the logs of its two horizontal principal extents and of its
+#: vertical extent. All are invariant to a rotation of the fragment about +z and any translation.
+CONTEXT_DIM = 5
+_MIN_EXTENT = 0.01  # metres: the log of a flat object's extent stays finite
+
+
+def fragment_floor(nodes) -> float | None:  # noqa: ANN001 - Sequence[Node]
+    """The lowest z of the fragment's geometry (box bottoms, points, mesh vertices), or None."""
+    lows = []
+    for n in nodes:
+        if n.box is not None:
+            lows.append(float(n.box.center[2] - n.box.size[2] / 2))
+        if n.points is not None and len(n.points):
+            lows.append(float(n.points[:, 2].min()))
+        if n.mesh is not None and len(n.mesh.vertices):
+            lows.append(float(n.mesh.vertices[:, 2].min()))
+    return min(lows) if lows else None
+
+
+def context_features(clouds: list[np.ndarray], floor: float) -> np.ndarray:
+    """float32 (B, CONTEXT_DIM) for B objects given as float (K_b, 3) points (see CONTEXT_DIM): the
+    horizontal extents are the spans along the principal axes of the xy covariance (its angle in
+    closed form), largest first. All objects at once: one concatenation, segment reductions."""
+    out = np.zeros((len(clouds), CONTEXT_DIM), dtype=np.float32)
+    if not len(clouds):
+        return out
+    counts = np.fromiter((len(c) for c in clouds), dtype=np.int64, count=len(clouds))
+    if (counts == 0).any():
+        raise ValueError("context_features: an object without points")
+    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    p = np.concatenate(clouds).astype(np.float64)
+    z = p[:, 2]
+    xy = p[:, :2] - np.repeat(np.add.reduceat(p[:, :2], starts, axis=0) / counts[:, None], counts, axis=0)
+    x, y = xy[:, 0], xy[:, 1]
+    theta = 0.5 * np.arctan2(2.0 * np.add.reduceat(x * y, starts), np.add.reduceat(x * x - y * y, starts))
+    c, s = np.repeat(np.cos(theta), counts), np.repeat(np.sin(theta), counts)
+    u, v = x * c + y * s, y * c - x * s
+    span_u = np.maximum.reduceat(u, starts) - np.minimum.reduceat(u, starts)
+    span_v = np.maximum.reduceat(v, starts) - np.minimum.reduceat(v, starts)
+    lo, hi = np.minimum.reduceat(z, starts), np.maximum.reduceat(z, starts)
+    out[:, 0], out[:, 1] = lo - floor, hi - floor
+    spans = np.stack([np.maximum(span_u, span_v), np.minimum(span_u, span_v), hi - lo], axis=1)
+    out[:, 2:] = np.log(np.maximum(spans, _MIN_EXTENT))
     return out
 
 
