@@ -148,14 +148,17 @@ def pair_examples(scenarios: Sequence[Scenario], vectors: Callable[[int, int], n
                     counts)
 
 
-def merge_scenarios(dataset: str, split: str, n: int, seed: int, data=None) -> list[Scenario]:  # noqa: ANN001 - a Path
+def merge_scenarios(dataset: str, split: str, n: int, seed: int, data=None,  # noqa: ANN001 - a Path
+                    modalities: str | None = None) -> list[Scenario]:
+    """``n`` merge scenarios of ``dataset`` with ``modalities`` kept (default: the dataset's own)."""
     from sgalign_client.modalities import parse_modalities
     from sgalign_server import evaluate as E
     from sgalign_server.evaluate_merge import _scans, make_scenarios
 
     opts = E.EvalOptions(dataset=dataset, split=split, n_pairs=n, seed=seed,
                          data=data if dataset != "synthetic" else None)
-    return make_scenarios(_scans(dataset, opts), n, seed, parse_modalities(E.DEFAULT_MODALITIES[dataset]), dataset)
+    return make_scenarios(_scans(dataset, opts), n, seed, parse_modalities(modalities or E.DEFAULT_MODALITIES[dataset]),
+                          dataset)
 
 
 class _Encoded:
@@ -179,14 +182,14 @@ class _Encoded:
 
 
 def _examples_job(job: tuple) -> Examples:
-    """One worker's share: (dataset, split, n, seed, model, part, parts, data folder, label)."""
+    """One worker's share: (dataset, split, n, seed, model, part, parts, data folder, label, modalities)."""
     from sgalign_server import evaluate as E
     from sgalign_server.process_tuning import keep_freed_memory, one_blas_thread
 
-    dataset, split, n, seed, model, part, parts, data, label = job
+    dataset, split, n, seed, model, part, parts, data, label, modalities = job
     keep_freed_memory()
     one_blas_thread()
-    scenarios = merge_scenarios(dataset, split, n, seed, data)
+    scenarios = merge_scenarios(dataset, split, n, seed, data, modalities)
     vectors = _Encoded(E.load_matcher(model)).of(scenarios)
     def report(done: int, total: int) -> None:
         if done % 25 == 0 or done == total:
@@ -196,12 +199,15 @@ def _examples_job(job: tuple) -> Examples:
                          progress=report, label=label)
 
 
-def collect(sources: Sequence[tuple[str, str, int]], seed: int, model: str, workers: int = 1,
+def collect(sources: Sequence[tuple], seed: int, model: str, workers: int = 1,
             progress: Callable[[str], None] = print, data=None,  # noqa: ANN001 - a Path
             label: str = "links") -> Examples:
-    """The examples of every (dataset, split, scenarios) in ``sources``, in ``workers`` processes
-    (``data``: the layouts folder, default the shared data's; ``label``: see :data:`LABELS`)."""
-    jobs = [(d, s, n, seed, model, part, workers, data, label) for d, s, n in sources for part in range(workers)]
+    """The examples of every (dataset, split, scenarios[, modalities]) in ``sources``, in ``workers``
+    processes (``data``: the layouts folder, default the shared data's; ``label``: see :data:`LABELS`;
+    ``modalities``: kept in the scenarios, default the dataset's own)."""
+    sources = [tuple(src) + (None,) * (4 - len(src)) for src in sources]
+    jobs = [(d, s, n, seed, model, part, workers, data, label, m) for d, s, n, m in sources for part in range(workers)]
+    source_of = [k for k in range(len(sources)) for _ in range(workers)]
     t0 = time.perf_counter()
     if workers <= 1:
         parts = []
@@ -222,8 +228,7 @@ def collect(sources: Sequence[tuple[str, str, int]], seed: int, model: str, work
     counts = Counter()
     for p in parts:
         counts.update(p.counts)
-    source_of = [next(k for k, src in enumerate(sources) if src[:2] == job[:2]) for job in jobs]
-    offset = 1 + max(n for _, _, n in sources)  # scenario i of source k -> group k * offset + i
+    offset = 1 + max(src[2] for src in sources)  # scenario i of source k -> group k * offset + i
     return Examples(np.concatenate([p.X for p in parts]), np.concatenate([p.y for p in parts]),
                     np.concatenate([p.groups + k * offset for p, k in zip(parts, source_of)]), counts)
 

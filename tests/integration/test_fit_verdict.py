@@ -90,3 +90,17 @@ def test_fit_verdict_refuses_bad_arguments(tmp_path, capsys, monkeypatch):
     assert "--min-precision: must lie in (0, 1]" in capsys.readouterr().err
     assert main(["fit-verdict", "--model", str(weights), "--min-verified", "0"]) == 2
     assert "--min-verified: must be >= 1" in capsys.readouterr().err
+
+
+def test_pointcloud_scenarios_carry_points_only_and_give_examples():
+    """--pointcloud's source: synthetic scenarios whose objects keep their point clouds alone (no
+    box, mesh, text or label), and collect() turns them into registered examples."""
+    from sgalign_server.fit_verdict import collect
+
+    scenarios = merge_scenarios("synthetic", "all", 2, 3, modalities="P")
+    nodes = [n for s in scenarios for f in s.fragments for n in f.nodes]
+    assert nodes and all(n.points is not None and n.box is None and n.mesh is None and n.caption is None
+                         and n.label is None for n in nodes)
+    both = collect([("synthetic", "all", 2), ("synthetic", "all", 2, "P")], 3, "baseline", progress=lambda m: None)
+    alone = collect([("synthetic", "all", 2)], 3, "baseline", progress=lambda m: None)
+    assert len(both.y) > len(alone.y) and set(np.unique(both.groups)) > set(np.unique(alone.groups))

@@ -25,6 +25,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--scenarios", type=int, default=400,
                    help="ScanNet layouts train-scan scenarios (default %(default)s)")
     p.add_argument("--synthetic", type=int, default=200, help="synthetic scenarios (default %(default)s)")
+    p.add_argument("--pointcloud", type=int, default=0,
+                   help="synthetic scenarios with point clouds only (no boxes, meshes or text), so that the "
+                        "verdict also sees pairs of objects without boxes (default %(default)s)")
     p.add_argument("--validation", type=int, default=50,
                    help="ScanNet layouts validation scenarios for the threshold (default %(default)s)")
     p.add_argument("--data", type=Path,
@@ -57,7 +60,7 @@ def run(args: argparse.Namespace) -> int:
 
     if not args.model.exists():
         raise FileNotFoundError(f"--model: {args.model} does not exist")
-    for name in ("scenarios", "synthetic", "validation", "workers"):
+    for name in ("scenarios", "synthetic", "pointcloud", "validation", "workers"):
         if getattr(args, name) < (1 if name in ("validation", "workers") else 0):
             raise ValueError(f"--{name}: must be positive, got {getattr(args, name)}")
     if args.min_verified < 1:
@@ -67,16 +70,17 @@ def run(args: argparse.Namespace) -> int:
     command = (f"PYTHONHASHSEED={HASH_SEED} sgalign-server fit-verdict --model {shlex.quote(str(args.model))} "
                f"--scenarios {args.scenarios} --synthetic {args.synthetic} --validation {args.validation} "
                f"--seed {args.seed} --min-precision {args.min_precision} --min-verified {args.min_verified} "
-               f"--label {args.label}"
+               f"--label {args.label}" + (f" --pointcloud {args.pointcloud}" if args.pointcloud else "")
                + (f" --data {shlex.quote(str(args.data))}" if args.data else ""))
     t0 = time.perf_counter()
     encoder = E.load_matcher(str(args.model))
-    sources = [(d, s, n) for d, s, n in (("scannet-layouts", "train", args.scenarios),
-                                         ("synthetic", "all", args.synthetic)) if n]
+    sources = [(d, s, n, m) for d, s, n, m in (("scannet-layouts", "train", args.scenarios, None),
+                                               ("synthetic", "all", args.synthetic, None),
+                                               ("synthetic", "all", args.pointcloud, "P")) if n]
     if not sources:
         raise ValueError("--scenarios and --synthetic are both 0: no examples")
-    print(f"collecting examples ({', '.join(f'{n} {d} scenarios' for d, _, n in sources)}, seed {args.seed}, "
-          f"{args.workers} worker(s))", flush=True)
+    named = ", ".join(f"{n} {d}{' ' + m + '-only' if m else ''} scenarios" for d, _, n, m in sources)
+    print(f"collecting examples ({named}, seed {args.seed}, {args.workers} worker(s))", flush=True)
     ex = F.collect(sources, args.seed, str(args.model), args.workers, progress=lambda m: print(m, flush=True),
                    data=args.data, label=args.label)
     l2, losses = choose_l2(ex.X, ex.y, ex.groups)
