@@ -78,7 +78,7 @@ def run(args: argparse.Namespace) -> int:
                                                ("synthetic", "all", args.synthetic, None),
                                                ("synthetic", "all", args.pointcloud, "P")) if n]
     if not sources:
-        raise ValueError("--scenarios and --synthetic are both 0: no examples")
+        raise ValueError("--scenarios, --synthetic and --pointcloud are all 0: no examples")
     named = ", ".join(f"{n} {d}{' ' + m + '-only' if m else ''} scenarios" for d, _, n, m in sources)
     print(f"collecting examples ({named}, seed {args.seed}, {args.workers} worker(s))", flush=True)
     ex = F.collect(sources, args.seed, str(args.model), args.workers, progress=lambda m: print(m, flush=True),

@@ -126,6 +126,4 @@ class TrainConfig:
         unknown = sorted(set(d) - known)
         if unknown:
             raise ValueError(f"train config: unknown fields {unknown}")
-        if "train_only" in d:
-            d["train_only"] = tuple(d["train_only"])
-        return TrainConfig(model=model, **d)
+        return TrainConfig(model=model, **{k: tuple(v) if isinstance(v, list) else v for k, v in d.items()})

@@ -142,8 +142,7 @@ def featurize(fragment: Fragment, cfg: ModelConfig, text_vectors: dict[str, np.n
         floor = fragment_floor(nodes)
         # P: the sampled points (farthest point sampling keeps the extremes); M: the mesh's vertices
         p_ctx = context_features(list(xyz), floor) if p_idx else np.zeros((0, CONTEXT_DIM), np.float32)
-        m_ctx = (context_features([nodes[i].mesh.vertices for i in m_idx], floor) if m_idx
-                 else np.zeros((0, CONTEXT_DIM), np.float32))
+        m_ctx = context_features([nodes[i].mesh.vertices for i in m_idx], floor)
     for i, node in enumerate(nodes):
         if node.caption is not None:
             t_idx.append(i), t_emb.append(text_vectors[node.caption])
