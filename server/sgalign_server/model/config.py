@@ -95,7 +95,7 @@ class TrainConfig:
     train_m_points: int = 512  # points per mesh fed in training (random subset of the sampled set)
     # weight of an extra ICL term of one side's P embeddings (held fixed) against the other's M (scan to
     # CAD), both ways: M learns to land where P does (losses.alignment_terms); added outside the
-    # uncertainty weighting, which would rescale any fixed weight to about 1 (0 = off; RESULTS section 0)
+    # uncertainty weighting, which would rescale any fixed weight to about 1 (0 = off; RESULTS section 0b)
     cross_pm: float = 0.0
     cross_pm_fixed: bool = True  # hold the P side of that term fixed (False: both P and M learn from it)
     # identical meshes (twin instances of one catalogue model, e.g. the chairs around a table) are
