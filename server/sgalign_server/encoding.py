@@ -38,11 +38,11 @@ def calibrated_threshold(encoder: FragmentEncoder) -> float | None:
     return float(value) if value is not None else None
 
 
-def merge_verdict(encoder: FragmentEncoder):  # -> sgalign_server.matching.verdict.VerdictModel | None
+def merge_verdict(encoder: FragmentEncoder):  # -> a matching.verdict.TreeVerdict or VerdictModel, or None
     """The learned merge verdict fitted for ``encoder`` (``sgalign-server fit-verdict`` writes it
     into the checkpoint's meta), or None when it carries none. One fitted on another model version
     (the checkpoint's weights replaced since) is not used."""
-    from sgalign_server.matching.verdict import VerdictModel
+    from sgalign_server.matching.verdict import verdict_from_dict
 
     d = (getattr(encoder, "meta", None) or {}).get("merge_verdict")
     if not d:
@@ -50,7 +50,7 @@ def merge_verdict(encoder: FragmentEncoder):  # -> sgalign_server.matching.verdi
     import logging
 
     try:
-        model = VerdictModel.from_dict(d)
+        model = verdict_from_dict(d)
     except (ValueError, KeyError, TypeError) as e:  # fitted by another version of this code
         logging.getLogger(__name__).warning("the merge verdict in the checkpoint cannot be used (%s): using the "
                                             "evidence verdict; refit it with `sgalign-server fit-verdict`", e)

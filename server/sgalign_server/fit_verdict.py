@@ -7,8 +7,10 @@ fragment of each of three other places, is verified with the merge's verificatio
 registration puts into one frame is an example, labelled (``label="links"``, the default) right
 when the transform is right (RMSE of the shared objects' centres < 0.2 m) or when the node links
 the merge would draw under it are right (:data:`LABELS`); fragments of different places are never
-right. The L2 weight of the logistic regression is chosen by 5-fold cross-validation over the
-training scenarios (:func:`~sgalign_server.matching.verdict.choose_l2`).
+right. The verdict is boosted trees (``--kind trees``, the default:
+:func:`~sgalign_server.matching.verdict.fit_tree_verdict`) or a logistic regression (``--kind
+logistic``), whose L2 weight is chosen by 5-fold cross-validation over the training scenarios
+(:func:`~sgalign_server.matching.verdict.choose_l2`); the record keeps both kinds' held-out log loss.
 
 The decision threshold is chosen on the merge scenarios of ScanNet layouts validation scans: among
 :data:`THRESHOLDS`, the one with the highest pairwise merge recall whose precision is at least
@@ -34,7 +36,7 @@ from sgalign_server.matching.box_registration import node_geometry
 from sgalign_server.matching.global_map import MergeConfig
 from sgalign_server.matching.metrics import alignment_score, registration_error
 from sgalign_server.matching.similarity import cosine_similarity
-from sgalign_server.matching.verdict import VerdictModel
+from sgalign_server.matching.verdict import TreeVerdict, VerdictModel
 from sgalign_server.matching.verify import (
     MERGE_VERIFY, VerifyConfig, geometric_assignment, verdict_measurements, verify_pair,
 )
@@ -233,7 +235,7 @@ def collect(sources: Sequence[tuple], seed: int, model: str, workers: int = 1,
                     np.concatenate([p.groups + k * offset for p, k in zip(parts, source_of)]), counts)
 
 
-def choose_threshold(model: VerdictModel, scenarios: Sequence[Scenario], encoder: FragmentEncoder, seed: int,
+def choose_threshold(model: TreeVerdict | VerdictModel, scenarios: Sequence[Scenario], encoder: FragmentEncoder, seed: int,
                      min_precision: float = 0.98, thresholds: Sequence[float] = THRESHOLDS,
                      progress: Callable[[str], None] = print) -> tuple[float, list[dict]]:
     """The threshold by the merge figures of ``scenarios`` (see the module doc) and the table;
@@ -250,8 +252,14 @@ def choose_threshold(model: VerdictModel, scenarios: Sequence[Scenario], encoder
         row = {"threshold": t, "precision": r["merge_precision"], "recall": r["merge_recall"],
                "false_merges_mixed_map": r["mixed_map"]["false_merges_across_scans"]}
         table.append(row)
-        progress(f"  threshold {t:.2f}: merge precision {row['precision']:.4f} recall {row['recall']:.4f}, "
+        progress(f"  threshold {t:.2f}: merge precision {_figure(row['precision'])} recall {_figure(row['recall'])}, "
                  f"false merges in the mixed map {row['false_merges_mixed_map']}")
-    ok = [r for r in table if r["precision"] >= min_precision and r["false_merges_mixed_map"] == 0]
-    best = max(ok, key=lambda r: (r["recall"], r["threshold"])) if ok else max(table, key=lambda r: r["precision"])
+    # precision is None where a threshold links no pair at all
+    ok = [r for r in table if (r["precision"] or 0.0) >= min_precision and r["false_merges_mixed_map"] == 0]
+    best = (max(ok, key=lambda r: (r["recall"], r["threshold"])) if ok
+            else max(table, key=lambda r: (r["precision"] or 0.0, r["recall"] or 0.0)))
     return float(best["threshold"]), table
+
+
+def _figure(value: float | None) -> str:
+    return "-" if value is None else f"{value:.4f}"

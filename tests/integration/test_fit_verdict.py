@@ -67,6 +67,8 @@ def test_fit_verdict_writes_the_verdict_and_evaluate_uses_it(tmp_path, capsys, m
     assert len(record["validation"]) >= 2 and "--scenarios 3" in record["command"]
     assert "--min-verified 2 --label links" in record["command"] and verdict.min_verified == 2
     assert record["examples"]["same place / right"] > 0
+    assert record["kind"] == "boosted trees" and "--kind trees" in record["command"]  # the default
+    assert set(record["held_out_log_loss"]) == {"logistic", "trees"}
 
     result = tmp_path / "merge.json"
     assert main(["evaluate", "--task", "merge", "--dataset", "scannet-layouts", "--data", str(layouts), "--split",
@@ -76,6 +78,24 @@ def test_fit_verdict_writes_the_verdict_and_evaluate_uses_it(tmp_path, capsys, m
                  "validation", "--pairs", "2", "--model", str(weights), "--merge-verdict", "evidence",
                  "--json", str(result)]) == 0
     assert json.loads(result.read_text())["merge_verdict"] == "evidence"
+
+
+def test_fit_verdict_kind_logistic_writes_a_logistic_regression(tmp_path, capsys, monkeypatch):
+    from sgalign_server.matching.verdict import VerdictModel
+
+    monkeypatch.setenv("PYTHONHASHSEED", "0")
+    weights = tmp_path / "model.pt"
+    shutil.copy(shipped_weights_path(), weights)
+    layouts = tmp_path / "layouts"
+    write_layouts(layouts, n_scans=4, n_objects=20, first_scene=9900, scene_step=1, seed=1)
+    write_layouts(layouts, n_scans=2, n_objects=20, first_scene=9907, scene_step=10, seed=2)
+    assert main(["fit-verdict", "--model", str(weights), "--data", str(layouts), "--scenarios", "3", "--synthetic", "2",
+                 "--validation", "2", "--workers", "1", "--kind", "logistic"]) == 0
+    assert "fitted a logistic regression" in capsys.readouterr().out
+    after = load_encoder(weights)
+    assert isinstance(merge_verdict(after), VerdictModel)
+    record = after.meta["merge_verdict"]
+    assert record["format"] == 1 and "--kind logistic" in record["command"] and set(record["held_out_log_loss"]) == {"logistic"}
 
 
 def test_fit_verdict_refuses_bad_arguments(tmp_path, capsys, monkeypatch):

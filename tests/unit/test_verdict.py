@@ -148,3 +148,63 @@ def test_merge_verdict_is_read_from_the_checkpoint_meta_for_its_model_version_on
     with caplog.at_level(logging.WARNING):
         assert merge_verdict(_Encoder("abc", {"merge_verdict": older})) is None
     assert "cannot be used" in caplog.text and "fit-verdict" in caplog.text
+
+
+def test_boosted_trees_evaluate_as_scikit_learn_does_and_read_what_a_weighted_sum_cannot():
+    from sklearn.ensemble import HistGradientBoostingClassifier
+
+    from sgalign_server.matching.verdict import TREE_PARAMS, fit_tree_verdict
+
+    X, y = examples(1000)
+    # An interaction no weighted sum holds: right when two measurements lie on the same side of 0 (an XOR).
+    a, b = FEATURES.index("evidence"), FEATURES.index("unseen_share")
+    y = ((X[:, a] > 0) == (X[:, b] > 0)).astype(float)
+    trees = fit_tree_verdict(X, y, model_version="v1", min_verified=2)
+    assert trees == fit_tree_verdict(X, y, model_version="v1", min_verified=2)  # deterministic
+    Xt, _ = examples(seed=1)
+    Xt[:5, a] = np.nan  # a missing measurement follows the side scikit-learn sends it to
+    clf = HistGradientBoostingClassifier(random_state=0, early_stopping=False, **TREE_PARAMS).fit(X, y)
+    np.testing.assert_allclose(trees.probability(Xt), clf.predict_proba(Xt)[:, 1], rtol=0, atol=1e-12)
+    yt = ((Xt[5:, a] > 0) == (Xt[5:, b] > 0))
+    assert ((trees.probability(Xt[5:]) >= 0.5) == yt).mean() > 0.9
+    assert ((fit_verdict(X, y).probability(Xt[5:]) >= 0.5) == yt).mean() < 0.7  # no weighted sum holds an XOR
+    assert trees.probability(Xt[0]).shape == () and trees.probability(Xt[:3]).shape == (3,)
+    assert trees.accepts(Xt[6], 2) == bool(trees.probability(Xt[6]) >= 0.5) and not trees.accepts(Xt[6], 1)
+
+
+def test_boosted_trees_round_trip_and_refuse_what_this_code_cannot_read():
+    from sgalign_server.matching.verdict import TREE_FORMAT, TreeVerdict, fit_tree_verdict, verdict_from_dict
+
+    X, y = examples()
+    trees = fit_tree_verdict(X, y, threshold=0.3, model_version="abc", min_verified=2)
+    d = trees.to_dict()
+    assert d["format"] == TREE_FORMAT and verdict_from_dict(d) == trees and TreeVerdict.from_dict(d) == trees
+    np.testing.assert_array_equal(verdict_from_dict(d).probability(X), trees.probability(X))
+    logistic = fit_verdict(X, y, threshold=0.3)
+    assert verdict_from_dict(logistic.to_dict()) == logistic  # format 1 stays readable
+    assert trees.with_threshold(0.6).threshold == 0.6 and trees.with_threshold(0.6).value == trees.value
+    with pytest.raises(ValueError, match="features"):
+        verdict_from_dict({**d, "features": list(FEATURES[::-1])})
+    with pytest.raises(ValueError, match="threshold"):
+        trees.with_threshold(0.0)
+    with pytest.raises(ValueError, match="min_verified"):
+        trees.with_threshold(0.3, min_verified=0)
+    with pytest.raises(ValueError, match="format"):
+        TreeVerdict.from_dict({**d, "format": 1})
+    bad = [dict(t) for t in d["trees"]]
+    bad[0] = {**bad[0], "left": [len(bad[0]["left"]) + 5] + bad[0]["left"][1:]}
+    with pytest.raises(ValueError, match="tree 0, node 0: a feature or child out of range"):
+        verdict_from_dict({**d, "trees": bad})
+    bad[0] = {**d["trees"][0], "value": d["trees"][0]["value"][:-1]}
+    with pytest.raises(ValueError, match="tree 0: node arrays of different lengths"):
+        verdict_from_dict({**d, "trees": bad})
+
+
+def test_cross_validated_log_loss_prefers_the_trees_on_an_interaction():
+    from sgalign_server.matching.verdict import cross_validated_log_loss, fit_tree_verdict
+
+    X, _ = examples(600)
+    a, b = FEATURES.index("evidence"), FEATURES.index("unseen_share")
+    y = ((X[:, a] > 0) == (X[:, b] > 0)).astype(float)
+    groups = np.arange(600) // 6
+    assert cross_validated_log_loss(fit_tree_verdict, X, y, groups) < cross_validated_log_loss(fit_verdict, X, y, groups)

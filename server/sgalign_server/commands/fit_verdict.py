@@ -43,6 +43,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--label", choices=("transform", "links"), default="links",
                    help="what makes an example right: 'transform' (RMSE < 0.2 m) or 'links' (that, or the merge's "
                         "node links under it right; see fit_verdict.LABELS) (default %(default)s)")
+    p.add_argument("--kind", choices=("trees", "logistic"), default="trees",
+                   help="the verdict's model: 'trees' (gradient-boosted trees, matching.verdict.TreeVerdict) or "
+                        "'logistic' (logistic regression, the verdict before session 21) (default %(default)s)")
     p.add_argument("--dry-run", action="store_true", help="print the verdict, write nothing")
     p.set_defaults(func=run)
 
@@ -55,7 +58,7 @@ def run(args: argparse.Namespace) -> int:
         os.execve(sys.executable, [sys.executable, "-m", "sgalign_server.cli", *sys.argv[1:]], env)
     from sgalign_server import evaluate as E
     from sgalign_server import fit_verdict as F
-    from sgalign_server.matching.verdict import choose_l2, fit_verdict
+    from sgalign_server.matching.verdict import choose_l2, cross_validated_log_loss, fit_tree_verdict, fit_verdict
     from sgalign_server.model.checkpoint import update_meta
 
     if not args.model.exists():
@@ -70,7 +73,7 @@ def run(args: argparse.Namespace) -> int:
     command = (f"PYTHONHASHSEED={HASH_SEED} sgalign-server fit-verdict --model {shlex.quote(str(args.model))} "
                f"--scenarios {args.scenarios} --synthetic {args.synthetic} --validation {args.validation} "
                f"--seed {args.seed} --min-precision {args.min_precision} --min-verified {args.min_verified} "
-               f"--label {args.label}" + (f" --pointcloud {args.pointcloud}" if args.pointcloud else "")
+               f"--label {args.label} --kind {args.kind}" + (f" --pointcloud {args.pointcloud}" if args.pointcloud else "")
                + (f" --data {shlex.quote(str(args.data))}" if args.data else ""))
     t0 = time.perf_counter()
     encoder = E.load_matcher(str(args.model))
@@ -84,18 +87,26 @@ def run(args: argparse.Namespace) -> int:
     ex = F.collect(sources, args.seed, str(args.model), args.workers, progress=lambda m: print(m, flush=True),
                    data=args.data, label=args.label)
     l2, losses = choose_l2(ex.X, ex.y, ex.groups)
-    model = fit_verdict(ex.X, ex.y, l2=l2, model_version=encoder.version, min_verified=args.min_verified)
-    print(f"fitted on {len(ex.y)} registered pairs ({int(ex.y.sum())} right by '{args.label}'), L2 weight {l2:g} "
-          f"by 5-fold cross-validation over scenarios (held-out log loss "
-          f"{', '.join(f'{k:g}: {v:.4f}' for k, v in losses.items())}); choosing the threshold on "
-          f"{args.validation} validation scenarios", flush=True)
+    held_out = {"logistic": losses[l2]}
+    if args.kind == "trees":
+        held_out["trees"] = cross_validated_log_loss(fit_tree_verdict, ex.X, ex.y, ex.groups)
+        model = fit_tree_verdict(ex.X, ex.y, model_version=encoder.version, min_verified=args.min_verified)
+    else:
+        model = fit_verdict(ex.X, ex.y, l2=l2, model_version=encoder.version, min_verified=args.min_verified)
+    print(f"fitted {'boosted trees' if args.kind == 'trees' else 'a logistic regression'} on {len(ex.y)} registered "
+          f"pairs ({int(ex.y.sum())} right by '{args.label}'); held-out log loss by 5-fold cross-validation over "
+          f"scenarios: logistic {held_out['logistic']:.4f} (L2 weight {l2:g}; "
+          f"{', '.join(f'{k:g}: {v:.4f}' for k, v in losses.items())})"
+          + (f", trees {held_out['trees']:.4f}" if "trees" in held_out else "")
+          + f"; choosing the threshold on {args.validation} validation scenarios", flush=True)
     val = F.merge_scenarios("scannet-layouts", "validation", args.validation, 0, args.data)
     threshold, table = F.choose_threshold(model, val, encoder, 0, args.min_precision,
                                           progress=lambda m: print(m, flush=True))
     model = model.with_threshold(threshold)
     counts = {" / ".join(k) if isinstance(k, tuple) else k: v for k, v in sorted(ex.counts.items(), key=str)}
     record = {**model.to_dict(), "examples": counts, "l2": l2,
-              "cross_validation_log_loss": {str(k): v for k, v in losses.items()}, "validation": table,
+              "cross_validation_log_loss": {str(k): v for k, v in losses.items()}, "held_out_log_loss": held_out,
+              "validation": table,
               "command": command, "seconds": round(time.perf_counter() - t0, 1)}
     print(f"threshold {threshold} ({time.perf_counter() - t0:.0f} s)")
     if args.dry_run:
@@ -105,7 +116,9 @@ def run(args: argparse.Namespace) -> int:
     summary = args.model.with_suffix(".json")
     if summary.exists():
         data = json.loads(summary.read_text())
-        data["merge_verdict"] = record
+        # the summary is for reading: the trees' node arrays (a few hundred kB) stay in the checkpoint
+        data["merge_verdict"] = {k: v for k, v in record.items() if k != "trees"} | (
+            {"trees": f"{len(record['trees'])} trees, in the checkpoint's meta"} if "trees" in record else {})
         summary.write_text(json.dumps(data, indent=2, sort_keys=True))
     print(f"wrote the merge verdict into {args.model}" + (f" and {summary}" if summary.exists() else ""))
     return 0

@@ -41,7 +41,7 @@ from sgalign_server.matching.box_registration import (
 from sgalign_server.matching.metrics import alignment_score
 from sgalign_server.matching.registration import Registration, RegistrationConfig, register_matches
 from sgalign_server.matching.similarity import Match, top_k_matches
-from sgalign_server.matching.verdict import VerdictModel, verdict_features
+from sgalign_server.matching.verdict import TreeVerdict, VerdictModel, verdict_features
 
 
 @dataclass(frozen=True)
@@ -84,7 +84,7 @@ class VerifyConfig:
     # A learned verdict (matching/verdict.py) in place of min_verified, min_evidence and the two
     # checks' shares: its own min_verified and min_alignment_score apply; it needs the embeddings
     # (without them the rules above decide).
-    verdict: VerdictModel | None = None
+    verdict: TreeVerdict | VerdictModel | None = None
 
 
 #: The verification a merge link needs (``MergeConfig.verify``): more evidence, and both checks.
