@@ -64,6 +64,7 @@ def test_shipped_weights_load_by_default_with_their_version(encoder, record):
 
 def test_shipped_weights_carry_a_merge_verdict_for_their_version_and_the_server_uses_it(encoder, record):
     from sgalign_server.encoding import merge_verdict
+    from sgalign_server.matching.verdict import TreeVerdict
     from sgalign_server.service.app import merge_config_of
 
     verdict = merge_verdict(encoder)
@@ -72,6 +73,10 @@ def test_shipped_weights_carry_a_merge_verdict_for_their_version_and_the_server_
     assert record["merge_verdict"]["min_verified"] == verdict.min_verified
     assert record["merge_verdict"]["command"].startswith("PYTHONHASHSEED=0 sgalign-server fit-verdict")
     assert merge_config_of(encoder).verify.verdict == verdict
+    # boosted trees since session 21; the summary names them, the checkpoint's meta holds them
+    assert isinstance(verdict, TreeVerdict) and record["merge_verdict"]["kind"] == "boosted trees"
+    assert record["merge_verdict"]["trees"] == f"{len(verdict.value)} trees, in the checkpoint's meta"
+    assert record["merge_verdict"]["held_out_log_loss"]["trees"] < record["merge_verdict"]["held_out_log_loss"]["logistic"]
 
 
 @pytest.mark.parametrize("name", ["synthetic", "scannet-layouts"])
