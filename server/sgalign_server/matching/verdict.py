@@ -83,8 +83,36 @@ def verdict_features(*, verified_similarities: Sequence[float], evidence: float,
     return np.concatenate([m, [points_share], m * points_share])
 
 
+class _Verdict:
+    """What both kinds share: the checks of the decision's settings, the decision, a new threshold."""
+
+    features: tuple[str, ...]
+    threshold: float
+    min_verified: int
+
+    def probability(self, x: np.ndarray) -> np.ndarray:  # pragma: no cover - each kind has its own
+        raise NotImplementedError
+
+    def _check(self) -> None:
+        if self.features != FEATURES:
+            raise ValueError(f"merge verdict: features {list(self.features)} are not this code's {list(FEATURES)}")
+        if not 0.0 < self.threshold < 1.0:
+            raise ValueError(f"merge verdict: threshold must lie in (0, 1), got {self.threshold}")
+        if self.min_verified < 1:
+            raise ValueError(f"merge verdict: min_verified must be >= 1, got {self.min_verified}")
+
+    def accepts(self, x: np.ndarray, verified: int) -> bool:
+        """Whether a pair with measurements ``x`` and ``verified`` verified matches is linked."""
+        return verified >= self.min_verified and bool(self.probability(x) >= self.threshold)
+
+    def with_threshold(self, threshold: float, min_verified: int | None = None):  # noqa: ANN201 - the same kind
+        """The same model with another threshold (and ``min_verified``)."""
+        return replace(self, threshold=float(threshold),
+                       min_verified=self.min_verified if min_verified is None else int(min_verified))
+
+
 @dataclass(frozen=True)
-class VerdictModel:
+class VerdictModel(_Verdict):
     """Standardised-feature logistic regression: ``p = sigmoid(w . (x - mean) / scale + bias)``."""
 
     mean: tuple[float, ...]
@@ -97,27 +125,14 @@ class VerdictModel:
     min_verified: int = 3  # verified matches a linked pair needs (chosen with the threshold)
 
     def __post_init__(self) -> None:
-        if self.features != FEATURES:
-            raise ValueError(f"merge verdict: features {list(self.features)} are not this code's {list(FEATURES)}")
+        self._check()
         if not (len(self.mean) == len(self.scale) == len(self.weights) == len(FEATURES)):
             raise ValueError(f"merge verdict: expected {len(FEATURES)} means, scales and weights")
-        if not 0.0 < self.threshold < 1.0:
-            raise ValueError(f"merge verdict: threshold must lie in (0, 1), got {self.threshold}")
-        if self.min_verified < 1:
-            raise ValueError(f"merge verdict: min_verified must be >= 1, got {self.min_verified}")
 
     def probability(self, x: np.ndarray) -> np.ndarray:
         """The probability that the link is right, per row of ``x`` (..., len(FEATURES))."""
         z = (np.asarray(x, dtype=np.float64) - np.asarray(self.mean)) / np.asarray(self.scale)
         return 1.0 / (1.0 + np.exp(-(z @ np.asarray(self.weights) + self.bias)))
-
-    def accepts(self, x: np.ndarray, verified: int) -> bool:
-        """Whether a pair with measurements ``x`` and ``verified`` verified matches is linked."""
-        return verified >= self.min_verified and bool(self.probability(x) >= self.threshold)
-
-    def with_threshold(self, threshold: float, min_verified: int | None = None) -> "VerdictModel":
-        return replace(self, threshold=float(threshold),
-                       min_verified=self.min_verified if min_verified is None else int(min_verified))
 
     def to_dict(self) -> dict:
         return {"format": FORMAT, "features": list(self.features), "mean": list(self.mean), "scale": list(self.scale),
@@ -188,7 +203,7 @@ def _tuple_rows(rows, kind) -> tuple:  # noqa: ANN001 - per-tree sequences
 
 
 @dataclass(frozen=True)
-class TreeVerdict:
+class TreeVerdict(_Verdict):
     """Boosted regression trees on the features: ``p = sigmoid(baseline + sum of one leaf value per tree)``.
 
     Per tree and node (node 0 is the root): ``feature`` (the feature index, -1 at a leaf), ``split``
@@ -209,12 +224,7 @@ class TreeVerdict:
     _arrays: tuple = field(default=(), init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
-        if self.features != FEATURES:
-            raise ValueError(f"merge verdict: features {list(self.features)} are not this code's {list(FEATURES)}")
-        if not 0.0 < self.threshold < 1.0:
-            raise ValueError(f"merge verdict: threshold must lie in (0, 1), got {self.threshold}")
-        if self.min_verified < 1:
-            raise ValueError(f"merge verdict: min_verified must be >= 1, got {self.min_verified}")
+        self._check()
         rows = (self.feature, self.split, self.left, self.right, self.missing_left, self.value)
         if not self.feature or len({len(r) for r in rows}) != 1:
             raise ValueError("merge verdict: expected the same number (>= 1) of trees in every node array")
@@ -255,14 +265,6 @@ class TreeVerdict:
             node = np.where(go_left, left[trees, node], right[trees, node])  # leaves point at themselves
         raw = self.baseline + value[trees, node].sum(axis=1)
         return (1.0 / (1.0 + np.exp(-raw))).reshape(lead)
-
-    def accepts(self, x: np.ndarray, verified: int) -> bool:
-        """Whether a pair with measurements ``x`` and ``verified`` verified matches is linked."""
-        return verified >= self.min_verified and bool(self.probability(x) >= self.threshold)
-
-    def with_threshold(self, threshold: float, min_verified: int | None = None) -> "TreeVerdict":
-        return replace(self, threshold=float(threshold),
-                       min_verified=self.min_verified if min_verified is None else int(min_verified))
 
     def to_dict(self) -> dict:
         return {"format": TREE_FORMAT, "kind": "boosted trees", "features": list(self.features),
