@@ -228,16 +228,14 @@ class TreeVerdict(_Verdict):
         rows = (self.feature, self.split, self.left, self.right, self.missing_left, self.value)
         if not self.feature or len({len(r) for r in rows}) != 1:
             raise ValueError("merge verdict: expected the same number (>= 1) of trees in every node array")
-        depth = 0
         for t, feats in enumerate(self.feature):
             n = len(feats)
             if n == 0 or any(len(r[t]) != n for r in rows):
                 raise ValueError(f"merge verdict: tree {t}: node arrays of different lengths")
-            for k in range(n):
+            for k in range(n):  # children come after their parent, so every walk ends at a leaf
                 inner = feats[k] >= 0
                 if inner and not (feats[k] < len(FEATURES) and k < self.left[t][k] < n and k < self.right[t][k] < n):
                     raise ValueError(f"merge verdict: tree {t}, node {k}: a feature or child out of range")
-            depth = max(depth, _depth(feats, self.left[t], self.right[t]))
         # Padded (trees, nodes) arrays for :meth:`probability`; a leaf points at itself.
         T, N = len(self.feature), max(len(f) for f in self.feature)
         arrays = [np.full((T, N), -1, dtype=np.int64), np.zeros((T, N)), np.zeros((T, N), dtype=np.int64),
@@ -248,18 +246,17 @@ class TreeVerdict(_Verdict):
                 a[t, :n] = r[t]
             leaf = arrays[0][t, :n] < 0
             arrays[2][t, :n][leaf] = arrays[3][t, :n][leaf] = np.arange(n)[leaf]
-        object.__setattr__(self, "_arrays", (*arrays, depth))
+        object.__setattr__(self, "_arrays", tuple(arrays))
 
     def probability(self, x: np.ndarray) -> np.ndarray:
         """The probability that the link is right, per row of ``x`` (..., len(FEATURES))."""
         x = np.asarray(x, dtype=np.float64)
         lead = x.shape[:-1]
         X = x.reshape(-1, x.shape[-1])
-        feature, split, left, right, missing_left, value, depth = self._arrays
+        feature, split, left, right, missing_left, value = self._arrays
         trees = np.arange(feature.shape[0])[None, :]
         node = np.zeros((X.shape[0], feature.shape[0]), dtype=np.int64)  # (rows, trees)
-        for _ in range(depth):
-            f = feature[trees, node]
+        while (f := feature[trees, node]).max(initial=-1) >= 0:  # until every row sits at a leaf of every tree
             v = X[np.arange(X.shape[0])[:, None], np.maximum(f, 0)]
             go_left = np.where(np.isnan(v), missing_left[trees, node], v <= split[trees, node])
             node = np.where(go_left, left[trees, node], right[trees, node])  # leaves point at themselves
@@ -285,18 +282,6 @@ class TreeVerdict(_Verdict):
                    _tuple_rows((t["right"] for t in trees), int), _tuple_rows((t["missing_left"] for t in trees), bool),
                    _tuple_rows((t["value"] for t in trees), float), float(d["threshold"]),
                    str(d.get("model_version", "")), tuple(d["features"]), int(d["min_verified"]))
-
-
-def _depth(feature: Sequence[int], left: Sequence[int], right: Sequence[int]) -> int:
-    """Edges on the longest root-to-leaf path of one tree."""
-    best, stack = 0, [(0, 0)]
-    while stack:
-        k, d = stack.pop()
-        if feature[k] < 0:
-            best = max(best, d)
-        else:
-            stack += [(left[k], d + 1), (right[k], d + 1)]
-    return best
 
 
 def verdict_from_dict(d: Mapping) -> "VerdictModel | TreeVerdict":
