@@ -14,16 +14,23 @@ model's learned verdict when it has one, the checks computed as the merge does) 
   hypothesis score ranks the true transform above the estimate (then the search missed it) or
   below (then the score prefers the wrong one);
 * pairs of fragments of different places (one fragment of each scenario against fragments of
-  three other scenarios): how many the verdict accepts.
+  three other scenarios): how many the verdict accepts;
+* with ``--alternatives H``, for the pairs sharing 2 or more objects: at which rank the right
+  transform sits among the H best distinct hypotheses of the registration's own search (each
+  refitted as the registration refits its winner; distinct: 3 degrees or 0.3 m apart), and what
+  the learned verdict would link if it judged all H and took the likeliest (against what it
+  links judging the registration's one answer).
 
     .venv/bin/python scripts/merge_pair_audit.py [--dataset scannet-layouts] [--split validation]
-        [--scenarios 50] [--seed 0] [--model shipped] [--merge-verdict model|evidence] [--json FILE]
+        [--scenarios 50] [--seed 0] [--model shipped] [--merge-verdict model|evidence] [--alternatives H]
+        [--json FILE]
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 from collections import Counter
 from dataclasses import replace
@@ -41,6 +48,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--model", default="shipped")
     ap.add_argument("--merge-verdict", default="model", choices=("model", "evidence"),
                     help="the model's learned merge verdict (when it has one) or the evidence rules")
+    ap.add_argument("--alternatives", type=int, default=0,
+                    help="also rank the right transform among this many distinct hypotheses (learned verdict)")
     ap.add_argument("--json", default="")
     args = ap.parse_args(argv)
 
@@ -121,6 +130,7 @@ def main(argv: list[str] | None = None) -> int:
                     return float(_score(res, cert, mt, w, thr)[0])
 
                 failures["search (truth scores higher)" if score(Tt) > score(T) + 1e-9 else "score (truth scores lower)"] += 1
+    alt_table = alternatives_audit(scenarios, vectors, merge_cfg, args.alternatives) if args.alternatives else {}
     rng = np.random.default_rng(args.seed)
     cross = Counter()
     for i, sc in enumerate(scenarios):
@@ -148,11 +158,114 @@ def main(argv: list[str] | None = None) -> int:
                          "accepted_wrong_links_right": acc_wl})
     print("wrong transforms of pairs sharing >= 3 objects:", dict(failures))
     print("pairs of different places:", dict(cross))
+    for key in sorted(alt_table):
+        print("alternatives:", " / ".join(key), alt_table[key])
     if args.json:
         with open(args.json, "w") as f:
             json.dump({"args": vars(args), "model": encoder.version, "pairs": out_rows, "wrong_transform_causes": dict(failures),
-                       "cross_place_pairs": dict(cross)}, f, indent=2)
+                       "cross_place_pairs": dict(cross),
+                       "alternatives": {" / ".join(k): v for k, v in sorted(alt_table.items())}}, f, indent=2)
     return 0
+
+
+def distinct_hypotheses(src, ref, mt: np.ndarray, w: np.ndarray, config, h: int) -> list:  # noqa: ANN001
+    """Up to ``h`` (T, inliers, rmse, confidence) of the registration's search (``register_boxes``'
+    hypotheses, scored exhaustively instead of by branch and bound), best score first, each refitted
+    and polished as its winner is, 3 degrees or 0.3 m apart from every earlier one."""
+    from sgalign_server.matching import box_registration as BR
+    from sgalign_server.matching.registration import _yaw_hypotheses
+
+    rc, thr = config.registration, config.registration.inlier_threshold
+    seeds = np.sort(np.argsort(-w, kind="stable")[:BR.HYPOTHESIS_CANDIDATES])
+    R1, t1 = _yaw_hypotheses(src.centres[mt[seeds, 0]], ref.centres[mt[seeds, 1]],
+                             BR._pair_sets(mt[seeds], np.random.default_rng(rc.seed)), thr)
+    R2, t2 = BR._box_yaw_hypotheses(src, ref, mt[seeds])
+    R, t = np.concatenate([R1, R2]), np.concatenate([t1, t2])
+    first = BR._distinct_hypotheses(R, t)
+    R, t = R[first], t[first]
+    terms = BR._MatchTerms(src, ref, mt)
+    res, _, cert = terms.residuals(R, t, True, False)
+    score = BR._score(res, cert, mt, w, thr)
+    out = []
+    for i in np.lexsort((np.arange(len(score)), -score))[:200]:
+        T = np.eye(4)
+        T[:3, :3], T[:3, 3] = R[i], t[i]
+        T, inl = BR._refit(T, src, ref, mt, w, thr, rc, terms=terms)
+        T2, inl2 = BR._refit(T, src, ref, mt, w, thr, rc, long_slack=False, terms=terms)
+        T = T2 if len(inl2) >= rc.min_inliers else T
+        r, _, _ = terms.residuals(T[None, :3, :3], T[None, :3, 3], offsets=False)
+        inl = BR._one_to_one(r[0], mt, w, thr)
+        if len(inl) < rc.min_inliers:
+            continue
+        yaw = math.atan2(T[1, 0], T[0, 0])
+        if any(abs((yaw - math.atan2(U[1, 0], U[0, 0]) + math.pi) % (2 * math.pi) - math.pi) < math.radians(3)
+               and np.linalg.norm(T[:2, 3] - U[:2, 3]) < 0.3 for U, *_ in out):
+            continue
+        conf = len(inl) / len(np.unique(mt[:, 0])) * (1.0 - 2.0 ** -(len(inl) - 2))
+        out.append((T, inl, float(np.sqrt(np.mean(r[0][inl] ** 2))), conf))
+        if len(out) >= h:
+            break
+    return out
+
+
+def alternatives_audit(scenarios, vectors, config, h: int) -> dict:  # noqa: ANN001
+    """The ``--alternatives`` table: (shares, first hypothesis right / wrong, rank of the right one
+    among the ``h``) and (shares, "judge one" / "judge all h", linked / refused, right / wrong) -> pairs."""
+    from sgalign_client.geometry import invert
+    from sgalign_server.matching.box_registration import node_geometry
+    from sgalign_server.matching.metrics import alignment_score, registration_error
+    from sgalign_server.matching.registration import Registration
+    from sgalign_server.matching.similarity import cosine_similarity
+    from sgalign_server.matching.verify import (
+        Verification, dual_softmax, top_k_matches, verdict_measurements, verified_assignment, verify_pair,
+    )
+
+    verdict, table = config.verdict, Counter()
+    if verdict is None:
+        raise SystemExit("--alternatives needs the model's learned merge verdict")
+    thr = config.registration.inlier_threshold
+    for i, sc in enumerate(scenarios):
+        for a, b in combinations(range(len(sc.fragments)), 2):
+            fa, fb = sc.fragments[a], sc.fragments[b]
+            shared = {n.id for n in fa.nodes} & {n.id for n in fb.nodes}
+            if len(shared) < 2:
+                continue
+            ga, gb = node_geometry(fa), node_geometry(fb)
+            va, vb = vectors[(i, a)], vectors[(i, b)]
+            sim = cosine_similarity(va, vb)
+            truth = invert(sc.T_scan_from_fragment[b]) @ sc.T_scan_from_fragment[a]
+            rows = [k for k, n in enumerate(fa.nodes) if n.id in shared and ga.placed[k]]
+
+            def right(T: np.ndarray) -> bool:
+                return registration_error(T, truth, ga.centres[rows]).success
+
+            kind = "shares 2" if len(shared) == 2 else "shares >= 3"
+            v = verify_pair(fa, fb, sim, config, src_embeddings=va, ref_embeddings=vb, src_geometry=ga, ref_geometry=gb)
+            cands = tuple(m for m in top_k_matches(sim, config.top_k, config.min_candidate_similarity)
+                          if ga.placed[m.source] and gb.placed[m.reference])
+            if not cands:
+                continue
+            mt = np.array([[m.source, m.reference] for m in cands], dtype=np.int64)
+            distinct = dual_softmax(sim, config.temperature)
+            judged = []
+            for T, inl, rmse, conf in distinct_hypotheses(ga, gb, mt, np.maximum(distinct[mt[:, 0], mt[:, 1]], 1e-3),
+                                                          config, h):
+                ver = tuple(verified_assignment(T, ga, gb, sim, thr, config.min_similarity))
+                reg = Registration(T=T, inliers=inl, rmse=rmse, residuals=np.zeros(len(mt)), confidence=conf)
+                x, _ = verdict_measurements(Verification(cands, ver, reg, v.alignment_score,
+                                                         float(sum(distinct[m.source, m.reference] for m in ver)), False),
+                                            fa, fb, ga, gb, sim, alignment_score(vb, va), config)
+                judged.append((right(T), float(verdict.probability(x[None])[0]), len(ver)))
+            first_right = v.registration is not None and right(np.asarray(v.registration.T))
+            rank = next((str(k + 1) for k, j in enumerate(judged) if j[0]), "none")
+            table[(kind, "first right" if first_right else "first wrong", f"right at rank {rank}")] += 1
+            table[(kind, "judge one", "linked" if v.overlaps else "refused", "right" if first_right else "wrong")] += 1
+            if judged:
+                k = max(range(len(judged)), key=lambda j: (judged[j][1], -j))
+                linked = judged[k][1] >= verdict.threshold and judged[k][2] >= verdict.min_verified
+                table[(kind, f"judge all {h}", "linked" if linked else "refused",
+                       "right" if judged[k][0] else "wrong")] += 1
+    return dict(table)
 
 
 if __name__ == "__main__":
