@@ -9,6 +9,7 @@ import numpy as np
 
 from sgalign_client.fragment import Box, Fragment
 from sgalign_server.matching.global_map import MergeConfig
+from sgalign_server.matching.merge import FusedEdge
 from sgalign_server.matching.verify import VerifyConfig
 from sgalign_server.matching.registration import Registration, RegistrationConfig
 
@@ -113,13 +114,6 @@ class FusedNode:
     component: int = 0  # the box (and points) are in this component's frame; 0 = the map frame
     points: np.ndarray | None = None  # float32 (K, 3) fused, voxel-downsampled, when asked for
     colors: np.ndarray | None = None  # uint8 (K, 3)
-
-
-@dataclass(frozen=True)
-class FusedEdge:
-    source: int
-    target: int
-    relations: tuple[str, ...]
 
 
 @dataclass(frozen=True)
