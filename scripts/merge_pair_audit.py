@@ -169,40 +169,30 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def distinct_hypotheses(src, ref, mt: np.ndarray, w: np.ndarray, config, h: int) -> list:  # noqa: ANN001
-    """Up to ``h`` (T, inliers, rmse, confidence) of the registration's search (``register_boxes``'
-    hypotheses, scored exhaustively instead of by branch and bound), best score first, each refitted
-    and polished as its winner is, 3 degrees or 0.3 m apart from every earlier one."""
+    """Up to ``h`` Registrations of the registration's search (``register_boxes``' hypotheses,
+    scored exhaustively instead of by branch and bound), best score first, each finished as its
+    winner is, 3 degrees or 0.3 m apart from every earlier one."""
     from sgalign_server.matching import box_registration as BR
-    from sgalign_server.matching.registration import _yaw_hypotheses
 
-    rc, thr = config.registration, config.registration.inlier_threshold
-    seeds = np.sort(np.argsort(-w, kind="stable")[:BR.HYPOTHESIS_CANDIDATES])
-    R1, t1 = _yaw_hypotheses(src.centres[mt[seeds, 0]], ref.centres[mt[seeds, 1]],
-                             BR._pair_sets(mt[seeds], np.random.default_rng(rc.seed)), thr)
-    R2, t2 = BR._box_yaw_hypotheses(src, ref, mt[seeds])
-    R, t = np.concatenate([R1, R2]), np.concatenate([t1, t2])
+    rc = config.registration
+    R, t = BR.candidate_hypotheses(src, ref, mt, w, rc)
     first = BR._distinct_hypotheses(R, t)
     R, t = R[first], t[first]
     terms = BR._MatchTerms(src, ref, mt)
     res, _, cert = terms.residuals(R, t, True, False)
-    score = BR._score(res, cert, mt, w, thr)
-    out = []
+    score = BR._score(res, cert, mt, w, rc.inlier_threshold)
+    out, every = [], np.arange(len(mt))
     for i in np.lexsort((np.arange(len(score)), -score))[:200]:
         T = np.eye(4)
         T[:3, :3], T[:3, 3] = R[i], t[i]
-        T, inl = BR._refit(T, src, ref, mt, w, thr, rc, terms=terms)
-        T2, inl2 = BR._refit(T, src, ref, mt, w, thr, rc, long_slack=False, terms=terms)
-        T = T2 if len(inl2) >= rc.min_inliers else T
-        r, _, _ = terms.residuals(T[None, :3, :3], T[None, :3, 3], offsets=False)
-        inl = BR._one_to_one(r[0], mt, w, thr)
-        if len(inl) < rc.min_inliers:
+        reg = BR.finish_hypothesis(T, src, ref, mt, every, w, rc, terms)
+        if reg is None:
             continue
-        yaw = math.atan2(T[1, 0], T[0, 0])
-        if any(abs((yaw - math.atan2(U[1, 0], U[0, 0]) + math.pi) % (2 * math.pi) - math.pi) < math.radians(3)
-               and np.linalg.norm(T[:2, 3] - U[:2, 3]) < 0.3 for U, *_ in out):
+        yaw = math.atan2(reg.T[1, 0], reg.T[0, 0])
+        if any(abs((yaw - math.atan2(U.T[1, 0], U.T[0, 0]) + math.pi) % (2 * math.pi) - math.pi) < math.radians(3)
+               and np.linalg.norm(reg.T[:2, 3] - U.T[:2, 3]) < 0.3 for U in out):
             continue
-        conf = len(inl) / len(np.unique(mt[:, 0])) * (1.0 - 2.0 ** -(len(inl) - 2))
-        out.append((T, inl, float(np.sqrt(np.mean(r[0][inl] ** 2))), conf))
+        out.append(reg)
         if len(out) >= h:
             break
     return out
@@ -214,7 +204,6 @@ def alternatives_audit(scenarios, vectors, config, h: int) -> dict:  # noqa: ANN
     from sgalign_client.geometry import invert
     from sgalign_server.matching.box_registration import node_geometry
     from sgalign_server.matching.metrics import alignment_score, registration_error
-    from sgalign_server.matching.registration import Registration
     from sgalign_server.matching.similarity import cosine_similarity
     from sgalign_server.matching.verify import (
         Verification, dual_softmax, top_k_matches, verdict_measurements, verified_assignment, verify_pair,
@@ -248,10 +237,9 @@ def alternatives_audit(scenarios, vectors, config, h: int) -> dict:  # noqa: ANN
             mt = np.array([[m.source, m.reference] for m in cands], dtype=np.int64)
             distinct = dual_softmax(sim, config.temperature)
             judged = []
-            for T, inl, rmse, conf in distinct_hypotheses(ga, gb, mt, np.maximum(distinct[mt[:, 0], mt[:, 1]], 1e-3),
-                                                          config, h):
+            for reg in distinct_hypotheses(ga, gb, mt, np.maximum(distinct[mt[:, 0], mt[:, 1]], 1e-3), config, h):
+                T = np.asarray(reg.T)
                 ver = tuple(verified_assignment(T, ga, gb, sim, thr, config.min_similarity))
-                reg = Registration(T=T, inliers=inl, rmse=rmse, residuals=np.zeros(len(mt)), confidence=conf)
                 x, _ = verdict_measurements(Verification(cands, ver, reg, v.alignment_score,
                                                          float(sum(distinct[m.source, m.reference] for m in ver)), False),
                                             fa, fb, ga, gb, sim, alignment_score(vb, va), config)

@@ -485,18 +485,35 @@ def register_boxes(src: NodeGeometry, ref: NodeGeometry, matches: np.ndarray | S
     thr = float(config.inlier_threshold)
     if not len(mt) or len(np.unique(mt[:, 0])) < config.min_inliers:
         return None
-    rng = np.random.default_rng(config.seed)
-    seeds = np.sort(np.argsort(-w, kind="stable")[:HYPOTHESIS_CANDIDATES])  # the strongest candidates
-    p, q = src.centres[mt[seeds, 0]], ref.centres[mt[seeds, 1]]
-    R1, t1 = _yaw_hypotheses(p, q, _pair_sets(mt[seeds], rng), thr)
-    R2, t2 = _box_yaw_hypotheses(src, ref, mt[seeds])
-    R, t = np.concatenate([R1, R2]), np.concatenate([t1, t2])
+    R, t = candidate_hypotheses(src, ref, mt, w, config)
     if not len(R):
         return None
     terms = _MatchTerms(src, ref, mt)
     best = _best_hypothesis(R, t, src, ref, mt, w, thr, terms)
     T = np.eye(4)
     T[:3, :3], T[:3, 3] = R[best], t[best]
+    return finish_hypothesis(T, src, ref, all_m, keep_idx, w, config, terms)
+
+
+def candidate_hypotheses(src: NodeGeometry, ref: NodeGeometry, mt: np.ndarray, w: np.ndarray,
+                         config: RegistrationConfig) -> tuple[np.ndarray, np.ndarray]:
+    """The search's yaw hypotheses R (H, 3, 3), t (H, 3) from the strongest placed candidates ``mt``
+    (M, 2) with weights ``w`` (M,): centroid pairs and single-box alignments."""
+    rng = np.random.default_rng(config.seed)
+    seeds = np.sort(np.argsort(-w, kind="stable")[:HYPOTHESIS_CANDIDATES])  # the strongest candidates
+    p, q = src.centres[mt[seeds, 0]], ref.centres[mt[seeds, 1]]
+    R1, t1 = _yaw_hypotheses(p, q, _pair_sets(mt[seeds], rng), float(config.inlier_threshold))
+    R2, t2 = _box_yaw_hypotheses(src, ref, mt[seeds])
+    return np.concatenate([R1, R2]), np.concatenate([t1, t2])
+
+
+def finish_hypothesis(T: np.ndarray, src: NodeGeometry, ref: NodeGeometry, all_m: np.ndarray,
+                      keep_idx: np.ndarray, w: np.ndarray, config: RegistrationConfig,
+                      terms: _MatchTerms) -> Registration | None:
+    """One hypothesis T (4, 4) made a Registration as the search makes its winner: refit, polish,
+    ICP when configured, one-to-one inliers, RMSE and confidence; None below ``min_inliers``.
+    ``keep_idx`` are the rows of ``all_m`` with positions (``terms``' matches, weights ``w``)."""
+    mt, thr = all_m[keep_idx], float(config.inlier_threshold)
     T, inl = _refit(T, src, ref, mt, w, thr, config, terms=terms)
     if POLISH:
         T2, inl2 = _refit(T, src, ref, mt, w, thr, config, long_slack=False, terms=terms)  # polish on the exact faces
