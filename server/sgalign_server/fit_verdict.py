@@ -236,7 +236,7 @@ def collect(sources: Sequence[tuple], seed: int, model: str, workers: int = 1,
 
 
 def choose_threshold(model: TreeVerdict | VerdictModel, scenarios: Sequence[Scenario], encoder: FragmentEncoder, seed: int,
-                     min_precision: float = 0.98, thresholds: Sequence[float] = THRESHOLDS,
+                     min_precision: float = 0.99, thresholds: Sequence[float] = THRESHOLDS,
                      progress: Callable[[str], None] = print) -> tuple[float, list[dict]]:
     """The threshold by the merge figures of ``scenarios`` (see the module doc) and the table;
     ``model.min_verified`` applies throughout."""

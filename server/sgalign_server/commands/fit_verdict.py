@@ -34,8 +34,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="the ScanNet layouts folder (default: under ../shared/data or $SGALIGN_DATA)")
     p.add_argument("--seed", type=int, default=11, help="scenario seed of the examples (default %(default)s; "
                                                         "evaluate's scenarios use seed 0)")
-    p.add_argument("--min-precision", type=float, default=0.98, help="merge precision the threshold must keep "
-                                                                    "on validation (default %(default)s)")
+    p.add_argument("--min-precision", type=float, default=0.99,
+                   help="merge precision the threshold must keep on validation (default %(default)s; 0.98 until "
+                        "session 25, where it let false merges into validation maps: docs/RESULTS.md, 0x)")
     p.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1),
                    help="processes collecting examples (default %(default)s)")
     p.add_argument("--min-verified", type=int, default=2,
