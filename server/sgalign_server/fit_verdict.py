@@ -12,11 +12,12 @@ right. The verdict is boosted trees (``--kind trees``, the default:
 logistic``), whose L2 weight is chosen by 5-fold cross-validation over the training scenarios
 (:func:`~sgalign_server.matching.verdict.choose_l2`); the record keeps both kinds' held-out log loss.
 
-The decision threshold is chosen on the merge scenarios of ScanNet layouts validation scans: among
-:data:`THRESHOLDS`, the one with the highest pairwise merge recall whose precision is at least
-``min_precision`` and whose mixed map of distinct places has no false merge (the highest precision
-when none qualifies), with the model's ``min_verified`` (``--min-verified``, default 2). The test
-split is not looked at.
+The decision threshold is chosen on the merge scenarios of ScanNet layouts validation scans, of one
+scenario seed or several (``--validation-seeds``; each seed cuts other fragments from the scans and
+builds its own mixed map of distinct places): among :data:`THRESHOLDS`, the one with the highest
+pairwise merge recall whose precision over all the seeds' node pairs is at least ``min_precision``
+and whose mixed maps have no false merge (the highest precision when none qualifies), with the
+model's ``min_verified`` (``--min-verified``, default 2). The test split is not looked at.
 """
 
 from __future__ import annotations
@@ -235,30 +236,85 @@ def collect(sources: Sequence[tuple], seed: int, model: str, workers: int = 1,
                     np.concatenate([p.groups + k * offset for p, k in zip(parts, source_of)]), counts)
 
 
-def choose_threshold(model: TreeVerdict | VerdictModel, scenarios: Sequence[Scenario], encoder: FragmentEncoder, seed: int,
-                     min_precision: float = 0.99, thresholds: Sequence[float] = THRESHOLDS,
-                     progress: Callable[[str], None] = print) -> tuple[float, list[dict]]:
-    """The threshold by the merge figures of ``scenarios`` (see the module doc) and the table;
-    ``model.min_verified`` applies throughout."""
-    from sgalign_server.evaluate_merge import evaluate_scenarios
+def threshold_table(model: TreeVerdict | VerdictModel, seeds: Sequence[int], n: int, encoder: FragmentEncoder,
+                    data=None, thresholds: Sequence[float] = THRESHOLDS,  # noqa: ANN001 - data: a Path
+                    workers: int = 1, model_ref: str | None = None,
+                    progress: Callable[[str], None] = print) -> list[dict]:
+    """The merge figures of ``model`` at each of ``thresholds`` on ``n`` ScanNet layouts validation
+    scenarios of every seed in ``seeds`` (scenarios and registration seeded as ``evaluate --task
+    merge --seed S`` does), one row per threshold: precision and recall over the node pairs of all
+    seeds together, the false merges of every seed's mixed map summed, and each seed's own figures
+    (``seeds``). ``model.min_verified`` applies throughout. With ``workers`` > 1 and several seeds,
+    the seeds run in that many processes, which load the encoder from ``model_ref`` (a reference
+    ``load_matcher`` takes: a weights path, 'shipped')."""
+    if workers <= 1 or len(seeds) == 1 or model_ref is None:
+        per_seed = [_threshold_job((seed, n, data, model, tuple(thresholds), encoder), progress) for seed in seeds]
+    else:
+        import multiprocessing
 
-    encoded = _Encoded(encoder)  # the scenarios are encoded once for every threshold
-    base = MergeConfig()
-    verify = replace(base.verify, registration=replace(base.verify.registration, seed=seed))
+        jobs = [(seed, n, data, model, tuple(thresholds), model_ref) for seed in seeds]  # workers print progress
+        with multiprocessing.get_context("spawn").Pool(min(workers, len(jobs))) as pool:
+            per_seed = pool.map(_threshold_job, jobs)
+            pool.close()
+            pool.join()
     table = []
-    for t in thresholds:
-        config = replace(base, verify=replace(verify, verdict=model.with_threshold(t)))
-        r = evaluate_scenarios(scenarios, encoded, config)
-        row = {"threshold": t, "precision": r["merge_precision"], "recall": r["merge_recall"],
-               "false_merges_mixed_map": r["mixed_map"]["false_merges_across_scans"]}
+    for k, t in enumerate(thresholds):
+        rows = [rows_of_seed[k] for rows_of_seed in per_seed]
+        predicted, true, correct = (sum(r[key] for r in rows) for key in ("predicted", "true", "correct"))
+        row = {"threshold": t, "precision": correct / predicted if predicted else None,
+               "recall": correct / true if true else None,
+               "false_merges_mixed_map": sum(r["false_merges_mixed_map"] for r in rows),
+               "seeds": rows}
         table.append(row)
         progress(f"  threshold {t:.2f}: merge precision {_figure(row['precision'])} recall {_figure(row['recall'])}, "
-                 f"false merges in the mixed map {row['false_merges_mixed_map']}")
+                 f"false merges in the mixed map{'s' if len(rows) > 1 else ''} {row['false_merges_mixed_map']}"
+                 + (" (seeds: " + ", ".join(f"{r['seed']}: {_figure(r['precision'])} / {_figure(r['recall'])} / "
+                                           f"{r['false_merges_mixed_map']}" for r in rows) + ")" if len(rows) > 1 else ""))
+    return table
+
+
+def _threshold_job(job: tuple, progress: Callable[[str], None] | None = None) -> list[dict]:
+    """One validation seed's rows of :func:`threshold_table`: (seed, n, data, model, thresholds, encoder or
+    the model reference a worker process loads it from); ``progress`` (default: print, flushed) after each
+    threshold."""
+    from sgalign_server import evaluate as E
+    from sgalign_server.data.protocol import set_seed
+    from sgalign_server.evaluate_merge import evaluate_scenarios
+
+    seed, n, data, model, thresholds, encoder = job
+    set_seed(seed)  # as evaluate --task merge --seed does
+    if isinstance(encoder, str):
+        from sgalign_server.process_tuning import keep_freed_memory, one_blas_thread
+
+        keep_freed_memory()
+        one_blas_thread()
+        encoder = E.load_matcher(encoder)
+    scenarios = merge_scenarios("scannet-layouts", "validation", n, seed, data)
+    encoded = _Encoded(encoder)  # the scenarios are encoded once for every threshold
+    base = MergeConfig()
+    verify = replace(base.verify, registration=replace(base.verify.registration, mode="yaw", seed=seed))
+    say = progress or (lambda m: print(m, flush=True))
+    rows, t0 = [], time.perf_counter()
+    for t in thresholds:
+        r = evaluate_scenarios(scenarios, encoded, replace(base, verify=replace(verify, verdict=model.with_threshold(t))))
+        rows.append({"seed": seed, "precision": r["merge_precision"], "recall": r["merge_recall"],
+                     **r["merge_pairs"], "false_merges_mixed_map": r["mixed_map"]["false_merges_across_scans"]})
+        say(f"  validation seed {seed}, threshold {t:.2f}: {len(scenarios)} scenarios merged "
+            f"({time.perf_counter() - t0:.0f} s)")
+    return rows
+
+
+def choose_threshold(table: Sequence[dict], min_precision: float = 0.99) -> float:
+    """The threshold of :func:`threshold_table`'s rows by the rule of the module doc: the highest
+    recall (then the higher threshold) among rows with precision >= ``min_precision`` and no false
+    merge in any mixed map; the highest precision (then recall) when no row qualifies."""
+    if not table:
+        raise ValueError("no thresholds to choose from")
     # precision is None where a threshold links no pair at all
     ok = [r for r in table if (r["precision"] or 0.0) >= min_precision and r["false_merges_mixed_map"] == 0]
     best = (max(ok, key=lambda r: (r["recall"], r["threshold"])) if ok
             else max(table, key=lambda r: (r["precision"] or 0.0, r["recall"] or 0.0)))
-    return float(best["threshold"]), table
+    return float(best["threshold"])
 
 
 def _figure(value: float | None) -> str:

@@ -12,7 +12,7 @@ import pytest
 
 from sgalign_server.cli import main
 from sgalign_server.encoding import merge_verdict
-from sgalign_server.fit_verdict import _Encoded, merge_scenarios, pair_examples
+from sgalign_server.fit_verdict import _Encoded, choose_threshold, merge_scenarios, pair_examples
 from sgalign_server.matching.baseline import BaselineEncoder
 from sgalign_server.matching.verdict import FEATURES
 from sgalign_server.matching.verify import MERGE_VERIFY
@@ -56,15 +56,36 @@ def test_fit_verdict_writes_the_verdict_and_evaluate_uses_it(tmp_path, capsys, m
     write_layouts(layouts, n_scans=4, n_objects=20, first_scene=9900, scene_step=1, seed=1)  # 9900-02 train, 03 test
     write_layouts(layouts, n_scans=2, n_objects=20, first_scene=9907, scene_step=10, seed=2)  # validation
     assert main(["fit-verdict", "--model", str(weights), "--data", str(layouts), "--scenarios", "3", "--synthetic", "2",
-                 "--validation", "2", "--workers", "1"]) == 0
+                 "--validation", "2", "--validation-seeds", "0", "1", "--workers", "1"]) == 0
     out = capsys.readouterr().out
-    assert "threshold 0." in out and "wrote the merge verdict" in out
+    assert "threshold 0." in out and "wrote the merge verdict" in out and "validation scenarios of seeds 0, 1" in out
     after = load_encoder(weights)
     assert after.version == before.version
     verdict = merge_verdict(after)
     assert verdict is not None and verdict.model_version == after.version
     record = after.meta["merge_verdict"]
     assert len(record["validation"]) >= 2 and "--scenarios 3" in record["command"]
+    assert "--validation 2 --validation-seeds 0 1 --min-precision 0.99" in record["command"]
+    for row in record["validation"]:  # both seeds' node pairs pooled, their mixed maps' false merges summed
+        assert [r["seed"] for r in row["seeds"]] == [0, 1]
+        assert row["false_merges_mixed_map"] == sum(r["false_merges_mixed_map"] for r in row["seeds"])
+        true = sum(r["true"] for r in row["seeds"])
+        assert true > 0 and row["recall"] == pytest.approx(sum(r["correct"] for r in row["seeds"]) / true)
+    assert verdict.threshold == choose_threshold(record["validation"], 0.99)
+
+    # --threshold-only: the same trees, the threshold chosen again (here on seeds 2 and 3, one worker process
+    # each), both commands kept
+    assert main(["fit-verdict", "--model", str(weights), "--data", str(layouts), "--validation", "2",
+                 "--validation-seeds", "2", "3", "--thresholds", "0.6", "0.2", "--min-precision", "0.5", "--threshold-only",
+                 "--workers", "2"]) == 0
+    assert "choosing the threshold of the checkpoint's verdict again" in capsys.readouterr().out
+    again = load_encoder(weights).meta["merge_verdict"]
+    assert again["trees"] == record["trees"] and again["command"] == record["command"]
+    assert again["threshold_command"].endswith("--threshold-only --validation 2 --validation-seeds 2 3 --thresholds 0.2 0.6 "
+                                               f"--min-precision 0.5 --data {layouts}")
+    assert [r["threshold"] for r in again["validation"]] == [0.2, 0.6]
+    assert [r["seed"] for r in again["validation"][0]["seeds"]] == [2, 3]
+    assert again["threshold"] == choose_threshold(again["validation"], 0.5)
     assert "--min-verified 2 --label links" in record["command"] and verdict.min_verified == 2
     assert record["examples"]["same place / right"] > 0
     assert record["kind"] == "boosted trees" and "--kind trees" in record["command"]  # the default
@@ -73,7 +94,7 @@ def test_fit_verdict_writes_the_verdict_and_evaluate_uses_it(tmp_path, capsys, m
     result = tmp_path / "merge.json"
     assert main(["evaluate", "--task", "merge", "--dataset", "scannet-layouts", "--data", str(layouts), "--split",
                  "validation", "--pairs", "2", "--model", str(weights), "--json", str(result)]) == 0
-    assert json.loads(result.read_text())["merge_verdict"] == f"learned (threshold {verdict.threshold})"
+    assert json.loads(result.read_text())["merge_verdict"] == f"learned (threshold {again['threshold']})"
     assert main(["evaluate", "--task", "merge", "--dataset", "scannet-layouts", "--data", str(layouts), "--split",
                  "validation", "--pairs", "2", "--model", str(weights), "--merge-verdict", "evidence",
                  "--json", str(result)]) == 0
@@ -110,6 +131,28 @@ def test_fit_verdict_refuses_bad_arguments(tmp_path, capsys, monkeypatch):
     assert "--min-precision: must lie in (0, 1]" in capsys.readouterr().err
     assert main(["fit-verdict", "--model", str(weights), "--min-verified", "0"]) == 2
     assert "--min-verified: must be >= 1" in capsys.readouterr().err
+    assert main(["fit-verdict", "--model", str(weights), "--validation-seeds", "1", "1"]) == 2
+    assert "--validation-seeds: repeated seeds" in capsys.readouterr().err
+    assert main(["fit-verdict", "--model", str(weights), "--thresholds", "0.3", "1.2"]) == 2
+    assert "--thresholds: each must lie in [0, 1]" in capsys.readouterr().err
+    from sgalign_server.model.checkpoint import update_meta
+
+    update_meta(weights, {"merge_verdict": None})
+    assert main(["fit-verdict", "--model", str(weights), "--threshold-only"]) == 2
+    assert "holds no merge verdict fitted for its version" in capsys.readouterr().err
+
+
+def test_choose_threshold_keeps_precision_and_clean_mixed_maps_then_takes_the_best_recall():
+    rows = [{"threshold": 0.1, "precision": 0.995, "recall": 0.97, "false_merges_mixed_map": 3},  # a false merge
+            {"threshold": 0.2, "precision": 0.985, "recall": 0.96, "false_merges_mixed_map": 0},  # precision short
+            {"threshold": 0.3, "precision": 0.992, "recall": 0.95, "false_merges_mixed_map": 0},
+            {"threshold": 0.4, "precision": 0.999, "recall": 0.95, "false_merges_mixed_map": 0},  # recall tie: higher
+            {"threshold": 0.5, "precision": None, "recall": 0.0, "false_merges_mixed_map": 0}]  # links nothing
+    assert choose_threshold(rows, 0.99) == 0.4
+    assert choose_threshold(rows, 0.98) == 0.2
+    assert choose_threshold(rows[:2], 0.999) == 0.1  # none qualifies: the highest precision
+    with pytest.raises(ValueError, match="no thresholds"):
+        choose_threshold([], 0.99)
 
 
 def test_pointcloud_scenarios_carry_points_only_and_give_examples():

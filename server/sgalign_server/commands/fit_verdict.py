@@ -29,7 +29,17 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="synthetic scenarios with point clouds only (no boxes, meshes or text), so that the "
                         "verdict also sees pairs of objects without boxes (default %(default)s)")
     p.add_argument("--validation", type=int, default=50,
-                   help="ScanNet layouts validation scenarios for the threshold (default %(default)s)")
+                   help="ScanNet layouts validation scenarios for the threshold, per validation seed "
+                        "(default %(default)s)")
+    p.add_argument("--validation-seeds", type=int, nargs="+", default=[0], metavar="SEED",
+                   help="scenario seeds of the validation scenarios: the threshold must keep --min-precision over "
+                        "all of them together and no false merge in any seed's mixed map (default: 0)")
+    p.add_argument("--thresholds", type=float, nargs="+", metavar="T",
+                   help="the thresholds to choose from (default: sgalign_server.fit_verdict.THRESHOLDS, 0.05 to 0.6)")
+    p.add_argument("--threshold-only", action="store_true",
+                   help="keep the verdict the checkpoint holds (fitted for its version) and choose its threshold "
+                        "again on the validation scenarios; collects no examples, so --scenarios, --synthetic, "
+                        "--pointcloud, --seed, --label, --kind and --min-verified do not apply")
     p.add_argument("--data", type=Path,
                    help="the ScanNet layouts folder (default: under ../shared/data or $SGALIGN_DATA)")
     p.add_argument("--seed", type=int, default=11, help="scenario seed of the examples (default %(default)s; "
@@ -38,7 +48,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="merge precision the threshold must keep on validation (default %(default)s; 0.98 until "
                         "session 25, where it let false merges into validation maps: docs/RESULTS.md, 0x)")
     p.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1),
-                   help="processes collecting examples (default %(default)s)")
+                   help="processes collecting examples, and running the validation seeds (default %(default)s)")
     p.add_argument("--min-verified", type=int, default=2,
                    help="verified matches a pair the verdict links needs (default %(default)s)")
     p.add_argument("--label", choices=("transform", "links"), default="links",
@@ -60,7 +70,6 @@ def run(args: argparse.Namespace) -> int:
     from sgalign_server import evaluate as E
     from sgalign_server import fit_verdict as F
     from sgalign_server.matching.verdict import choose_l2, cross_validated_log_loss, fit_tree_verdict, fit_verdict
-    from sgalign_server.model.checkpoint import update_meta
 
     if not args.model.exists():
         raise FileNotFoundError(f"--model: {args.model} does not exist")
@@ -71,13 +80,40 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError(f"--min-verified: must be >= 1, got {args.min_verified}")
     if not 0.0 < args.min_precision <= 1.0:
         raise ValueError(f"--min-precision: must lie in (0, 1], got {args.min_precision}")
-    command = (f"PYTHONHASHSEED={HASH_SEED} sgalign-server fit-verdict --model {shlex.quote(str(args.model))} "
-               f"--scenarios {args.scenarios} --synthetic {args.synthetic} --validation {args.validation} "
-               f"--seed {args.seed} --min-precision {args.min_precision} --min-verified {args.min_verified} "
-               f"--label {args.label} --kind {args.kind}" + (f" --pointcloud {args.pointcloud}" if args.pointcloud else "")
-               + (f" --data {shlex.quote(str(args.data))}" if args.data else ""))
+    if len(set(args.validation_seeds)) != len(args.validation_seeds):
+        raise ValueError(f"--validation-seeds: repeated seeds in {args.validation_seeds}")
+    seeds = list(args.validation_seeds)
+    thresholds = tuple(sorted(set(args.thresholds))) if args.thresholds else F.THRESHOLDS
+    if not all(0.0 <= t <= 1.0 for t in thresholds):
+        raise ValueError(f"--thresholds: each must lie in [0, 1], got {args.thresholds}")
+    chosen_on = (f"--validation {args.validation}" + (f" --validation-seeds {' '.join(map(str, seeds))}" if seeds != [0] else "")
+                 + (f" --thresholds {' '.join(f'{t:g}' for t in thresholds)}" if args.thresholds else "")
+                 + f" --min-precision {args.min_precision}")
+    data = f" --data {shlex.quote(str(args.data))}" if args.data else ""
+    head = f"PYTHONHASHSEED={HASH_SEED} sgalign-server fit-verdict --model {shlex.quote(str(args.model))}"
     t0 = time.perf_counter()
     encoder = E.load_matcher(str(args.model))
+    progress = lambda m: print(m, flush=True)  # noqa: E731
+    if args.threshold_only:
+        from sgalign_server.encoding import merge_verdict
+
+        model = merge_verdict(encoder)
+        if model is None:
+            raise ValueError(f"--threshold-only: {args.model} holds no merge verdict fitted for its version "
+                             f"{encoder.version}; run fit-verdict without --threshold-only first")
+        print(f"choosing the threshold of the checkpoint's verdict again on {args.validation} validation scenarios "
+              f"of seed{'s' if len(seeds) > 1 else ''} {', '.join(map(str, seeds))}", flush=True)
+        table = F.threshold_table(model, seeds, args.validation, encoder, args.data, thresholds, workers=args.workers,
+                                  model_ref=str(args.model), progress=progress)
+        threshold = F.choose_threshold(table, args.min_precision)
+        record = {**encoder.meta["merge_verdict"], **model.with_threshold(threshold).to_dict(), "validation": table,
+                  "threshold_command": f"{head} --threshold-only {chosen_on}{data}",
+                  "threshold_seconds": round(time.perf_counter() - t0, 1)}
+        return _write(args, record, threshold, t0)
+    command = (f"{head} --scenarios {args.scenarios} --synthetic {args.synthetic} {chosen_on} "
+               f"--seed {args.seed} --min-verified {args.min_verified} "
+               f"--label {args.label} --kind {args.kind}" + (f" --pointcloud {args.pointcloud}" if args.pointcloud else "")
+               + data)
     sources = [(d, s, n, m) for d, s, n, m in (("scannet-layouts", "train", args.scenarios, None),
                                                ("synthetic", "all", args.synthetic, None),
                                                ("synthetic", "all", args.pointcloud, "P")) if n]
@@ -85,8 +121,8 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError("--scenarios, --synthetic and --pointcloud are all 0: no examples")
     named = ", ".join(f"{n} {d}{' ' + m + '-only' if m else ''} scenarios" for d, _, n, m in sources)
     print(f"collecting examples ({named}, seed {args.seed}, {args.workers} worker(s))", flush=True)
-    ex = F.collect(sources, args.seed, str(args.model), args.workers, progress=lambda m: print(m, flush=True),
-                   data=args.data, label=args.label)
+    ex = F.collect(sources, args.seed, str(args.model), args.workers, progress=progress, data=args.data,
+                   label=args.label)
     l2, losses = choose_l2(ex.X, ex.y, ex.groups)
     held_out = {"logistic": losses[l2]}
     if args.kind == "trees":
@@ -99,16 +135,24 @@ def run(args: argparse.Namespace) -> int:
           f"scenarios: logistic {held_out['logistic']:.4f} (L2 weight {l2:g}; "
           f"{', '.join(f'{k:g}: {v:.4f}' for k, v in losses.items())})"
           + (f", trees {held_out['trees']:.4f}" if "trees" in held_out else "")
-          + f"; choosing the threshold on {args.validation} validation scenarios", flush=True)
-    val = F.merge_scenarios("scannet-layouts", "validation", args.validation, 0, args.data)
-    threshold, table = F.choose_threshold(model, val, encoder, 0, args.min_precision,
-                                          progress=lambda m: print(m, flush=True))
+          + f"; choosing the threshold on {args.validation} validation scenarios of seed{'s' if len(seeds) > 1 else ''} "
+          + ", ".join(map(str, seeds)), flush=True)
+    table = F.threshold_table(model, seeds, args.validation, encoder, args.data, thresholds, workers=args.workers,
+                              model_ref=str(args.model), progress=progress)
+    threshold = F.choose_threshold(table, args.min_precision)
     model = model.with_threshold(threshold)
     counts = {" / ".join(k) if isinstance(k, tuple) else k: v for k, v in sorted(ex.counts.items(), key=str)}
     record = {**model.to_dict(), "examples": counts, "l2": l2,
               "cross_validation_log_loss": {str(k): v for k, v in losses.items()}, "held_out_log_loss": held_out,
               "validation": table,
               "command": command, "seconds": round(time.perf_counter() - t0, 1)}
+    return _write(args, record, threshold, t0)
+
+
+def _write(args: argparse.Namespace, record: dict, threshold: float, t0: float) -> int:
+    """Print the chosen threshold, then write ``record`` into the checkpoint's meta and its summary JSON."""
+    from sgalign_server.model.checkpoint import update_meta
+
     print(f"threshold {threshold} ({time.perf_counter() - t0:.0f} s)")
     if args.dry_run:
         print(json.dumps(record, indent=2))
