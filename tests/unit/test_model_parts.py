@@ -197,6 +197,29 @@ def test_structure_without_boxes_or_edges():
     assert gat(torch.zeros(0, feats.shape[1]), torch.zeros(2, 0, dtype=torch.long), torch.zeros(0, ea.shape[1])).shape == (0, 32)
 
 
+def test_structure_gat_adds_the_self_loops_each_gatconv_would_add():
+    """StructureGAT adds the self-loops once for both layers (their edge features the mean of each
+    node's incoming ones): the same numbers as GATConvs adding their own, bit for bit, with an
+    isolated node and an input self-loop in the graph, and with no edges at all."""
+    from torch_geometric.nn import GATConv
+
+    torch.manual_seed(0)
+    gat = StructureGAT(7, 4, hidden=16, heads=2).eval()
+    reference = [GATConv(16, 16, heads=2, concat=False, edge_dim=4) for _ in range(2)]
+    for own, ref in zip((gat.gat1, gat.gat2), reference):
+        ref.load_state_dict(own.state_dict())
+        ref.eval()
+    x = torch.randn(5, 7)
+    for edges in ([[0, 1, 1, 2, 3], [1, 0, 2, 2, 0]], [[], []]):  # 2 -> 2 a self-loop, node 4 isolated
+        ei = torch.tensor(edges, dtype=torch.long).reshape(2, -1)
+        ea = torch.randn(ei.shape[1], 4)
+        with torch.no_grad():
+            h0 = gat.inp(x)
+            h1 = h0 + gat.act(reference[0](h0, ei, ea))
+            expected = h1 + reference[1](gat.act(h1), ei, ea)
+            assert torch.equal(gat(x, ei, ea), expected)
+
+
 # -- heads, fusion --------------------------------------------------------------------------------
 def test_projection_head_unit_rows():
     out = ProjectionHead(10, 16, 8)(torch.randn(5, 10))

@@ -17,6 +17,7 @@ import numpy as np
 import torch
 from torch import nn
 from torch_geometric.nn import GATConv
+from torch_geometric.utils import add_self_loops, remove_self_loops
 
 from sgalign_client.fragment import Fragment, Node
 
@@ -159,8 +160,10 @@ class StructureGAT(nn.Module):
     def __init__(self, in_dim: int, edge_dim: int, hidden: int = 128, heads: int = 2):
         super().__init__()
         self.inp = nn.Sequential(nn.Linear(in_dim, hidden), nn.LayerNorm(hidden), nn.ReLU(), nn.Linear(hidden, hidden))
-        self.gat1 = GATConv(hidden, hidden, heads=heads, concat=False, edge_dim=edge_dim)
-        self.gat2 = GATConv(hidden, hidden, heads=heads, concat=False, edge_dim=edge_dim)
+        # the self-loops (edge features: the mean of the node's incoming ones, GATConv's default) are
+        # added once in forward for both layers, as each GATConv would add them itself
+        self.gat1 = GATConv(hidden, hidden, heads=heads, concat=False, edge_dim=edge_dim, add_self_loops=False)
+        self.gat2 = GATConv(hidden, hidden, heads=heads, concat=False, edge_dim=edge_dim, add_self_loops=False)
         self.act = nn.ELU()
         self.out_dim = hidden
 
@@ -169,5 +172,7 @@ class StructureGAT(nn.Module):
             return x.new_zeros((0, self.out_dim))
         h0 = self.inp(x)  # (Ns, H)
         # no edges: the self-loops make each layer the node's own value transform
+        edge_index, edge_attr = remove_self_loops(edge_index, edge_attr)
+        edge_index, edge_attr = add_self_loops(edge_index, edge_attr, fill_value="mean", num_nodes=x.shape[0])
         h1 = h0 + self.act(self.gat1(h0, edge_index, edge_attr))  # (Ns, H)
         return h1 + self.gat2(self.act(h1), edge_index, edge_attr)  # (Ns, H)
