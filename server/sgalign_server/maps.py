@@ -44,6 +44,7 @@ from sgalign_server.store.errors import DuplicateKey, NotFound
 from sgalign_server.store.locks import map_lock
 
 if TYPE_CHECKING:
+    from sgalign_server.matching.registration import Registration
     from sgalign_server.store.repository import Store, StoredFragment
 
 log = logging.getLogger(__name__)
@@ -112,6 +113,13 @@ class _Loaded:
     points: tuple[np.ndarray | None, ...]
 
 
+def _registered_from(query: _Loaded, ref: _Loaded) -> tuple[_Loaded, _Loaded]:
+    """The two stored fragments of a pair, the one it is registered from first: the smaller
+    (content hash, id), as the merge orders a pair (matching/global_map.py)."""
+    a, b = sorted((query, ref), key=lambda x: (x.stored.content_hash, str(x.stored.fragment_id)))
+    return a, b
+
+
 def _centroids(fragment: Fragment) -> np.ndarray:
     """float64 (N, 3) node positions; NaN rows for nodes without geometry (text only)."""
     rows = [node_centroid(n) for n in fragment.nodes]
@@ -140,6 +148,9 @@ class Maps:
         # overlap question would make, and any registration of a pair can be kept and reused.
         # Key: (source id, reference id) in that order (ids are never reused, store/models.py).
         self._pairs = LRU(self.config.cache_pairs)
+        # The transforms AlignFragments asks for where that verification made none (the score gate):
+        # registered once without the gate, from the same side and under the same key as _pairs.
+        self._ungated = LRU(self.config.cache_pairs)
         self._pair_verify = dataclasses.replace(config.verify, symmetric_score=True)  # the merge's gate
         self._merge_pairs_reusable = _registration_knobs(config.merge.verify) == _registration_knobs(config.verify)
         # Kept registrations answer the overlap question only when its verdict is the evidence rule
@@ -274,7 +285,7 @@ class Maps:
         question's knobs), then kept; the other way round it is turned (:func:`oriented`). Its
         ``overlaps`` is not the overlap question's verdict: :meth:`_pair_verdict` is. Without
         ``register``: None when the pair was not registered yet."""
-        a, b = sorted((query, ref), key=lambda x: (x.stored.content_hash, str(x.stored.fragment_id)))
+        a, b = _registered_from(query, ref)
         key = (a.stored.fragment_id, b.stored.fragment_id)
         v = self._pairs.get(key)
         if v is None and not register:
@@ -288,6 +299,21 @@ class Maps:
         else:
             self._count_pair("kept")
         return v if a is query else oriented(PairLink(str(key[0]), str(key[1]), v), str(key[1]), candidates=False)
+
+    def _ungated_registration(self, query: _Loaded, ref: _Loaded) -> Registration | None:
+        """The registration of two stored fragments without the score gate (:meth:`_verify` gives no
+        embeddings to it): made once per pair from the side :meth:`_pair` registers from and kept,
+        so asking again, or the other way round (turned by :func:`oriented`), gives the same transform."""
+        a, b = _registered_from(query, ref)
+        key = (a.stored.fragment_id, b.stored.fragment_id)
+        v = self._ungated.get(key)
+        if v is None:
+            v = dataclasses.replace(self._verify(a.fragment, a.vectors, b), candidates=())
+            self._ungated.put(key, v)
+            self._count_pair("registered")
+        else:
+            self._count_pair("kept")
+        return (v if a is query else oriented(PairLink(str(key[0]), str(key[1]), v), str(key[1]))).registration
 
     def _pair_verdict(self, check: Verification, score: float) -> bool:
         """The overlap question's verdict on a verification made under the same registration knobs
@@ -418,7 +444,7 @@ class Maps:
             overlaps = self._pair_verdict(check, score)
             registration = check.registration
             if registration is None:  # the merge's score gate may have skipped it: the caller asked for the transform
-                registration = self._verify(src.fragment, src.vectors, ref).registration  # no embeddings: no gate
+                registration = self._ungated_registration(src, ref)
         else:
             check = self._verify(src.fragment, src.vectors, ref)
             overlaps, registration = check.overlaps, check.registration

@@ -186,6 +186,12 @@ def test_align_returns_the_transform_of_a_pair_below_the_verdicts_score_gate(tmp
         for k in range(8):  # b0..b7 are a10..a17
             pa, pb = frag_a.node(f"a{10 + k}").box.center, frag_b.node(f"b{k}").box.center
             np.testing.assert_allclose(T[:3, :3] @ pb + T[:3, 3], pa, atol=1e-3)
+        # registered once: asked again, or the other way round, the same transform (turned), kept
+        registered = maps._ungated.misses
+        np.testing.assert_array_equal(np.asarray(maps.align(str(b.fragment_id), str(a.fragment_id)).registration.T), T)
+        back = np.asarray(maps.align(str(a.fragment_id), str(b.fragment_id)).registration.T)
+        np.testing.assert_allclose(back @ T, np.eye(4), atol=1e-9)
+        assert maps._ungated.misses == registered and maps._ungated.hits >= 2
     finally:
         maps.close_records()
         store.close()
