@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import argparse
 import collections
-from dataclasses import replace
 from itertools import combinations
 
 import numpy as np
@@ -34,21 +33,13 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
 
     from sgalign_client.geometry import invert
-    from sgalign_client.modalities import parse_modalities
     from sgalign_server import evaluate as E
-    from sgalign_server.data.protocol import set_seed
-    from sgalign_server.encoding import merge_verdict
-    from sgalign_server.evaluate_merge import _scans, make_scenarios
-    from sgalign_server.matching.global_map import MapState, MergeConfig
+    from sgalign_server.evaluate_merge import merge_setup
+    from sgalign_server.matching.global_map import MapState
 
-    set_seed(args.seed)
-    encoder = E.load_matcher(args.model)
-    opts = E.EvalOptions(dataset="scannet-layouts", split=args.split, n_pairs=args.scenarios, seed=args.seed)
-    scenarios = make_scenarios(_scans("scannet-layouts", opts), args.scenarios, args.seed,
-                               parse_modalities(E.DEFAULT_MODALITIES["scannet-layouts"]), "scannet-layouts")
-    base = MergeConfig()
-    config = replace(base, verify=replace(base.verify, verdict=merge_verdict(encoder),
-                                          registration=replace(base.verify.registration, mode="yaw", seed=args.seed)))
+    m = merge_setup(E.EvalOptions(dataset="scannet-layouts", split=args.split, n_pairs=args.scenarios, seed=args.seed,
+                                  model=args.model))
+    encoder, scenarios, config = m.encoder, m.scenarios, m.config
     counts: collections.Counter = collections.Counter()
     where: collections.Counter = collections.Counter()
     predicted = 0

@@ -282,31 +282,56 @@ def _mixed_map(chosen: Sequence[tuple[int, Scenario]], vectors: dict, config: Me
             "merge_precision": c.precision, "merge_recall": c.recall}
 
 
-def run_merge_evaluation(opts, command: str = "") -> dict:
-    """The merge task of ``sgalign-server evaluate`` (``opts``: :class:`sgalign_server.evaluate.EvalOptions`;
-    ``n_pairs`` is the number of scenarios)."""
+def merge_config(verdict, seed: int, mode: str = "yaw") -> MergeConfig:  # noqa: ANN001 - a verdict or None
+    """The merge settings ``evaluate --task merge`` uses: the defaults, with ``verdict`` (None: the
+    evidence rules) and the registration in ``mode`` seeded by ``seed``."""
+    base = MergeConfig()
+    return replace(base, verify=replace(base.verify, verdict=verdict,
+                                        registration=replace(base.verify.registration, mode=mode, seed=seed)))
+
+
+@dataclass(frozen=True)
+class MergeSetup:
+    """What ``evaluate --task merge`` builds before it merges (:func:`merge_setup`)."""
+
+    encoder: FragmentEncoder
+    scans: list[Fragment]
+    scenarios: list[Scenario]
+    letters: frozenset[str]
+    verdict: object  # the learned verdict in use, or None (the evidence rules)
+    config: MergeConfig
+
+
+def merge_setup(opts) -> MergeSetup:  # noqa: ANN001 - sgalign_server.evaluate.EvalOptions
+    """The seeds set, the encoder, the scans, the scenarios and the merge settings of ``opts``
+    (``n_pairs`` is the number of scenarios), as ``evaluate --task merge`` and the merge audits
+    (scripts/merge_*_audit.py) use them."""
     from sgalign_server import evaluate as E
     from sgalign_server.data.protocol import set_seed
 
     if opts.dataset not in MERGE_DATASETS:
         raise ValueError(f"--dataset: {opts.dataset!r} has no merge scenarios; choose from {', '.join(MERGE_DATASETS)}")
+    if opts.merge_verdict not in ("model", "evidence"):
+        raise ValueError(f"--merge-verdict: {opts.merge_verdict!r}; choose model or evidence")
     set_seed(opts.seed)
-    t0 = time.perf_counter()
     encoder = E.load_matcher(opts.model)
     letters = parse_modalities(opts.modalities or E.DEFAULT_MODALITIES[opts.dataset])
     scans = _scans(opts.dataset, opts)
     scenarios = make_scenarios(scans, opts.n_pairs, opts.seed, letters, opts.dataset, opts.transform)
-    mode = "se3" if opts.transform == "so3" else "yaw"
-    base = MergeConfig()
-    if opts.merge_verdict not in ("model", "evidence"):
-        raise ValueError(f"--merge-verdict: {opts.merge_verdict!r}; choose model or evidence")
     verdict = merge_verdict(encoder) if opts.merge_verdict == "model" else None
-    config = replace(base, verify=replace(base.verify, verdict=verdict,
-                                          registration=replace(base.verify.registration, mode=mode, seed=opts.seed)))
-    result = evaluate_scenarios(scenarios, encoder, config)
-    result["reachable_recall"] = reachable_recall(scenarios, scans)
-    head = {"dataset": opts.dataset, "task": "merge", "modalities": "".join(sorted(letters, key="PMSTR".index)),
-            "model": {"name": encoder.name, "version": encoder.version}, "seed": opts.seed,
-            "merge_verdict": f"learned (threshold {verdict.threshold})" if verdict else "evidence",
-            "transform": opts.transform, "scans": len(scans), "command": command}
+    config = merge_config(verdict, opts.seed, "se3" if opts.transform == "so3" else "yaw")
+    return MergeSetup(encoder, scans, scenarios, letters, verdict, config)
+
+
+def run_merge_evaluation(opts, command: str = "") -> dict:
+    """The merge task of ``sgalign-server evaluate`` (``opts``: :class:`sgalign_server.evaluate.EvalOptions`;
+    ``n_pairs`` is the number of scenarios)."""
+    t0 = time.perf_counter()
+    m = merge_setup(opts)
+    result = evaluate_scenarios(m.scenarios, m.encoder, m.config)
+    result["reachable_recall"] = reachable_recall(m.scenarios, m.scans)
+    head = {"dataset": opts.dataset, "task": "merge", "modalities": "".join(sorted(m.letters, key="PMSTR".index)),
+            "model": {"name": m.encoder.name, "version": m.encoder.version}, "seed": opts.seed,
+            "merge_verdict": f"learned (threshold {m.verdict.threshold})" if m.verdict else "evidence",
+            "transform": opts.transform, "scans": len(m.scans), "command": command}
     return {**head, **result, "seconds": round(time.perf_counter() - t0, 3)}

@@ -279,7 +279,7 @@ def _threshold_job(job: tuple, progress: Callable[[str], None] | None = None) ->
     threshold."""
     from sgalign_server import evaluate as E
     from sgalign_server.data.protocol import set_seed
-    from sgalign_server.evaluate_merge import evaluate_scenarios
+    from sgalign_server.evaluate_merge import evaluate_scenarios, merge_config
 
     seed, n, data, model, thresholds, encoder = job
     set_seed(seed)  # as evaluate --task merge --seed does
@@ -291,12 +291,10 @@ def _threshold_job(job: tuple, progress: Callable[[str], None] | None = None) ->
         encoder = E.load_matcher(encoder)
     scenarios = merge_scenarios("scannet-layouts", "validation", n, seed, data)
     encoded = _Encoded(encoder)  # the scenarios are encoded once for every threshold
-    base = MergeConfig()
-    verify = replace(base.verify, registration=replace(base.verify.registration, mode="yaw", seed=seed))
     say = progress or (lambda m: print(m, flush=True))
     rows, t0 = [], time.perf_counter()
     for t in thresholds:
-        r = evaluate_scenarios(scenarios, encoded, replace(base, verify=replace(verify, verdict=model.with_threshold(t))))
+        r = evaluate_scenarios(scenarios, encoded, merge_config(model.with_threshold(t), seed))
         rows.append({"seed": seed, "precision": r["merge_precision"], "recall": r["merge_recall"],
                      **r["merge_pairs"], "false_merges_mixed_map": r["mixed_map"]["false_merges_across_scans"]})
         say(f"  validation seed {seed}, threshold {t:.2f}: {len(scenarios)} scenarios merged "
