@@ -12,7 +12,7 @@ venv: $(STAMP)
 # must find 2.13.0 already there, or pip pulls a CUDA build.
 $(STAMP): pyproject.toml
 	$(PY) -m venv $(VENV)
-	$(BIN)/pip install -q --upgrade pip setuptools
+	$(BIN)/pip install -q --upgrade pip==26.3.1 setuptools==84.2.1
 	$(BIN)/pip install -q torch==2.13.0
 	$(BIN)/pip install -q -e '.[server,dev,milvus]'
 	touch $(STAMP)
