@@ -20,7 +20,11 @@ Concurrency: each map has its own lock, so uploads to one map serialise their me
 maps proceed. Several server processes on one PostgreSQL database each hold their own state: the
 caller merges under a PostgreSQL advisory lock per map (store/locks.py), and a map whose state
 misses another process's write is dropped (:meth:`MapMerger.forget_stale`) and built again from
-the store and its merge records (docs/OPERATIONS.md, replicas).
+the store and its merge records (docs/OPERATIONS.md, replicas). Deletes do not wait for a map's
+merges: the merger remembers every fragment deleted since it started (its own deletes and other
+processes', from the change log), and an upload whose fragment was deleted after its commit and
+before its merge fails with NotFound instead of merging it; a build skips fragments deleted after
+its listing.
 """
 
 from __future__ import annotations
@@ -41,6 +45,7 @@ from sgalign_server.matching.registration import Registration
 from sgalign_server.matching.similarity import Match
 from sgalign_server.matching.verify import Verification
 from sgalign_server.merge_records import RecordBook, encode_links
+from sgalign_server.store.errors import NotFound
 
 if TYPE_CHECKING:
     from sgalign_server.store.repository import StoredFragment
@@ -152,6 +157,9 @@ class MapMerger:
         self.progress_every_s = 5.0  # a map's build logs its progress this often (and a summary if it took longer)
         self._maps: dict[str, _MapEntry] = {}
         self._registry = threading.Lock()
+        # Fragments deleted since this process started (ids are never reused): a delete that
+        # commits between an upload's commit and its merge must not be merged after it.
+        self._deleted: set[str] = set()
 
     def _entry(self, map_id: str) -> _MapEntry:
         with self._registry:
@@ -181,7 +189,10 @@ class MapMerger:
         records = [r for r in self.records.load(map_id) if r.fragment_id in present] if self.records else []
         progress = _BuildProgress(map_id, len(listed), len(records), self.progress_every_s)
         for r in records:
-            stored, fragment, vectors = self._load(r.fragment_id)
+            try:
+                stored, fragment, vectors = self._load(r.fragment_id)
+            except NotFound:  # deleted since the listing
+                continue
             name = str(stored.fragment_id)
             entry.state.add_known(name, fragment, vectors, r.links, order_key=stored.content_hash)
             entry.stored[name] = stored
@@ -191,8 +202,11 @@ class MapMerger:
         recorded = {r.fragment_id for r in records}
         for s in listed:
             if int(s.fragment_id) not in recorded:
-                stored, fragment, vectors = self._load(s.fragment_id)
-                self._add_locked(entry, stored, fragment, vectors)
+                try:
+                    stored, fragment, vectors = self._load(s.fragment_id)
+                    self._add_locked(entry, stored, fragment, vectors)
+                except NotFound:  # deleted since the listing
+                    continue
                 progress.step()
         progress.done()
 
@@ -201,8 +215,13 @@ class MapMerger:
                                                                    dict[int, np.ndarray], tuple[tuple[int, float], ...]]:
         """Merge one fragment: (its verifications, :attr:`Merged.checked`; its record when ``defer``;
         :attr:`Merged.posed`; :attr:`Merged.ranked`). One merged before (a replayed upload) gives
-        its links instead of its verifications, its posed candidates and ranking as the map stands now."""
+        its links instead of its verifications, its posed candidates and ranking as the map stands now.
+        Raises NotFound for a fragment deleted before its merge."""
         name = str(stored.fragment_id)
+        with self._registry:
+            deleted = name in self._deleted
+        if deleted:
+            raise NotFound(f"fragment_id: fragment {name} was deleted before it was merged")
         if name in entry.stored:
             posed, best = entry.state.posed_and_ranked(name, ranked)
             return (_by_other(name, entry.state.links_of(name)), None, {int(k): T for k, T in posed.items()},
@@ -269,6 +288,7 @@ class MapMerger:
         """Drop deleted fragments from whichever loaded map holds them (clusters rebuild on read)."""
         names = {str(int(f)) for f in fragment_ids}
         with self._registry:
+            self._deleted |= names
             entries = list(self._maps.values())
         for entry in entries:
             with entry.lock:
@@ -329,6 +349,8 @@ class MapMerger:
         stale: set[str] = set()
         with self._registry:
             for kind, map_id, fragment_id in changes:
+                if kind == "delete":
+                    self._deleted.add(str(int(fragment_id)))
                 entry = self._maps.get(map_id)
                 if entry is not None and (kind == "add") != (str(int(fragment_id)) in entry.stored):
                     stale.add(map_id)

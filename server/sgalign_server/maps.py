@@ -201,7 +201,10 @@ class Maps:
         if fragment.key:
             existing = self.store.find_by_key(fragment.map_id, fragment.key)
             if existing is not None:
-                return self._replay(existing, digest)
+                try:
+                    return self._replay(existing, digest)
+                except NotFound:  # the original was deleted since: this upload stores it anew
+                    self._forget([existing.fragment_id])
         # An encoder in child processes (service/encode_process.py) costs this process no CPU:
         # it does not take a compute slot, so a merge or summary runs here meanwhile.
         with self._compute if not self._encoder_elsewhere else contextlib.nullcontext():
@@ -223,25 +226,29 @@ class Maps:
             loaded = _Loaded(stored, fragment, vectors, _centroids(fragment), tuple(n.points for n in fragment.nodes))
             self._remember(loaded)
             ranked = self._summary_ranked()
-            with contextlib.ExitStack() as locked:
-                locked.enter_context(map_lock(self.store, stored.map_id))  # across processes
-                self._follow_other_processes()
-                merge_started = time.perf_counter()
-                if self._merger_elsewhere:  # merge_process.py
-                    in_flight = self.merger.submit_add(stored, fragment, vectors, ranked, serialized=data)
-                    if self.store.dialect != "postgresql":
-                        # The child merges one request at a time in the order they were sent, so
-                        # on an embedded store (one server process) the lock has only to order the
-                        # submissions: released now, the next upload's merge queues behind this
-                        # one instead of waiting for this reply to come back through the GIL.
-                        # (On PostgreSQL the lock also holds off other replicas until merged.)
-                        locked.close()
-                    merged = in_flight.result()
-                else:
-                    with self._compute:  # taken inside the map lock, never the other way round
-                        merged = self.merger.add(stored, fragment, vectors, ranked)
-                if self.metrics is not None:
-                    self.metrics.merge.observe(time.perf_counter() - merge_started)
+            try:
+                with contextlib.ExitStack() as locked:
+                    locked.enter_context(map_lock(self.store, stored.map_id))  # across processes
+                    self._follow_other_processes()
+                    merge_started = time.perf_counter()
+                    if self._merger_elsewhere:  # merge_process.py
+                        in_flight = self.merger.submit_add(stored, fragment, vectors, ranked, serialized=data)
+                        if self.store.dialect != "postgresql":
+                            # The child merges one request at a time in the order they were sent, so
+                            # on an embedded store (one server process) the lock has only to order the
+                            # submissions: released now, the next upload's merge queues behind this
+                            # one instead of waiting for this reply to come back through the GIL.
+                            # (On PostgreSQL the lock also holds off other replicas until merged.)
+                            locked.close()
+                        merged = in_flight.result()
+                    else:
+                        with self._compute:  # taken inside the map lock, never the other way round
+                            merged = self.merger.add(stored, fragment, vectors, ranked)
+                    if self.metrics is not None:
+                        self.metrics.merge.observe(time.perf_counter() - merge_started)
+            except NotFound:  # deleted (DeleteFragment, DeleteSession) between its commit and its merge
+                self._forget([stored.fragment_id])
+                raise
             self._keep_record(merged)
         self._keep_pairs(merged.checked.values())
         with self._compute:  # the merge's verifications of this fragment are reused, not redone
