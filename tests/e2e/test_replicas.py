@@ -94,6 +94,22 @@ def test_map_lock_excludes_across_database_sessions(pg_url) -> None:
             s.close()
 
 
+def test_a_lock_timeout_does_not_stay_on_the_pooled_connection(pg_url) -> None:
+    from sqlalchemy import text
+
+    from sgalign_server.store.locks import map_lock
+    from sgalign_server.store.repository import Store
+
+    store = Store.open(pg_url)
+    try:
+        store.engine.dispose()  # the lock's connection is the only one in the pool afterwards
+        with map_lock(store, "lab", timeout_s=0.2):
+            pass
+        with store.engine.connect() as conn:  # a later transaction on it waits as long as it must
+            assert conn.execute(text("SHOW lock_timeout")).scalar() == "0"
+    finally:
+        store.close()
+
 def test_map_lock_on_sqlite_is_process_local(tmp_path) -> None:
     from sgalign_server.store.locks import map_lock, map_lock_key
     from sgalign_server.store.repository import Store

@@ -47,8 +47,8 @@ def map_lock(store: "Store", map_id: str, *, timeout_s: float | None = None) -> 
             return
         key = map_lock_key(map_id)
         with store.engine.connect() as conn:
-            if timeout_s is not None:
-                conn.execute(text("SELECT set_config('lock_timeout', :ms, false)"), {"ms": f"{int(timeout_s * 1000)}ms"})
+            if timeout_s is not None:  # for this transaction only: the connection goes back to the pool after
+                conn.execute(text("SELECT set_config('lock_timeout', :ms, true)"), {"ms": f"{int(timeout_s * 1000)}ms"})
             try:
                 conn.execute(text("SELECT pg_advisory_lock(:k)"), {"k": key})
             except Exception as exc:  # noqa: BLE001 - lock_timeout surfaces as a DB error
