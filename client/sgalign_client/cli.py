@@ -26,6 +26,8 @@ COMMAND_MODULES = [
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from sgalign_client.commands.connection import positive_seconds
+
     ap = argparse.ArgumentParser(prog="sgalign", description="Client of the sgalign scene-graph map server.")
     ap.add_argument("--server", default=os.environ.get("SGALIGN_SERVER", "localhost:50051"),
                     help="host:port of the map server (env SGALIGN_SERVER; default %(default)s)")
@@ -36,7 +38,8 @@ def build_parser() -> argparse.ArgumentParser:
                     help="client certificate (PEM) for mutual TLS (env SGALIGN_TLS_CLIENT_CERT)")
     ap.add_argument("--tls-key", default=os.environ.get("SGALIGN_TLS_CLIENT_KEY"),
                     help="client private key (PEM) for mutual TLS (env SGALIGN_TLS_CLIENT_KEY)")
-    ap.add_argument("--timeout", type=float, default=30.0, help="deadline per call in seconds (default %(default)s)")
+    ap.add_argument("--timeout", type=positive_seconds, default=30.0,
+                    help="deadline per call in seconds (default %(default)s)")
     sub = ap.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for name in COMMAND_MODULES:
         importlib.import_module(name).register(sub)

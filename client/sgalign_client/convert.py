@@ -56,7 +56,7 @@ def node_from_proto(msg: pb.Node, limits: Limits = DEFAULT_LIMITS, index: int = 
     path = f'nodes["{msg.id}"]' if msg.id else f"nodes[{index}]"
     if not msg.id:
         raise ValidationError(f"{path}.id", "must not be empty")
-    points = colors = mesh = box = None
+    points = colors = mesh = None
     if msg.HasField("point_cloud"):
         pc = msg.point_cloud
         if pc.num_points == 0:
@@ -69,11 +69,11 @@ def node_from_proto(msg: pb.Node, limits: Limits = DEFAULT_LIMITS, index: int = 
         verts = _unpack(m.vertices, m.num_vertices, _F32, f"{path}.mesh.vertices", limits.max_vertices)
         faces = _unpack(m.faces, m.num_faces, _I32, f"{path}.mesh.faces", limits.max_faces)
         mesh = Mesh(vertices=verts, faces=faces)
-    if msg.HasField("box"):
-        if len(msg.box.center) != 3 or len(msg.box.size) != 3:
-            raise ValidationError(f"{path}.box", "center and size need 3 values each")
-        box = Box(center=np.array(msg.box.center), size=np.array(msg.box.size), yaw=msg.box.yaw)
+    has_box = msg.HasField("box")
+    if has_box and (len(msg.box.center) != 3 or len(msg.box.size) != 3):
+        raise ValidationError(f"{path}.box", "center and size need 3 values each")
     try:
+        box = Box(center=np.array(msg.box.center), size=np.array(msg.box.size), yaw=msg.box.yaw) if has_box else None
         return Node(
             id=msg.id,
             points=points,

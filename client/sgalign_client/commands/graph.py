@@ -46,6 +46,7 @@ def run(args: argparse.Namespace) -> int:
     doc = {
         "map_id": graph.map_id, "merged": graph.merged,
         "nodes": [message_to_dict(n) for n in graph.nodes], "edges": [message_to_dict(e) for e in graph.edges],
+        "poses": [message_to_dict(p) for p in graph.poses],
     }
     text = json.dumps(doc, indent=1)
     if str(args.out) == "-":

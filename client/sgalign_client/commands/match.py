@@ -24,9 +24,9 @@ def query_of(args: argparse.Namespace):  # noqa: ANN201 - Fragment | str
         raise ValueError("give either FILE or --fragment ID")
     if args.fragment is not None:
         return args.fragment
-    from sgalign_client.io.fragment_file import read_fragment
+    from sgalign_client.io.fragment_file import SEND_LIMITS, read_fragment
 
-    return read_fragment(args.file)
+    return read_fragment(args.file, SEND_LIMITS)
 
 
 def register(sub: argparse._SubParsersAction) -> None:

@@ -5,6 +5,7 @@ It round-trips exactly: ``read_fragment(write_fragment(f))`` equals ``f`` bit fo
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 from pathlib import Path
@@ -13,7 +14,12 @@ from google.protobuf import json_format
 
 from sgalign.v1 import fragment_pb2 as pb
 from sgalign_client.convert import fragment_from_proto, fragment_to_proto
-from sgalign_client.fragment import DEFAULT_LIMITS, Fragment, Limits, ValidationError
+from sgalign_client.fragment import DEFAULT_LIMITS, NODE_BOUNDS, Fragment, Limits, ValidationError
+
+#: For a file the CLI sends to a server: no size limits of its own, only the model's sanity bounds.
+#: The server checks its configured limits (which may exceed the defaults) and answers
+#: RESOURCE_EXHAUSTED naming the field.
+SEND_LIMITS = dataclasses.replace(NODE_BOUNDS, max_nodes=1_000_000, max_edges=10_000_000)
 
 
 def dumps_fragment(fragment: Fragment) -> str:
