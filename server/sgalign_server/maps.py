@@ -42,6 +42,7 @@ from sgalign_server.map_values import (
 )
 from sgalign_server.store.errors import DuplicateKey, NotFound
 from sgalign_server.store.locks import map_lock
+from sgalign_server.store.values import check_names
 
 if TYPE_CHECKING:
     from sgalign_server.matching.registration import Registration
@@ -196,6 +197,7 @@ class Maps:
             raise ValidationError("session", "must not be empty")
         if not fragment.nodes:
             raise ValidationError("nodes", "a fragment needs at least one node")
+        check_names(fragment)  # before the encode: the store refuses them too
         digest = hashed(serialized(fragment))
         data = packed(fragment) if self._encoder_elsewhere or self._merger_elsewhere else None  # for the children
         if fragment.key:

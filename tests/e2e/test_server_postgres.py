@@ -36,3 +36,18 @@ def test_server_on_postgresql(tmp_path, baseline_encoder, postgres_url) -> None:
         assert r.client.match(b.fragment.fragment_id, map_id="lab", top_k=3) == matches
         assert r.client.overlap(b.fragment.fragment_id, map_id="lab") == overlap
         assert [f.key for f in r.client.list_fragments()] == ["a", "b"]
+
+
+def test_names_past_the_index_entry_size_are_refused_by_field(tmp_path, baseline_encoder, postgres_url) -> None:  # noqa: ANN001
+    """Map, session and key names sit in unique B-tree indexes (PostgreSQL caps an entry at 2,704
+    bytes): 2,000 UTF-8 bytes store; more are RESOURCE_EXHAUSTED naming the field, not INTERNAL."""
+    fragment = make_fragment(make_room(0), range(5), session="r1", key="k")
+    wide = "地" * 666  # 1,998 bytes: within max_string's 2,000 characters in either case
+    with running_server(sqlite_settings(tmp_path / "data", db=postgres_url), baseline_encoder) as r:
+        assert r.client.upload(fragment.replace(map_id=wide, session=wide, key=wide)).created
+        for field in ("map_id", "session", "key"):
+            with pytest.raises(grpc.RpcError) as err:
+                r.client.upload(fragment.replace(**{field: wide + "地"}))
+            assert err.value.code() == grpc.StatusCode.RESOURCE_EXHAUSTED
+            assert err.value.details().startswith(f"{field}: 2001 bytes (UTF-8) exceed the limit of 2000")
+        assert [f.map_id for f in r.client.list_fragments()] == [wide]

@@ -45,7 +45,7 @@ from sgalign_server.store.group_commit import GroupCommit
 from sgalign_server.store.models import (
     ChangeRow, EdgeRow, EmbeddingRow, FragmentRow, MapRow, MergeRecordRow, MetaRow, NodeRow, SessionRow,
 )
-from sgalign_server.store.values import Change, MapInfo, NodeRef, SessionInfo, StoredFragment
+from sgalign_server.store.values import Change, MapInfo, NodeRef, SessionInfo, StoredFragment, check_names
 
 __all__ = ["Change", "MapInfo", "NodeRef", "SessionInfo", "Store", "StoredFragment"]
 
@@ -211,6 +211,7 @@ class Store:
         (another thread of this process) can see it committed. It runs again if the transaction is
         retried, and a fragment it was called for exists only if this call returns it.
         """
+        check_names(fragment)
         item = _Insert(fragment, _check_vectors(embeddings, len(fragment.nodes)), model_version, content_hash,
                        before_commit)
         if self._group is None:
@@ -227,8 +228,11 @@ class Store:
         Idempotent by key: a fragment whose non-empty key is already stored in its map (or
         taken by an earlier item of the same call) with the same content hash is not written
         again, its entry is the original; with another content hash it raises DuplicateKey and
-        nothing of the call is stored. Bad embeddings raise ValueError before anything is written.
+        nothing of the call is stored. Bad embeddings (ValueError) and names longer than
+        ``MAX_NAME_BYTES`` (LimitExceeded) are refused before anything is written.
         """
+        for f, _, _ in items:
+            check_names(f)
         prepared = [_Insert(f, _check_vectors(v, len(f.nodes)), model_version, h) for f, v, h in items]
         if not prepared:
             return []

@@ -6,6 +6,21 @@ from dataclasses import dataclass
 
 import numpy as np
 
+#: UTF-8 bytes of a stored map, session or fragment key name: they sit in unique B-tree indexes, whose
+#: entries PostgreSQL caps at 2,704 bytes (as many bytes as the default characters of any string).
+MAX_NAME_BYTES = 2_000
+
+
+def check_names(fragment) -> None:  # noqa: ANN001 - a sgalign_client Fragment
+    """LimitExceeded naming the field when a fragment's map, session or key name is longer than
+    :data:`MAX_NAME_BYTES` in UTF-8."""
+    from sgalign_client.fragment import LimitExceeded
+
+    for name in ("map_id", "session", "key"):
+        size = len(getattr(fragment, name).encode())
+        if size > MAX_NAME_BYTES:
+            raise LimitExceeded(name, f"{size} bytes (UTF-8) exceed the limit of {MAX_NAME_BYTES} for a stored name")
+
 
 @dataclass(frozen=True)
 class StoredFragment:
