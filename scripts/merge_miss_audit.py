@@ -19,7 +19,6 @@ one object in two fragments of one scenario, not in one cluster), says which of 
 
 from __future__ import annotations
 
-import argparse
 import collections
 from itertools import combinations
 
@@ -27,28 +26,16 @@ import numpy as np
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--split", default="validation")
-    ap.add_argument("--scenarios", type=int, default=200)
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--model", default="shipped")
-    args = ap.parse_args(argv)
-
     from sgalign_client.geometry import invert
-    from sgalign_server import evaluate as E
-    from sgalign_server.evaluate_merge import merge_setup
-    from sgalign_server.matching.global_map import MapState
+    from sgalign_server.evaluate_merge import audit_setup, replay_scenario
 
-    m = merge_setup(E.EvalOptions(dataset="scannet-layouts", split=args.split, n_pairs=args.scenarios, seed=args.seed,
-                                  model=args.model))
-    encoder, scenarios, config = m.encoder, m.scenarios, m.config
+    args, m = audit_setup(__doc__.split("\n\n")[0], argv)
     counts: collections.Counter = collections.Counter()
     total = 0
-    for s_i, sc in enumerate(scenarios):
-        state, names, checked = MapState(config), [f"{s_i}/{k}" for k in range(len(sc.fragments))], {}
-        for k, (name, frag) in enumerate(zip(names, sc.fragments)):
-            placed = state.add(name, frag, np.asarray(encoder.encode(frag), dtype=np.float32), order_key=f"{s_i:06d}/{k:02d}")
-            checked.update({(lk.source, lk.reference): lk.verification for lk in placed.checked})
+    for s_i, sc in enumerate(m.scenarios):
+        replayed = replay_scenario(s_i, sc, m.encoder, m.config)
+        state, names = replayed.state, replayed.names
+        checked = {(lk.source, lk.reference): lk.verification for placed in replayed.placements for lk in placed.checked}
         cluster_of = {(r.fragment, r.index): g for g in state.clusters() for r in g}
         poses = state.poses()
         for i, j in combinations(range(len(names)), 2):

@@ -204,6 +204,31 @@ def reachable_recall(scenarios: Sequence[Scenario], scans: Sequence[Fragment], m
     return {"min_shared": min_shared, **{name: (hit[name] / total if total else None) for name in names}}
 
 
+@dataclass(frozen=True)
+class ScenarioMap:
+    """One scenario's fragments added in order to a fresh map (:func:`replay_scenario`)."""
+
+    state: MapState
+    names: list[str]  # the fragments' names in the map, "scenario/k"
+    placements: list  # what MapState.add returned, per fragment (global_map.Placement)
+    vectors: list[np.ndarray]  # the fragments' embeddings
+    add_seconds: float  # spent in MapState.add (the encoding not counted)
+
+
+def replay_scenario(s_i: int, sc: Scenario, encoder: FragmentEncoder, config: MergeConfig) -> ScenarioMap:
+    """Scenario ``s_i``'s fragments encoded and added one by one to a fresh map, as every merge
+    figure (and the merge audits, scripts/merge_*_audit.py) sees them."""
+    state, names = MapState(config), [f"{s_i}/{k}" for k in range(len(sc.fragments))]
+    placements, vectors, seconds = [], [], 0.0
+    for k, (name, frag) in enumerate(zip(names, sc.fragments)):
+        vec = np.asarray(encoder.encode(frag), dtype=np.float32)
+        t0 = time.perf_counter()
+        placements.append(state.add(name, frag, vec, order_key=f"{s_i:06d}/{k:02d}"))
+        seconds += time.perf_counter() - t0
+        vectors.append(vec)
+    return ScenarioMap(state, names, placements, vectors, seconds)
+
+
 def evaluate_scenarios(scenarios: Sequence[Scenario], encoder: FragmentEncoder, config: MergeConfig,
                        mixed_scans: int = 20) -> dict:
     """Every merge figure for ``scenarios`` (a JSON-ready dict)."""
@@ -211,17 +236,11 @@ def evaluate_scenarios(scenarios: Sequence[Scenario], encoder: FragmentEncoder, 
     t_add, n_add = 0.0, 0
     vectors: dict[tuple[int, int], np.ndarray] = {}
     for s_i, sc in enumerate(scenarios):
-        state = MapState(config)
-        names = [f"{s_i}/{k}" for k in range(len(sc.fragments))]
-        truth = {}
-        for k, (name, frag) in enumerate(zip(names, sc.fragments)):
-            vec = np.asarray(encoder.encode(frag), dtype=np.float32)
-            vectors[(s_i, k)] = vec
-            t0 = time.perf_counter()
-            state.add(name, frag, vec, order_key=f"{s_i:06d}/{k:02d}")
-            t_add += time.perf_counter() - t0
-            n_add += 1
-            truth.update({(name, j): n.id for j, n in enumerate(frag.nodes)})
+        m = replay_scenario(s_i, sc, encoder, config)
+        state, names = m.state, m.names
+        vectors.update({(s_i, k): vec for k, vec in enumerate(m.vectors)})
+        t_add, n_add = t_add + m.add_seconds, n_add + len(names)
+        truth = {(name, j): n.id for name, frag in zip(names, sc.fragments) for j, n in enumerate(frag.nodes)}
         c = pair_counts(state, truth)
         counts = counts + c
         p, r_err, t_err = _pose_errors(state, sc, names)
@@ -321,6 +340,23 @@ def merge_setup(opts) -> MergeSetup:  # noqa: ANN001 - sgalign_server.evaluate.E
     verdict = merge_verdict(encoder) if opts.merge_verdict == "model" else None
     config = merge_config(verdict, opts.seed, "se3" if opts.transform == "so3" else "yaw")
     return MergeSetup(encoder, scans, scenarios, letters, verdict, config)
+
+
+def audit_setup(description: str, argv: list[str] | None) -> tuple[object, MergeSetup]:
+    """The merge audits' command line (``--split --scenarios --seed --model``) parsed, and the
+    :func:`merge_setup` of ``evaluate --task merge --dataset scannet-layouts`` with those values."""
+    import argparse
+
+    from sgalign_server import evaluate as E
+
+    ap = argparse.ArgumentParser(description=description)
+    ap.add_argument("--split", default="validation")
+    ap.add_argument("--scenarios", type=int, default=200)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--model", default="shipped")
+    args = ap.parse_args(argv)
+    return args, merge_setup(E.EvalOptions(dataset="scannet-layouts", split=args.split, n_pairs=args.scenarios,
+                                           seed=args.seed, model=args.model))
 
 
 def run_merge_evaluation(opts, command: str = "") -> dict:
