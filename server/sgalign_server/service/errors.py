@@ -4,7 +4,8 @@ Every servicer method is wrapped by :func:`rpc`: it gives the call a request id 
 trailing metadata ``x-request-id``), turns the domain's errors into status codes with their
 message (field path first for bad input), turns anything unexpected into ``INTERNAL`` with the
 request id only (the traceback goes to the server log, never to the client), and logs one JSON
-line per call: method, status, duration, request id.
+line per call: method, status, duration, request id. A call the client cancelled or let time out
+(its request stream raises ``grpc.RpcError``) is logged as ``CANCELLED``/``DEADLINE_EXCEEDED``.
 """
 
 from __future__ import annotations
@@ -58,6 +59,11 @@ class _Call:
         context.set_trailing_metadata(((REQUEST_ID_KEY, self.request_id),))
 
     def fail(self, exc: BaseException):
+        """Abort the call with the status of ``exc`` (always raises)."""
+        if isinstance(exc, grpc.RpcError) or not self.context.is_active():
+            code = self._ended_code(exc)
+            self.done(code)
+            self.context.abort(code, f"call ended by the client ({code.name})")
         known = status_of(exc)
         if known is None:
             log.exception("request %s (%s) failed", self.request_id, self.method)
@@ -66,6 +72,13 @@ class _Call:
             code, message = known
         self.done(code)
         self.context.abort(code, message)
+
+    def _ended_code(self, exc: BaseException) -> grpc.StatusCode:
+        """The RpcError's own code, else DEADLINE_EXCEEDED past the deadline, else CANCELLED."""
+        code = exc.code() if isinstance(exc, grpc.RpcError) and callable(getattr(exc, "code", None)) else None
+        if isinstance(code, grpc.StatusCode):
+            return code
+        return grpc.StatusCode.DEADLINE_EXCEEDED if self.context.time_remaining() <= 0 else grpc.StatusCode.CANCELLED
 
     def done(self, code: grpc.StatusCode) -> None:
         log.info(json.dumps({

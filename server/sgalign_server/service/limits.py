@@ -9,7 +9,7 @@ bad values ``INVALID_ARGUMENT``; nothing is stored):
 * nodes, edges, points, mesh vertices/faces, string lengths, referrals, attributes of a
   fragment: :class:`sgalign_client.fragment.Limits`, checked while decoding it (the servicer);
 * ``top_k``, ``max_results``, ``page_size``, the length of scope lists and of the request's own
-  strings: :class:`RequestLimitsInterceptor` (here).
+  strings (a stream's: its header's): :class:`RequestLimitsInterceptor` (here).
 """
 
 from __future__ import annotations
@@ -17,13 +17,13 @@ from __future__ import annotations
 import argparse
 import os
 from dataclasses import dataclass, fields, replace
-from typing import Mapping
+from typing import Iterator, Mapping
 
 import grpc
 from google.protobuf.descriptor import FieldDescriptor
 from google.protobuf.message import Message
 
-from sgalign_client.fragment import DEFAULT_LIMITS, Limits
+from sgalign_client.fragment import DEFAULT_LIMITS, LimitExceeded, Limits
 from sgalign_server.service.auth import SERVICE_PREFIX, abort
 
 
@@ -106,7 +106,7 @@ def limits_from_args(args: argparse.Namespace, environ: Mapping[str, str] = os.e
 class LimitError(Exception):
     def __init__(self, code: grpc.StatusCode, field: str, reason: str):
         super().__init__(f"{field}: {reason}")
-        self.code = code
+        self.code, self.field, self.reason = code, field, reason
 
 
 def check_request(method: str, request: Message, limits: RequestLimits) -> None:
@@ -142,8 +142,20 @@ def _check_strings(msg: Message, prefix: str, limits: RequestLimits, at_most) ->
             _check_strings(value, f"{path}.", limits, at_most)
 
 
+def _first_checked(method: str, chunks: Iterator[Message], limits: RequestLimits) -> Iterator[Message]:
+    """A client stream's messages, the first checked as the servicer reads it (which maps the error)."""
+    for i, chunk in enumerate(chunks):
+        if i == 0:
+            try:
+                check_request(method, chunk, limits)
+            except LimitError as e:
+                raise LimitExceeded(e.field, e.reason) from None
+        yield chunk
+
+
 class RequestLimitsInterceptor(grpc.ServerInterceptor):
-    """Checks unary MapService requests (and a stream's header) against :class:`RequestLimits`."""
+    """Checks unary MapService requests, and a client stream's first message (the upload header),
+    against :class:`RequestLimits`."""
 
     def __init__(self, limits: RequestLimits):
         self.limits = limits
@@ -176,6 +188,12 @@ class RequestLimitsInterceptor(grpc.ServerInterceptor):
                 checked(request, context)
                 yield from inner_stream(request, context)
             return grpc.unary_stream_rpc_method_handler(unary_stream, **kw)
+        if handler.stream_unary is not None:
+            inner_upload = handler.stream_unary
+
+            def stream_unary(request_iterator, context):  # noqa: ANN001, ANN202
+                return inner_upload(_first_checked(method, request_iterator, limits), context)
+            return grpc.stream_unary_rpc_method_handler(stream_unary, **kw)
         return handler
 
 

@@ -105,7 +105,7 @@ class MapServicer(pb_grpc.MapServiceServicer):
         query = tr.query_from_proto(request.query, self.limits.fragment)
         rows = self.maps.match_nodes(
             query, tr.scope_from_proto(request.scope), top_k=request.top_k or 5,
-            min_similarity=request.min_similarity if request.HasField("min_similarity") else None,
+            min_similarity=tr.optional_finite(request, "min_similarity"),
         )
         return tr.matches_to_proto(rows, self.maps.model_version)
 
@@ -120,7 +120,7 @@ class MapServicer(pb_grpc.MapServiceServicer):
     def AlignFragments(self, request: pb.AlignFragmentsRequest, context: grpc.ServicerContext):
         alignment = self.maps.align(
             request.source_fragment_id, request.reference_fragment_id,
-            request.min_similarity if request.HasField("min_similarity") else None,
+            tr.optional_finite(request, "min_similarity"),
         )
         return tr.alignment_to_proto(alignment, self.maps.config.overlap_threshold)
 

@@ -6,12 +6,17 @@ Precedence: a flag given on the command line, else the environment variable, els
 from __future__ import annotations
 
 import argparse
+import math
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Mapping
+from typing import TYPE_CHECKING, Mapping
 
 from sgalign_client.fragment import DEFAULT_LIMITS, Limits
+
+if TYPE_CHECKING:
+    from sgalign_server.service.limits import RequestLimits
+    from sgalign_server.service.security import Security
 
 #: Environment variables read by :meth:`Settings.from_args` (flag name -> variable).
 ENV = {
@@ -147,9 +152,14 @@ class Settings:
         from sgalign_server.service.limits import limits_from_args
         from sgalign_server.service.security import security_from_args
 
-        follow_ms = float(pick("follow_interval_ms", cls.follow_interval_s * 1000))
+        follow_ms = _finite("--follow-interval-ms", pick("follow_interval_ms", cls.follow_interval_s * 1000))
         if follow_ms < 0:
             raise ValueError(f"--follow-interval-ms: must be >= 0, got {follow_ms}")
+        threshold = getattr(args, "overlap_threshold", None)
+        if threshold is not None:
+            threshold = _finite("--overlap-threshold", threshold)
+            if not -1 <= threshold <= 1:
+                raise ValueError(f"--overlap-threshold: must lie in [-1, 1], got {threshold}")
         index_backend = str(pick("index", cls.index_backend))
         if index_backend not in ("faiss", "milvus"):
             raise ValueError(f"--index: 'faiss' or 'milvus', got {index_backend!r}")
@@ -185,11 +195,21 @@ class Settings:
             max_stream_bytes=sizes.get("max_stream_bytes", cls.max_stream_bytes),
             data_dir=Path(pick("data_dir", str(cls.data_dir))), db=pick("db", ""), host=pick("host", cls.host),
             port=port, workers=workers, model=pick("model", ""), max_message_bytes=int(max_message),
-            overlap_threshold=getattr(args, "overlap_threshold", None),
+            overlap_threshold=threshold,
             follow_interval_s=follow_ms / 1000, index_backend=index_backend, milvus_uri=pick("milvus_uri", ""),
             faiss_idle_threads=idle_threads, nprobe=nprobe, torch_threads=torch_threads,
             encode_processes=encode_processes, merge_process=int(merge_process), warm_merge=warm_merge == "1",
         )
+
+
+def _finite(flag: str, value) -> float:  # noqa: ANN001 - a flag's float or an environment string
+    try:
+        number = float(value)
+    except (TypeError, ValueError):
+        raise ValueError(f"{flag}: must be a number, got {value!r}") from None
+    if not math.isfinite(number):
+        raise ValueError(f"{flag}: must be finite, got {number}")
+    return number
 
 
 def _default_request_limits():  # noqa: ANN202 - see sgalign_server.service.limits

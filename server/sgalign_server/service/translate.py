@@ -51,10 +51,23 @@ def query_from_proto(msg: pb.FragmentQuery, limits: Limits) -> Query:
         return msg.fragment_id
     if which == "fragment":
         try:
-            return decode_fragment(msg.fragment, limits)
+            fragment = decode_fragment(msg.fragment, limits)
+            if not fragment.nodes:
+                raise ValidationError("nodes", "a fragment needs at least one node")  # as an upload says
+            return fragment
         except ValidationError as e:
             raise type(e)(f"query.fragment.{e.field}", e.reason) from None
     raise ValidationError("query", "set fragment_id or fragment")
+
+
+def optional_finite(msg, name: str) -> float | None:  # noqa: ANN001 - a request message
+    """An ``optional double`` field: None when unset; NaN or Inf is invalid."""
+    if not msg.HasField(name):
+        return None
+    value = getattr(msg, name)
+    if not math.isfinite(value):
+        raise ValidationError(name, "must be finite")
+    return value
 
 
 def info_to_proto(stored) -> pb.FragmentInfo:  # noqa: ANN001 - a store.StoredFragment
