@@ -425,7 +425,9 @@ def train(cfg: TrainConfig, out: Path, *, data_root: Path | None = None, resume:
     cross = (("P", "M"),) if cfg.cross_pm > 0 and {"P", "M"} <= set(model.modalities) else ()
     weighting = UncertaintyWeighting(loss_names(model.modalities)).to(dev)
     params = [p for p in model.parameters() if p.requires_grad] + list(weighting.parameters())
-    opt = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
+    # foreach: one fused step over all tensors (the per-tensor loop is torch's CPU default); the same
+    # weights bit for bit (both stages' configs, checked on small runs), a few % less training time
+    opt = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay, foreach=True)
     steps_per_epoch = math.ceil(len(prepared) / cfg.batch_pairs)
     total_steps = cfg.epochs * steps_per_epoch
     start_epoch, step, history, trained_s = 0, 0, [], 0.0
