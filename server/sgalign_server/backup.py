@@ -14,7 +14,10 @@ The archive is a gzip'ed tar:
   (or rebuilds, e.g. when none was included).
 
 Restore goes into an empty store, keeping the archive's store id so the carried snapshot is
-accepted, and moves the sequences past the restored ids. The store is first brought to the
+accepted, and moves each id counter past every id the original ever handed out (the manifest's
+``id_high``, read from SQLite's ``sqlite_sequence`` or PostgreSQL's sequences, and the ids the
+change log names): a deleted fragment's id is never handed out again, so replaying an index
+snapshot's older changes cannot file a new fragment's vectors under a deleted one's map. The store is first brought to the
 archive's schema revision, the rows go in as they were dumped, and then it is migrated to this
 server's head: an archive written by an older server version restores into a newer one, its rows
 upgraded by the same migrations a live store would run. An archive of a newer revision than this
@@ -70,6 +73,53 @@ def _tables(conn) -> list[Table]:  # noqa: ANN001 - a Connection
     return list(meta.sorted_tables)
 
 
+def _counted(present) -> list[tuple[str, str]]:  # noqa: ANN001 - table names
+    """(table, column) of this code's autoincrement primary keys, of the tables ``present``."""
+    return [(t.name, c.name) for t in _model_tables() if t.name in present
+            for c in t.primary_key.columns if c.autoincrement is True]
+
+
+def _id_counters(conn, present) -> dict[str, int]:  # noqa: ANN001 - a Connection, table names
+    """The highest id each counter has handed out (deleted rows' included): SQLite's
+    ``sqlite_sequence``, PostgreSQL's sequences."""
+    if conn.dialect.name == "sqlite":
+        if conn.scalar(text("SELECT COUNT(*) FROM sqlite_master WHERE name = 'sqlite_sequence'")) == 0:
+            return {}  # created with the first AUTOINCREMENT table
+        return {str(name): int(seq) for name, seq in conn.execute(text("SELECT name, seq FROM sqlite_sequence"))}
+    high = {}
+    for table, column in _counted(present):
+        seq = conn.scalar(text(f"SELECT pg_get_serial_sequence('{table}', '{column}')"))
+        if seq:
+            last, called = conn.execute(text(f"SELECT last_value, is_called FROM {seq}")).one()
+            high[table] = int(last) if called else int(last) - 1
+    return high
+
+
+def _advance_counters(conn, id_high: dict[str, int]) -> None:  # noqa: ANN001 - a Connection
+    """Move every id counter past the restored rows, the archive's ``id_high`` and the ids its
+    change log names (an archive of before ``id_high`` carries the deleted fragments' and nodes'
+    ids there only)."""
+    from sgalign_server.store import codec
+    from sgalign_server.store.models import ChangeRow
+
+    high = dict(id_high)
+    logged_fragment, logged_node = 0, 0
+    for fragment_id, blob in conn.execute(select(ChangeRow.fragment_id, ChangeRow.node_ids)):
+        logged_fragment = max(logged_fragment, int(fragment_id))
+        ids = codec.ids_from_blob(blob)
+        if len(ids):
+            logged_node = max(logged_node, int(ids.max()))
+    high["fragments"] = max(high.get("fragments", 0), logged_fragment)
+    high["nodes"] = max(high.get("nodes", 0), logged_node)
+    for table, column in _counted(set(inspect(conn).get_table_names())):
+        top = max(int(high.get(table, 0)), int(conn.scalar(text(f"SELECT COALESCE(MAX({column}), 0) FROM {table}"))))
+        if conn.dialect.name == "postgresql":
+            conn.execute(text(f"SELECT setval(pg_get_serial_sequence('{table}', '{column}'), {top + 1}, false)"))
+        elif top > 0:  # SQLite: AUTOINCREMENT hands out max(sqlite_sequence.seq, MAX(rowid)) + 1
+            if conn.execute(text("UPDATE sqlite_sequence SET seq = :s WHERE name = :t"), {"s": top, "t": table}).rowcount == 0:
+                conn.execute(text("INSERT INTO sqlite_sequence (name, seq) VALUES (:t, :s)"), {"s": top, "t": table})
+
+
 def _encode(value: object) -> object:
     if isinstance(value, (bytes, bytearray, memoryview)):
         return {"$b64": base64.b64encode(bytes(value)).decode("ascii")}
@@ -106,6 +156,7 @@ def backup(db_url: str, out: str | Path, snapshot_path: str | Path | None = None
                 last_seq = int(conn.execute(select(func.coalesce(func.max(ChangeRow.seq), 0))).scalar())
                 store_id = conn.execute(select(MetaRow.value).where(MetaRow.key == "store_id")).scalar() or ""
                 tables = _tables(conn)
+                id_high = _id_counters(conn, {t.name for t in tables})
                 for table in tables:
                     path = tmp / f"{table.name}.jsonl"
                     digest, n = hashlib.sha256(), 0
@@ -119,6 +170,7 @@ def backup(db_url: str, out: str | Path, snapshot_path: str | Path | None = None
                     rows[table.name], digests[table.name] = n, digest.hexdigest()
             manifest = {"format": FORMAT, "revision": revision, "store_id": store_id, "last_seq": last_seq,
                         "rows": rows, "sha256": digests, "has_index": has_index, "created_at": time.time(),
+                        "id_high": id_high,
                         "source_dialect": engine.dialect.name}
             out.parent.mkdir(parents=True, exist_ok=True)
             partial = out.with_name(out.name + ".partial")
@@ -209,14 +261,8 @@ def restore(archive: str | Path, db_url: str, snapshot_path: str | Path | None =
                         shutil.copyfileobj(src, dst)
                     target.with_name(target.name + ".partial").replace(target)
         migrate(engine)  # the restored rows up to this code's schema, as a live store's would be
-        if engine.dialect.name == "postgresql":  # sequences past the restored ids
-            with engine.begin() as conn:
-                for table in _model_tables():
-                    for col in table.primary_key.columns:
-                        if col.autoincrement is True:
-                            conn.execute(text(
-                                f"SELECT setval(pg_get_serial_sequence('{table.name}', '{col.name}'), "
-                                f"COALESCE((SELECT MAX({col.name}) FROM {table.name}), 0) + 1, false)"))
+        with engine.begin() as conn:
+            _advance_counters(conn, dict(manifest.get("id_high") or {}))
     finally:
         engine.dispose()
     return info

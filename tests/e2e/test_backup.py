@@ -15,12 +15,18 @@ from sgalign_server.cli import main as server_main
 from map_fixtures import make_fragment, make_room, running_server, sqlite_settings
 
 
+#: The highest fragment id and node id _fill hands out: its last fragment's, deleted (6 + 12 + 14 + 14 nodes).
+DELETED_FRAGMENT, DELETED_NODE = 4, 46
+
+
 def _fill(client) -> list[str]:  # noqa: ANN001
     room, other = make_room(0), make_room(5)
     ids = [client.upload(make_fragment(room, range(0, 14), session="r1", seed=1, prefix="a", key="a")),
            client.upload(make_fragment(room, range(8, 22), session="r2", seed=2, prefix="b", key="b")),
            client.upload(make_fragment(other, range(0, 12), map_id="hall", session="r3", seed=3, prefix="c"))]
-    client.delete_fragment(client.upload(make_fragment(room, range(3, 9), session="r5", seed=5)).fragment.fragment_id)
+    last = client.upload(make_fragment(room, range(3, 9), session="r5", seed=5))
+    assert (int(last.fragment.fragment_id), max(last.node_ids)) == (DELETED_FRAGMENT, DELETED_NODE)
+    client.delete_fragment(last.fragment.fragment_id)
     return [r.fragment.fragment_id for r in ids]
 
 
@@ -58,7 +64,8 @@ def _restore_and_compare(tmp_path, baseline_encoder, archive, ids, expected, tar
     with running_server(target, baseline_encoder) as r:
         assert _state(r.client, ids) == expected
         late = r.client.upload(make_fragment(make_room(7), range(6), session="late", seed=7))
-        assert int(late.fragment.fragment_id) > max(int(i) for i in ids)  # ids continue past the restored ones
+        # ids continue past every id the original handed out, the deleted fragment's too
+        assert int(late.fragment.fragment_id) > DELETED_FRAGMENT and min(late.node_ids) > DELETED_NODE
     # a second restore into the now non-empty store is refused
     assert server_main(["restore", str(archive), "--data-dir", str(target.data_dir), *db_args]) == 2
 
@@ -139,3 +146,13 @@ def test_corrupted_archive_is_refused(tmp_path, baseline_encoder) -> None:
     bad = _edited(archive, tmp_path / "bad.tar.gz", "tables/nodes.jsonl", corrupt)
     with pytest.raises(ValueError, match="checksum"):
         restore(bad, f"sqlite:///{tmp_path / 'r' / 'sgalign.db'}", tmp_path / "r" / "index.faiss")
+
+
+def test_an_archive_without_id_counters_restores_past_the_ids_its_change_log_names(tmp_path, baseline_encoder) -> None:
+    """Archives written before the manifest carried ``id_high``: the change log's tombstones still
+    name the deleted fragment's and nodes' ids, and the restored counters start past them."""
+    archive, ids, expected = _backup_running(tmp_path, baseline_encoder)
+    assert json.loads(tarfile.open(archive).extractfile("manifest.json").read())["id_high"]["fragments"] == DELETED_FRAGMENT
+    older = _edited(archive, tmp_path / "older.tar.gz", "manifest.json",
+                    lambda data: json.dumps({k: v for k, v in json.loads(data).items() if k != "id_high"}).encode())
+    _restore_and_compare(tmp_path / "restored-older", baseline_encoder, older, ids, expected)
