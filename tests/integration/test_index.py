@@ -6,6 +6,7 @@ from __future__ import annotations
 import logging
 
 import numpy as np
+import pytest
 
 from sgalign_client.fragment import Box, Fragment, Node
 from sgalign_server.index import FaissIndex
@@ -70,6 +71,24 @@ def test_sync_follows_adds_deletes_and_reindex(store):
     assert set(ids.ravel()) <= set(house)
     # Replaying everything again (as after a rebuild racing writes) changes nothing.
     index.applied_seq = 0
+    index.sync(store)
+    assert_mirrors(index, store)
+
+
+@pytest.mark.parametrize("exact_max", [100_000, 8], ids=["flat", "ivf"])
+def test_a_replay_of_an_add_and_its_reembedding_in_one_batch_keeps_one_row_per_node(store, exact_max):
+    """A snapshot older than both (a replica, another data dir): the two changes are consecutive
+    adds of one map, replayed as one batch; the re-embedding's vectors win."""
+    rng = np.random.default_rng(1)
+    frag = upload(store, rng, "lab", "r0")
+    new = rng.normal(size=(5, D)).astype(np.float32)
+    store.replace_embeddings(frag.fragment_id, new / np.linalg.norm(new, axis=1, keepdims=True), "v1")
+    upload(store, rng, "lab", "r1")
+    index = FaissIndex(D, model_version="v1", exact_max=exact_max, nlist=2, background_retrain=False)
+    assert index.sync(store) == 3
+    assert_mirrors(index, store)
+    assert index.count("lab") == 10
+    store.delete_fragment(frag.fragment_id)
     index.sync(store)
     assert_mirrors(index, store)
 

@@ -180,6 +180,7 @@ class Shard:
         IVF or retrains here when :meth:`needs_retrain` (else the caller does it elsewhere)."""
         if not len(ids):
             return
+        ids, vectors = _last_of_each(ids, vectors)
         if int(ids.min()) <= self.max_id:
             self.remove(ids)  # some may be present already: replace, never duplicate
         self.index.add_with_ids(vectors, ids)
@@ -285,3 +286,13 @@ class Shard:
     def write_to(self, write) -> None:  # noqa: ANN001 - write(bytes)
         """Stream the index out in FAISS's format (no in-memory copy of it)."""
         faiss.write_index(self.index, faiss.PyCallbackIOWriter(write, STREAM_CHUNK))
+
+
+def _last_of_each(ids: np.ndarray, vectors: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """One row per id, the last given (a replay batch may hold a fragment's add and its
+    re-embedding: the later vectors win, as two separate adds would have it)."""
+    if len(np.unique(ids)) == len(ids):
+        return ids, vectors
+    _, last_from_end = np.unique(ids[::-1], return_index=True)
+    keep = np.sort(len(ids) - 1 - last_from_end)
+    return ids[keep], vectors[keep]
