@@ -34,8 +34,11 @@ import shutil
 import tarfile
 import tempfile
 import time
+import zlib
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Iterator
 
 from sqlalchemy import MetaData, Table, func, insert, inspect, select, text
 
@@ -137,6 +140,8 @@ def backup(db_url: str, out: str | Path, snapshot_path: str | Path | None = None
     from sgalign_server.store.db import current_revision, make_engine
 
     out = Path(out)
+    if out.is_dir():
+        raise ValueError(f"--out: {out} is a directory; name the archive file to write")
     engine = make_engine(db_url, create=False)
     try:
         with tempfile.TemporaryDirectory(prefix="sgalign-backup-") as tmp_dir:
@@ -174,16 +179,20 @@ def backup(db_url: str, out: str | Path, snapshot_path: str | Path | None = None
                         "source_dialect": engine.dialect.name}
             out.parent.mkdir(parents=True, exist_ok=True)
             partial = out.with_name(out.name + ".partial")
-            with tarfile.open(partial, "w:gz") as tar:
-                data = json.dumps(manifest, indent=1).encode()
-                member = tarfile.TarInfo("manifest.json")
-                member.size, member.mtime = len(data), int(time.time())
-                tar.addfile(member, io.BytesIO(data))
-                for table in tables:
-                    tar.add(tmp / f"{table.name}.jsonl", arcname=f"tables/{table.name}.jsonl")
-                if has_index:
-                    tar.add(tmp / "index.faiss", arcname="index.faiss")
-            partial.replace(out)
+            try:
+                with tarfile.open(partial, "w:gz") as tar:
+                    data = json.dumps(manifest, indent=1).encode()
+                    member = tarfile.TarInfo("manifest.json")
+                    member.size, member.mtime = len(data), int(time.time())
+                    tar.addfile(member, io.BytesIO(data))
+                    for table in tables:
+                        tar.add(tmp / f"{table.name}.jsonl", arcname=f"tables/{table.name}.jsonl")
+                    if has_index:
+                        tar.add(tmp / "index.faiss", arcname="index.faiss")
+                partial.replace(out)
+            except BaseException:
+                partial.unlink(missing_ok=True)
+                raise
     finally:
         engine.dispose()
     return _info(out, manifest)
@@ -194,8 +203,23 @@ def _info(path: Path, manifest: dict) -> BackupInfo:
                       dict(manifest["rows"]), bool(manifest["has_index"]), float(manifest["created_at"]))
 
 
+@contextmanager
+def _archive(archive: str | Path) -> Iterator[tarfile.TarFile]:
+    """The archive opened for reading; what is not a readable backup archive (no such file, a
+    folder, not gzip'ed tar, a member missing) is a ValueError naming it."""
+    try:
+        tar = tarfile.open(archive, "r:gz")
+    except (tarfile.TarError, OSError) as exc:
+        raise ValueError(f"archive {archive}: not a readable backup archive ({exc})") from None
+    with tar:
+        try:
+            yield tar
+        except (tarfile.TarError, KeyError, EOFError, zlib.error, json.JSONDecodeError) as exc:
+            raise ValueError(f"archive {archive}: not a readable backup archive ({exc!r})") from None
+
+
 def read_manifest(archive: str | Path) -> BackupInfo:
-    with tarfile.open(archive, "r:gz") as tar:
+    with _archive(archive) as tar:
         manifest = json.load(tar.extractfile("manifest.json"))
     if manifest.get("format") != FORMAT:
         raise ValueError(f"archive {archive}: format {manifest.get('format')!r}, expected {FORMAT!r}")
@@ -227,7 +251,7 @@ def restore(archive: str | Path, db_url: str, snapshot_path: str | Path | None =
         if revision != info.revision:  # an empty schema: brought to the archive's revision
             down = bool(revision) and known.index(revision) > known.index(info.revision)
             migrate(engine, info.revision, down=down)
-        with tarfile.open(archive, "r:gz") as tar, engine.connect() as conn:
+        with _archive(archive) as tar, engine.connect() as conn:
             manifest = json.load(tar.extractfile("manifest.json"))
             tables = {t.name: t for t in _tables(conn)}
             conn.rollback()  # end the autobegun read; the restore is one transaction below

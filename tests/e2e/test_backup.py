@@ -156,3 +156,24 @@ def test_an_archive_without_id_counters_restores_past_the_ids_its_change_log_nam
     older = _edited(archive, tmp_path / "older.tar.gz", "manifest.json",
                     lambda data: json.dumps({k: v for k, v in json.loads(data).items() if k != "id_high"}).encode())
     _restore_and_compare(tmp_path / "restored-older", baseline_encoder, older, ids, expected)
+
+
+def test_bad_archives_and_outputs_are_clear_errors(tmp_path, baseline_encoder, capsys) -> None:  # noqa: ANN001
+    garbage = tmp_path / "garbage.tar.gz"
+    garbage.write_text("not an archive")
+    target = tmp_path / "restored"
+    for archive, reason in ((garbage, "not a gzip file"), (tmp_path, "Is a directory"),
+                            (tmp_path / "missing.tar.gz", "No such file")):
+        assert server_main(["restore", str(archive), "--data-dir", str(target)]) == 2
+        err = capsys.readouterr().err
+        assert err.startswith(f"sgalign-server restore: error: archive {archive}: not a readable backup archive")
+        assert reason in err and "Traceback" not in err
+    assert not target.exists()  # refused before the data folder was made
+    source = tmp_path / "src"
+    with running_server(sqlite_settings(source), baseline_encoder):  # a store to back up
+        pass
+    out = tmp_path / "out"
+    out.mkdir()
+    assert server_main(["backup", "--data-dir", str(source), "--out", str(out)]) == 2
+    assert "--out: " in capsys.readouterr().err and sorted(p.name for p in tmp_path.iterdir()) == [
+        "garbage.tar.gz", "out", "src"]  # no partial archive left behind

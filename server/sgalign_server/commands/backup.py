@@ -41,9 +41,10 @@ def run_backup(args: argparse.Namespace) -> int:
 
 
 def run_restore(args: argparse.Namespace) -> int:
-    from sgalign_server.backup import restore
+    from sgalign_server.backup import read_manifest, restore
 
     settings = _settings(args)
+    read_manifest(args.archive)  # a bad archive is refused before the data folder is made
     settings.data_dir.mkdir(parents=True, exist_ok=True)
     info = restore(args.archive, settings.db_url, settings.snapshot_path)
     print(f"restored {args.archive}: {info.rows.get('fragments', 0)} fragment(s), seq {info.last_seq}, "
