@@ -26,7 +26,7 @@ COMMAND_MODULES = [
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from sgalign_client.commands.connection import positive_seconds
+    from sgalign_client.commands.connection import message_bytes, positive_seconds
 
     ap = argparse.ArgumentParser(prog="sgalign", description="Client of the sgalign scene-graph map server.")
     ap.add_argument("--server", default=os.environ.get("SGALIGN_SERVER", "localhost:50051"),
@@ -40,6 +40,10 @@ def build_parser() -> argparse.ArgumentParser:
                     help="client private key (PEM) for mutual TLS (env SGALIGN_TLS_CLIENT_KEY)")
     ap.add_argument("--timeout", type=positive_seconds, default=30.0,
                     help="deadline per call in seconds (default %(default)s)")
+    ap.add_argument("--max-message-bytes", type=message_bytes,
+                    default=os.environ.get("SGALIGN_MAX_MESSAGE_BYTES") or None,
+                    help="the server's unary message limit (its --max-message-bytes; env SGALIGN_MAX_MESSAGE_BYTES; "
+                    "default 4 MiB): bigger fragments are uploaded by UploadFragmentStream")
     sub = ap.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for name in COMMAND_MODULES:
         importlib.import_module(name).register(sub)

@@ -16,7 +16,7 @@ import colorsys
 import os
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Mapping, Sequence
+from typing import BinaryIO, Mapping, Sequence
 
 import numpy as np
 
@@ -54,8 +54,13 @@ def cluster_colours(ids: Sequence[int]) -> dict[int, np.ndarray]:
     return out
 
 
-def write_ply(nodes: Sequence[MapNode], path: str | os.PathLike) -> Path:
-    """Binary PLY of every fused point, coloured by node, with the node id per vertex."""
+def _target(path: str | os.PathLike | BinaryIO) -> Path | BinaryIO:
+    """A file name as a Path; a binary stream (``sys.stdout.buffer``) as it is."""
+    return path if hasattr(path, "write") else Path(path)
+
+
+def write_ply(nodes: Sequence[MapNode], path: str | os.PathLike | BinaryIO) -> Path | BinaryIO:
+    """Binary PLY of every fused point, coloured by node, with the node id per vertex, to a file or binary stream."""
     from plyfile import PlyData, PlyElement
 
     colours = cluster_colours([n.id for n in nodes])
@@ -69,15 +74,17 @@ def write_ply(nodes: Sequence[MapNode], path: str | os.PathLike) -> Path:
         vertex["red"][sl], vertex["green"][sl], vertex["blue"][sl] = colours[nid]
         vertex["node"][sl] = nid
         at += len(pts)
-    path = Path(path)
-    PlyData([PlyElement.describe(vertex, "vertex")], byte_order="<").write(str(path))
+    path = _target(path)
+    PlyData([PlyElement.describe(vertex, "vertex")], byte_order="<").write(path)
     return path
 
 
-def write_png(nodes: Sequence[MapNode], edges: Sequence[MapEdge], path: str | os.PathLike, *,
-              outlines: Mapping[str, Sequence[np.ndarray]] | None = None, title: str = "", dpi: int = 110) -> Path:
-    """Top-down map (x right, y up, metres) of component 0 (the map frame). ``outlines`` maps a
-    session to its fragments' footprints, each float (K, 2) polygon in the map frame."""
+def write_png(nodes: Sequence[MapNode], edges: Sequence[MapEdge], path: str | os.PathLike | BinaryIO, *,
+              outlines: Mapping[str, Sequence[np.ndarray]] | None = None, title: str = "",
+              dpi: int = 110) -> Path | BinaryIO:
+    """Top-down map (x right, y up, metres) of component 0 (the map frame), as PNG whatever the file
+    name (or to a binary stream); the title is also the PNG's Title. ``outlines`` maps a session to its
+    fragments' footprints, each float (K, 2) polygon in the map frame."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -121,10 +128,12 @@ def write_png(nodes: Sequence[MapNode], edges: Sequence[MapEdge], path: str | os
     ax.set_xlabel("x (m, map frame)")
     ax.set_ylabel("y (m)")
     merged = sum(1 for n in shown if n.members > 1)
-    ax.set_title(title or f"unified map: {len(shown)} objects ({merged} merged across fragments), {len(edges)} edges")
+    drawn = sum(1 for e in edges if e.source in centre and e.target in centre)
+    title = title or f"unified map: {len(shown)} objects ({merged} merged across fragments), {drawn} edges"
+    ax.set_title(title)
     ax.grid(True, lw=0.3, alpha=0.5)
-    path = Path(path)
-    fig.savefig(path, dpi=dpi, bbox_inches="tight")
+    path = _target(path)
+    fig.savefig(path, format="png", dpi=dpi, bbox_inches="tight", metadata={"Title": title})
     plt.close(fig)
     return path
 
