@@ -1,8 +1,8 @@
 """Pictures of a map for people: a PLY of fused points coloured by object and a top-down PNG.
 
-Shared by the server (:mod:`sgalign_server.render`) and the ``sgalign graph`` command; it takes
-plain values (:class:`MapNode`, :class:`MapEdge`, fragment outlines), so the client needs nothing
-of the server. matplotlib and plyfile are imported only when a picture is written.
+Drawn by the ``sgalign graph`` command (and ``make demo`` through it) from plain values
+(:class:`MapNode`, :class:`MapEdge`, fragment outlines), so the client needs nothing of the
+server. matplotlib and plyfile are imported only when a picture is written.
 
 The PNG is meant to be read at a glance: fused points in grey, each object's box coloured by
 cluster (objects merged from several fragments filled and labelled with their member count),
