@@ -51,7 +51,7 @@ def merge_verdict(encoder: FragmentEncoder):  # -> a matching.verdict.TreeVerdic
 
     try:
         model = verdict_from_dict(d)
-    except (ValueError, KeyError, TypeError) as e:  # fitted by another version of this code
+    except (ValueError, KeyError, TypeError, AttributeError) as e:  # fitted by another version of this code
         logging.getLogger(__name__).warning("the merge verdict in the checkpoint cannot be used (%s): using the "
                                             "evidence verdict; refit it with `sgalign-server fit-verdict`", e)
         return None

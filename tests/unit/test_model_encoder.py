@@ -143,6 +143,24 @@ def test_checkpoint_rejects_edits_and_other_formats(tmp_path):
         load_checkpoint(tmp_path / "absent.pt")
 
 
+def test_files_that_are_no_checkpoint_are_refused_by_name(tmp_path):
+    import pickle
+
+    save_checkpoint(tmp_path / "w.pt", build_model(SMALL), SMALL)
+    good = torch.load(tmp_path / "w.pt", weights_only=True)
+    (tmp_path / "random.pt").write_bytes(np.random.default_rng(0).bytes(4096))
+    (tmp_path / "empty.pt").write_bytes(b"")
+    (tmp_path / "text.pt").write_text("weights\n")
+    (tmp_path / "folder.pt").mkdir()
+    (tmp_path / "pickle.pt").write_bytes(pickle.dumps({"format": "x"}))
+    torch.save({"a": torch.zeros(1)}, tmp_path / "foreign.pt")
+    torch.save({k: v for k, v in good.items() if k != "config"}, tmp_path / "no_config.pt")
+    torch.save({**good, "state_dict": {"w": [1, 2]}}, tmp_path / "bad_state.pt")
+    for name in ("random", "empty", "text", "folder", "pickle", "foreign", "no_config", "bad_state"):
+        with pytest.raises(ValueError, match=f"{name}.pt: not an? (readable )?sgalign model checkpoint"):
+            load_checkpoint(tmp_path / f"{name}.pt")
+
+
 def test_baseline_configuration_encodes(text):
     cfg = dataclasses.replace(SMALL, architecture="sgaligner", yaw_canonical=False)
     torch.manual_seed(0)

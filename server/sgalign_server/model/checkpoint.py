@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import pickle
 from pathlib import Path
 
 import torch
@@ -64,14 +65,15 @@ def load_checkpoint(path: str | Path, device: str | torch.device = "cpu") -> tup
     p = Path(path)
     if not p.exists():
         raise FileNotFoundError(f"model checkpoint not found: {p}")
-    payload = torch.load(p, map_location="cpu", weights_only=True)
-    if not isinstance(payload, dict) or payload.get("format") != FORMAT:
-        raise ValueError(f"{p}: not an sgalign model checkpoint")
+    payload = _read_payload(p)
     if payload.get("format_version") != FORMAT_VERSION:
         raise ValueError(f"{p}: format_version {payload.get('format_version')} is not supported (expected {FORMAT_VERSION})")
-    config = ModelConfig.from_dict(payload["config"])
-    state = payload["state_dict"]
-    digest = content_hash(config, state)
+    try:
+        config = ModelConfig.from_dict(payload["config"])
+        state = payload["state_dict"]
+        digest = content_hash(config, state)
+    except (KeyError, TypeError, AttributeError) as e:
+        raise ValueError(f"{p}: not a readable sgalign model checkpoint ({type(e).__name__}: {e})") from None
     if payload.get("content_hash") not in (None, digest):
         raise ValueError(f"{p}: content hash mismatch (file corrupt or edited)")
     model = build_model(config)
@@ -80,13 +82,27 @@ def load_checkpoint(path: str | Path, device: str | torch.device = "cpu") -> tup
     return model, config, dict(payload.get("meta") or {}), digest
 
 
+def _read_payload(p: Path) -> dict:
+    """The checkpoint's dict; what is not one (a folder, an empty or foreign file, another pickle)
+    is a ValueError naming the file."""
+    try:
+        payload = torch.load(p, map_location="cpu", weights_only=True)
+    except (pickle.UnpicklingError, EOFError, OSError, RuntimeError, KeyError, ValueError, AttributeError) as e:
+        if isinstance(e, pickle.UnpicklingError):  # torch's message advises weights_only=False: never for a foreign file
+            reason = "the weights-only unpickler refused it: not a file of plain tensors"
+        else:
+            reason = str(e).splitlines()[0] if str(e) else type(e).__name__
+        raise ValueError(f"{p}: not a readable sgalign model checkpoint ({reason[:200]})") from None
+    if not isinstance(payload, dict) or payload.get("format") != FORMAT:
+        raise ValueError(f"{p}: not an sgalign model checkpoint")
+    return payload
+
+
 def update_meta(path: str | Path, updates: dict) -> dict:
     """Merge ``updates`` into a checkpoint's meta in place (atomic rewrite); the weights, and so
     the content hash (the model version), are unchanged. Returns the new meta."""
     p = Path(path)
-    payload = torch.load(p, map_location="cpu", weights_only=True)
-    if not isinstance(payload, dict) or payload.get("format") != FORMAT:
-        raise ValueError(f"{p}: not an sgalign model checkpoint")
+    payload = _read_payload(p)
     meta = dict(payload.get("meta") or {})
     meta.update(updates)
     payload["meta"] = meta

@@ -161,9 +161,11 @@ def serve_child(init: Callable[[Any], tuple[Any, Callable[[Any], Any]]]) -> None
         settle_gc()  # after the model and the rest of the start-up: see process_tuning
         conn.send(("ready", info))
         log.info("%s process %d ready", name, os.getpid())
-    except BaseException:  # noqa: BLE001 - reported to the parent
+    except BaseException as exc:  # noqa: BLE001 - reported to the parent
+        # a bad setting (a model file that is not one, say) is its message; anything else its traceback
+        report = str(exc) if isinstance(exc, (ValueError, FileNotFoundError)) else traceback.format_exc()
         try:
-            conn.send(("error", traceback.format_exc()))
+            conn.send(("error", report))
         except OSError:
             pass
         return
