@@ -142,6 +142,7 @@ class _MapEntry:
     stored: dict[str, "StoredFragment"]  # fragment id (str) -> its store record
     next_order: int = 0  # the merge order the next merge of this map records
     replayed: int = 0  # fragments added from their merge records when the state was built
+    orders: dict[str, int] = dataclasses.field(default_factory=dict)  # fragment id (str) -> its merge order
 
 
 class MapMerger:
@@ -196,6 +197,7 @@ class MapMerger:
             name = str(stored.fragment_id)
             entry.state.add_known(name, fragment, vectors, r.links, order_key=stored.content_hash)
             entry.stored[name] = stored
+            entry.orders[name] = r.order
             entry.next_order = max(entry.next_order, r.order + 1)
             progress.step()
         entry.replayed = len(records)
@@ -238,6 +240,7 @@ class MapMerger:
         record is a cache of decisions: a failure to write it is logged and costs only that
         fragment's verification at a start."""
         order, entry.next_order = entry.next_order, entry.next_order + 1
+        entry.orders[str(stored.fragment_id)] = order
         if self.records is None:
             return None
         record = int(stored.fragment_id), order, encode_links(links)
@@ -294,9 +297,30 @@ class MapMerger:
             with entry.lock:
                 mine = sorted(names & set(entry.stored))
                 if mine:
-                    entry.state.remove(mine)
+                    relinked = entry.state.remove(mine)
                     for n in mine:
                         entry.stored.pop(n)
+                        entry.orders.pop(n, None)
+                    self._rerecord_locked(entry, relinked)
+
+    def _rerecord_locked(self, entry: _MapEntry, links: Sequence[PairLink]) -> None:
+        """Rewrite the merge records that links made after a deletion belong in: each link goes
+        into the record of its later fragment in merge order (replayed after the other, as an
+        upload's links are), now, replacing it: an upload's own record still queued (written
+        only where none exists) cannot undo it."""
+        if self.records is None:
+            return
+        later = {max((lk.source, lk.reference), key=lambda n: entry.orders.get(n, -1)) for lk in links}
+        for name in sorted(later, key=lambda n: entry.orders.get(n, -1)):
+            order = entry.orders.get(name)
+            if order is None:
+                continue
+            kept = [lk for lk in entry.state.links_of(name)
+                    if entry.orders.get(lk.reference if lk.source == name else lk.source, order) < order]
+            try:
+                self.records.save_payload(int(name), order, encode_links(kept))
+            except Exception:  # noqa: BLE001 - a record is a cache; never fail a delete for it
+                log.warning("could not rewrite the merge record of fragment %s", name, exc_info=True)
 
     # -- reads --------------------------------------------------------------------------------
     def pose(self, stored: "StoredFragment") -> FragmentPose:

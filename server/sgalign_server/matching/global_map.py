@@ -12,13 +12,14 @@ fragment with the smaller ``order_key`` (a content-derived key) to the other. So
 and with it the clusters, does not depend on the upload order while a fragment has fewer than
 ``max_links`` links to make; only the map frame does (the first fragment anchors it).
 
-Links enough: once an upload has made ``max_links`` links (2) it verifies no more candidates. A
-scene revisited many times would otherwise verify ``max_candidates`` pairs per upload (the bulk of
-an upload's CPU) to add loops the pose graph does not need; the candidates left are reported with
-the transform the map's poses give (:attr:`Placement.posed`), which the overlap summary checks
-instead of registering the pair (``verify.verify_posed``). On the merge scenarios (each slab
-overlaps its neighbours only) it changed no figure by more than a few pairs (docs/RESULTS.md,
-section 7, session 16).
+Links enough: once an upload has made ``max_links`` links (2) it verifies no more candidates in
+the pieces of the map (pose components, as they stood before the upload) that its links joined.
+A scene revisited many times would otherwise verify ``max_candidates`` pairs per upload (the bulk
+of an upload's CPU) to add loops the pose graph does not need; the candidates left are reported
+with the transform the map's poses give (:attr:`Placement.posed`), which the overlap summary
+checks instead of registering the pair (``verify.verify_posed``). A candidate in a piece the
+upload has not joined is still verified: stopping there too left the map in two pieces or one
+depending on the upload order (docs/RESULTS.md, section 0z).
 
 A revisit verifies one pair: once a link's verified matches cover most of the smaller fragment's
 placed nodes (``revisit_share``, 0.8, and at least ``revisit_min``, 6), the upload and that
@@ -149,21 +150,25 @@ class MapState:
         new_links, checked = [], []
         scores = self._scores(entry)
         candidates = self._best(scores)
-        # the components (before this upload) that a revisit link placed it in
-        before = self.poses() if self.config.revisit_share is not None and len(candidates) > 1 else None
+        # the components (before this upload) that its links joined, and those a revisit link placed it in
+        needs = len(candidates) > 1 and (self.config.revisit_share is not None or self.config.max_links is not None)
+        before = self.poses() if needs else None
+        joined: set[int] = set()
         revisited: set[int] = set()
         for other in candidates:
-            if before is not None and before.components[other] in revisited:
+            component = before.components[other] if before is not None else None
+            if component in revisited:
                 continue
+            if self.config.max_links is not None and len(new_links) >= self.config.max_links and component in joined:
+                continue  # links enough into that piece of the map; a candidate in another piece may still join it
             link = self._verify(name, entry, other)
             checked.append(link)
             if link.verification.overlaps:
                 self._links[(link.source, link.reference)] = link
                 new_links.append(link)
-                if self.config.max_links is not None and len(new_links) >= self.config.max_links:
-                    break
-                if before is not None and self._revisit(entry, other, link):
-                    revisited.add(before.components[other])
+                joined.add(component)
+                if self.config.revisit_share is not None and self._revisit(entry, other, link):
+                    revisited.add(component)
         self._entries[name] = entry
         self._touched.add(name)  # only its component (and those its links join) need new poses
         self._graphs = {}
@@ -233,14 +238,42 @@ class MapState:
         return _Entry(fragment, np.asarray(vectors, dtype=np.float32), geometry, order_key or name,
                       tuple(n.label for n in fragment.nodes), _outline(fragment, geometry))
 
-    def remove(self, names: list[str] | tuple[str, ...]) -> None:
-        """Drop fragments and their links (clusters and poses are rebuilt from what is left)."""
+    def remove(self, names: list[str] | tuple[str, ...]) -> list[PairLink]:
+        """Drop fragments and their links (clusters and poses are rebuilt from what is left), then
+        relink the fragments that lost a link (:meth:`_relink`); returns the links that made."""
         gone = set(names)
+        lost = {f for k in self._links if set(k) & gone for f in k} - gone
         for n in gone:
             self._entries.pop(n, None)
         self._links = {k: v for k, v in self._links.items() if not (set(k) & gone)}
         self._assoc = {k: v for k, v in self._assoc.items() if not (set(k) & gone)}
         self._poses, self._touched, self._norm, self._cluster_cache, self._graphs = None, set(), None, {}, {}
+        return self._relink([n for n in self._entries if n in lost])
+
+    def _relink(self, names: Sequence[str]) -> list[PairLink]:
+        """Each of ``names`` (in upload order) verifies its candidates in the other pieces of the
+        map again, one link into each at most: a fragment whose links ran through a deleted one
+        was posed against the rest of that piece, not verified (``max_links``, a revisit), and
+        without this the deletion would leave the map cut in two where the data still join it."""
+        made = []
+        for name in names:
+            entry = self._entries[name]
+            names_all, sym, query = self._scores(entry)
+            keep = [i for i, n in enumerate(names_all) if n != name]
+            candidates = self._best(([names_all[i] for i in keep], sym[keep], query[keep]))
+            placed = self.poses()
+            joined = {placed.components[name]}
+            for other in candidates:
+                if placed.components[other] in joined:
+                    continue
+                link = self._verify(name, entry, other)
+                if link.verification.overlaps:
+                    self._links[(link.source, link.reference)] = link
+                    made.append(link)
+                    joined.add(placed.components[other])
+            if made:
+                self._poses, self._cluster_cache, self._graphs = None, {}, {}
+        return made
 
     # -- reads --------------------------------------------------------------------------------
     @property
