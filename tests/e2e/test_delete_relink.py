@@ -39,10 +39,10 @@ def test_the_map_state_relinks_after_a_bridge_is_deleted() -> None:
     assert len(state.unified_graph(False).nodes) == len(fresh.unified_graph(False).nodes)
 
 
-@pytest.mark.parametrize("seed", [0, 1, 2])
-def test_a_deleted_bridge_leaves_one_map_that_survives_a_restart(tmp_path, seed) -> None:
+@pytest.mark.parametrize("seed,merge_process", [(0, 0), (1, 0), (2, 0), (2, 1)])
+def test_a_deleted_bridge_leaves_one_map_that_survives_a_restart(tmp_path, seed, merge_process) -> None:
     frags = _fragments(seed)
-    settings = sqlite_settings(tmp_path / "data")
+    settings = sqlite_settings(tmp_path / "data", merge_process=merge_process)
     with running_server(settings, BaselineEncoder()) as r:
         ids = {k: r.client.upload(frags[k]).fragment.fragment_id for k in "ABCD"}
         r.client.delete_fragment(ids["B"])
@@ -54,6 +54,6 @@ def test_a_deleted_bridge_leaves_one_map_that_survives_a_restart(tmp_path, seed)
             r.client.upload(frags[k])
         _, fresh = _graph(r.client)
     assert len(nodes) == len(fresh)
-    with running_server(settings, BaselineEncoder()) as r:  # rebuilt from the merge records
+    with running_server(sqlite_settings(tmp_path / "data"), BaselineEncoder()) as r:  # rebuilt from the merge records
         assert r.server.maps.merger.warm(["lab"]) == ["lab"] and r.server.maps.merger.replayed("lab") == 3
         assert _graph(r.client) == (components, nodes)
