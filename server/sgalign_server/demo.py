@@ -3,9 +3,10 @@
 It starts a real gRPC server on a free loopback port with a SQLite store in a temporary data
 directory, generates a furnished room and cuts it into three overlapping fragments, each in its
 robot's own random frame, plus one fragment of a different room (robot4). The robots upload through the
-typed client; then overlap queries, node matches, an alignment and the map's unified graph are
-asked for, every answer checked against the ground truth the generator knows, and a top-down
-picture of the registered fragments is written.
+typed client (each upload's overlap summary checked against the ground truth the generator
+knows); then overlap queries, node matches and alignments, each checked the same way, and the
+map's unified graph; a top-down picture of the registered fragments is written. The data
+directory is removed at the end.
 
     python -m sgalign_server.demo [--out DIR] [--seed S] [--model baseline|PATH]
 """
@@ -73,7 +74,8 @@ def run(out: Path, seed: int, model: str) -> int:
     stranger = cut_scenario(other_room, 2, rng, sessions=("robot4", "robot5")).fragments[0]
     frags = list(scenario.fragments)
 
-    data_dir = Path(tempfile.mkdtemp(prefix="sgalign-demo-"))
+    scratch = tempfile.TemporaryDirectory(prefix="sgalign-demo-")  # removed at the end
+    data_dir = Path(scratch.name)
     settings = Settings(data_dir=data_dir, host="127.0.0.1", port=0, model=model)
     t0 = time.perf_counter()
     server, port = create_server(settings)
@@ -83,10 +85,18 @@ def run(out: Path, seed: int, model: str) -> int:
     try:
         with MapClient(f"127.0.0.1:{port}", timeout=60) as client:
             ids: dict[str, str] = {}
+            uploaded: dict[str, Fragment] = {}
             for frag in frags + [stranger]:
                 t = time.perf_counter()
                 reply = client.upload(frag, map_id="lab")
                 ids[frag.key] = reply.fragment.fragment_id
+                uploaded[reply.fragment.fragment_id] = frag
+                for r in reply.overlaps:  # the truth: two slabs of one room side by side overlap (the
+                    other = uploaded[r.fragment_id]  # floor and long walls reach into slabs further off too)
+                    shares = frag is not stranger and other is not stranger and abs(frags.index(frag) - frags.index(other)) == 1
+                    if r.overlaps != shares:
+                        failures += 1
+                        print(f"  WRONG: {frag.session} -> {other.session} overlaps={r.overlaps} (truth {shares})")
                 # The verdict (verified geometry), not the alignment score alone, says what overlaps:
                 # look-alike furniture can give an unrelated fragment the higher score.
                 hits = [f"{r.session}/{r.fragment_id} (score {r.alignment_score:.2f})" for r in reply.overlaps if r.overlaps]
@@ -149,6 +159,7 @@ def run(out: Path, seed: int, model: str) -> int:
             print("maps:", ", ".join(f"{m.map_id} ({m.num_fragments} fragments, {m.num_nodes} nodes)" for m in maps))
     finally:
         server.stop(grace=2)
+        scratch.cleanup()
     out.mkdir(parents=True, exist_ok=True)
     picture = out / "map.png"
     draw(frags, poses, picture, "Three robots' fragments registered by sgalign into robot1's frame")

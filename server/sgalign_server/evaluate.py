@@ -22,6 +22,7 @@ For ``scannet-layouts`` the scans used are the held-out ``validation`` split of
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import os
 import time
@@ -34,12 +35,12 @@ import numpy as np
 from sgalign_client.fragment import MODALITIES, Fragment
 from sgalign_client.modalities import parse_modalities
 from sgalign_server.data.pairs import ScenePair
-from sgalign_server.encoding import FragmentEncoder, calibrated_threshold
+from sgalign_server.encoding import FragmentEncoder, calibrated_threshold, merge_verdict
 from sgalign_server.matching import metrics as M
 from sgalign_server.matching.baseline import BaselineEncoder, node_positions
 from sgalign_server.matching.registration import RegistrationConfig
 from sgalign_server.matching.similarity import cosine_similarity
-from sgalign_server.matching.verify import VerifyConfig, verify_pair
+from sgalign_server.matching.verify import VerifyConfig, evidence_verdict, verify_pair
 
 #: The paper's overlap threshold on the alignment score, used when a model carries no calibrated one.
 DEFAULT_THRESHOLD = 0.5
@@ -318,12 +319,16 @@ def _encode_all(encoder: FragmentEncoder, fragments: list[Fragment], batch: int 
 
 
 def score_pairs(pairs: Sequence[ScenePair], encoder: FragmentEncoder, *, threshold: float = DEFAULT_THRESHOLD,
-                registration: RegistrationConfig = RegistrationConfig()) -> dict:
-    """Every figure of the benchmark for ``pairs`` encoded by ``encoder`` (a JSON-ready dict)."""
+                registration: RegistrationConfig = RegistrationConfig(), verdict=None) -> dict:  # noqa: ANN001
+    """Every figure of the benchmark for ``pairs`` encoded by ``encoder`` (a JSON-ready dict).
+    ``verdict``: the learned verdict the service's overlap question takes (``merge_verdict``), or
+    None for the evidence rules; the rules' figures are reported beside it either way."""
     frags = [f for p in pairs for f in (p.source, p.reference)]
     embs, encode_s = _encode_all(encoder, frags)
     sg_ranks, pgm, scores, labels, reg_errors, per_pair, verdicts, checks = [], [], [], [], [], [], [], []
-    verify_config = VerifyConfig(registration=registration, skip_registration_below_score=False)
+    rules = []
+    rules_config = VerifyConfig(registration=registration, skip_registration_below_score=False)
+    verify_config = dataclasses.replace(rules_config, verdict=verdict)
     t_reg = 0.0
     for k, p in enumerate(pairs):
         es, er = embs[2 * k], embs[2 * k + 1]
@@ -347,10 +352,11 @@ def score_pairs(pairs: Sequence[ScenePair], encoder: FragmentEncoder, *, thresho
         check = verify_pair(p.source, p.reference, cosine_similarity(es, er), verify_config,
                             src_embeddings=es, ref_embeddings=er)
         t_reg += time.perf_counter() - t0
-        verdict = bool(check.overlaps) and a >= threshold  # what ScoreOverlap answers
-        verdicts.append(verdict)
+        answer = bool(check.overlaps) and a >= threshold  # what ScoreOverlap answers
+        verdicts.append(answer)
         checks.append(bool(check.overlaps))
-        row["verified_overlap"] = verdict
+        rules.append(evidence_verdict(check, rules_config) and a >= threshold)  # the rules, same registration
+        row["verified_overlap"] = answer
         if p.overlap and p.T_ref_from_src is not None and len(anchors):
             src_pos, _ = node_positions(p.source)
             gt_pts = src_pos[anchors[:, 0]]
@@ -366,6 +372,7 @@ def score_pairs(pairs: Sequence[ScenePair], encoder: FragmentEncoder, *, thresho
     reg = M.summarise_registration(reg_errors)
     # verdicts are 0/1 scores: at threshold 0.5 the metrics count them as they are
     vov = M.overlap_metrics([float(v) for v in verdicts], labels, 0.5)
+    rov = M.overlap_metrics([float(v) for v in rules], labels, 0.5)
     vbest = M.best_threshold(scores, labels, gate=checks)  # the service's verdict at its best threshold here
     n_frag = max(len(frags), 1)
     return {
@@ -382,7 +389,9 @@ def score_pairs(pairs: Sequence[ScenePair], encoder: FragmentEncoder, *, thresho
                     # what the best threshold on THIS data would give (for calibration on validation only)
                     "best_threshold_here": best.threshold, "best_f1_here": best.f1},
         "overlap_verified": {"threshold": threshold, "precision": vov.precision, "recall": vov.recall, "f1": vov.f1,
-                             "best_threshold_here": vbest.threshold, "best_f1_here": vbest.f1},
+                             "best_threshold_here": vbest.threshold, "best_f1_here": vbest.f1,
+                             "verdict": "evidence rules" if verdict is None else "learned"},
+        "overlap_verified_evidence_rules": {"precision": rov.precision, "recall": rov.recall, "f1": rov.f1},
         "registration": None if reg is None else {
             "success_rate": reg.success_rate, "median_rre_deg": reg.median_rre_deg,
             "median_rte_m": reg.median_rte_m, "median_rmse_m": reg.median_rmse_m, "pairs": reg.n,
@@ -424,7 +433,7 @@ def run_evaluation(opts: EvalOptions, command: str = "") -> dict:
     t_load = time.perf_counter() - t0
     mode = "se3" if opts.transform == "so3" else "yaw"
     result = score_pairs(ps.pairs, encoder, threshold=threshold,
-                         registration=RegistrationConfig(mode=mode, seed=opts.seed))
+                         registration=RegistrationConfig(mode=mode, seed=opts.seed), verdict=merge_verdict(encoder))
     head = {
         "dataset": opts.dataset,
         "task": opts.task,

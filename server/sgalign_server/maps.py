@@ -154,11 +154,11 @@ class Maps:
         self._ungated = LRU(self.config.cache_pairs)
         self._pair_verify = dataclasses.replace(config.verify, symmetric_score=True)  # the merge's gate
         self._merge_pairs_reusable = _registration_knobs(config.merge.verify) == _registration_knobs(config.verify)
-        # Kept registrations answer the overlap question only when its verdict is the evidence rule
-        # alone (the default); with a learned verdict or the overlay / free-space checks on, every
-        # query verifies afresh.
+        # Kept registrations answer the overlap question when its verdict is the evidence rule alone
+        # (the default) or a learned verdict (which every verification of a pair carries, the
+        # merge's too); with the hand-set overlay / free-space checks on, every query verifies afresh.
         v = config.verify
-        self._pairs_answer = v.verdict is None and v.max_conflict_share >= 1.0 and v.max_unseen_share >= 1.0
+        self._pairs_answer = v.max_conflict_share >= 1.0 and v.max_unseen_share >= 1.0
         self.metrics = None  # the server's (service/metrics.py): merge times, where pair registrations came from
         # SQLite has one writer at a time and its busy handler polls with growing sleeps, so
         # writers of this process queue here instead (woken at once, no sleeping past the release).
@@ -326,7 +326,10 @@ class Maps:
 
     def _pair_verdict(self, check: Verification, score: float) -> bool:
         """The overlap question's verdict on a verification made under the same registration knobs
-        (:meth:`_pair`, a merge's), ``score`` the query's alignment score."""
+        (:meth:`_pair`, a merge's), ``score`` the query's alignment score: the learned verdict the
+        verification carries where the question has one, else the evidence rules."""
+        if self.config.verify.verdict is not None:
+            return bool(check.overlaps)
         return evidence_verdict(dataclasses.replace(check, alignment_score=score), self.config.verify)
 
     def close_records(self, timeout: float = 30.0) -> None:
@@ -580,7 +583,8 @@ class Maps:
                     check = self._pair(query, ref, register=icp and (above or register_below))
                 if check is None and fid in posed and (above or register_below):
                     check = verify_posed(query.fragment, ref.fragment, cosine_similarity(query.vectors, ref.vectors),
-                                         posed[fid], self.config.verify)  # its score: the verdict's, below
+                                         posed[fid], self.config.verify,  # its score: the verdict's, below
+                                         **self._verdict_embeddings(query.vectors, ref.vectors))
                     self._count_pair("posed")
             if check is not None:  # judged by this question's thresholds
                 overlaps = self._pair_verdict(check, score)
@@ -609,7 +613,13 @@ class Maps:
         cfg = self.config.verify
         if not icp:
             cfg = dataclasses.replace(cfg, registration=dataclasses.replace(cfg.registration, icp=False))
-        return verify_pair(fragment, ref.fragment, cosine_similarity(vectors, ref.vectors), cfg)
+        return verify_pair(fragment, ref.fragment, cosine_similarity(vectors, ref.vectors), cfg,
+                           **self._verdict_embeddings(vectors, ref.vectors))
+
+    def _verdict_embeddings(self, query: np.ndarray, ref: np.ndarray) -> dict:
+        """A learned overlap verdict reads both sides' alignment scores: the embeddings for
+        verify_pair / verify_posed (the evidence rules judge the geometry alone)."""
+        return {} if self.config.verify.verdict is None else {"src_embeddings": query, "ref_embeddings": ref}
 
     def _load_at(self, fragment_id: str, field_path: str) -> _Loaded:
         """:meth:`_load` of a wire id, errors naming the request field."""

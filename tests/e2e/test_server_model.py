@@ -37,3 +37,30 @@ def test_server_with_the_shipped_model(tmp_path) -> None:
         rows = r.client.match(b.fragment.fragment_id, map_id="lab", top_k=1).nodes
         hits = sum(row.matches[0].node_key == f"a{10 + k}" for k, row in enumerate(rows[:10]))
         assert hits >= 5  # the shared objects mostly find their partner first
+
+
+def test_the_overlap_answer_is_the_merge_verdict(tmp_path) -> None:
+    """With the shipped model the server's overlap question takes the learned merge verdict: a
+    fragment of another room with look-alike furniture (the demo's robot4; the evidence rules said
+    it overlaps robot1 there, and the merge refused the link) is said to overlap nothing, in the
+    upload's summary and in ScoreOverlap, while the slabs of one room side by side do."""
+    if not _shipped_weights().is_file():
+        pytest.skip(f"no shipped weights at {_shipped_weights()}")
+    import numpy as np
+
+    from sgalign_server.data.scenarios import cut_scenario
+    from sgalign_server.data.synthetic import generate_scene
+    from sgalign_server.service.app import load_model
+
+    rng = np.random.default_rng(7)
+    frags = list(cut_scenario(generate_scene(7), 3, rng).fragments)
+    stranger = cut_scenario(generate_scene(1007), 2, rng, sessions=("robot4", "robot5")).fragments[0]
+    encoder = load_model("")
+    with running_server(sqlite_settings(tmp_path / "data", model=""), encoder) as r:
+        ids = [r.client.upload(f, map_id="lab").fragment.fragment_id for f in frags]
+        reply = r.client.upload(stranger, map_id="lab")
+        assert reply.overlaps and not any(o.overlaps for o in reply.overlaps)
+        asked = r.client.overlap(reply.fragment.fragment_id, map_id="lab").results
+        assert {o.fragment_id for o in asked} >= set(ids) and not any(o.overlaps for o in asked)
+        side_by_side = {o.fragment_id: o.overlaps for o in r.client.overlap(ids[1], map_id="lab").results}
+        assert side_by_side[ids[0]] and side_by_side[ids[2]]

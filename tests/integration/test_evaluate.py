@@ -35,7 +35,9 @@ def test_evaluate_synthetic_writes_json(tmp_path, capsys):
     assert result["hits@1"] <= result["hits@3"] <= result["hits@5"]
     assert set(result["overlap"]) >= {"threshold", "precision", "recall", "f1", "auc"}
     assert set(result["overlap_verified"]) == {"threshold", "precision", "recall", "f1", "best_threshold_here",
-                                               "best_f1_here"}
+                                               "best_f1_here", "verdict"}
+    assert result["overlap_verified"]["verdict"] == "learned"  # the shipped model's, as the server answers
+    assert set(result["overlap_verified_evidence_rules"]) == {"precision", "recall", "f1"}
     assert sum(row["verified_overlap"] for row in result["per_pair"]) <= len(result["per_pair"])
     # no --threshold: the shipped model's calibrated one, for both verdicts
     calibrated = shipped.meta["overlap_threshold"]

@@ -280,7 +280,7 @@ def verify_posed(source: Fragment, reference: Fragment, sim: np.ndarray, T: np.n
     """Verify a transform known from elsewhere instead of registering: ``T`` (4, 4) reference-from-
     source (the map's poses of two fragments it placed in one component, say). The verified
     matches, the evidence and the verdict are :func:`verify_pair`'s under ``T`` (hand-set rules,
-    checks as ``config`` sets them); the registration carries ``T`` itself, its inliers are the
+    checks as ``config`` sets them; ``config.verdict`` where it is set and embeddings are given); the registration carries ``T`` itself, its inliers are the
     verified matches (``residuals`` and ``rmse`` their face residuals) and its confidence is
     :func:`~sgalign_server.matching.box_registration.register_boxes`' over the source nodes that
     have an alike partner. No candidates: no search was made."""
@@ -306,6 +306,10 @@ def verify_posed(source: Fragment, reference: Fragment, sim: np.ndarray, T: np.n
     distinct = dual_softmax(sim, config.temperature)
     evidence = float(sum(distinct[m.source, m.reference] for m in verified))
     v = Verification((), verified, reg, score, evidence, False)
+    if config.verdict is not None and src_embeddings is not None:  # as verify_pair judges
+        reverse = alignment_score(ref_embeddings, src_embeddings)
+        x, overlay = verdict_measurements(v, source, reference, src, ref, sim, reverse, config)
+        return replace(v, overlaps=config.verdict.accepts(x, len(verified)), overlay=overlay)
     return replace(v, overlaps=evidence_verdict(v, config))
 
 

@@ -22,7 +22,7 @@ from sgalign.v1 import map_service_pb2, map_service_pb2_grpc
 from sgalign_server.encoding import FragmentEncoder, calibrated_threshold, merge_verdict
 from sgalign_server.maps import Maps, MapsConfig
 from sgalign_server.matching.global_map import MergeConfig
-from sgalign_server.matching.verify import MERGE_VERIFY
+from sgalign_server.matching.verify import MERGE_VERIFY, VerifyConfig
 from sgalign_server.process_tuning import one_blas_thread
 from sgalign_server.service.servicer import MapServicer, ServiceLimits
 from sgalign_server.service.settings import Settings
@@ -220,9 +220,12 @@ def _create_server(settings: Settings, encoder: FragmentEncoder,
     except BaseException:
         store.close()
         raise
+    merge = merge_config_of(encoder)
+    # The overlap question takes the merge's learned verdict too (with its own score threshold): the
+    # evidence rules said "overlaps" for look-alike rooms the merge refused (docs/RESULTS.md, 0z)
     maps = Maps(store, index, encoder, MapsConfig(overlap_threshold=overlap_threshold_of(encoder, settings.overlap_threshold),
-                                                  max_top_k=settings.request_limits.max_top_k,
-                                                  merge=merge_config_of(encoder)))
+                                                  max_top_k=settings.request_limits.max_top_k, merge=merge,
+                                                  verify=replace(VerifyConfig(), verdict=merge.verify.verdict)))
     if settings.merge_process:  # the merge state in a child process on the same database
         from sgalign_server.merge_process import ProcessMerger
 
