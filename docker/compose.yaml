@@ -2,7 +2,8 @@
 #   docker compose -f docker/compose.yaml up --build
 # Clients talk to localhost:50051 (Envoy); each replica keeps its FAISS index in memory and
 # catches up from the store's sequence numbers, so any replica answers for any map.
-# Binding 0.0.0.0 needs API tokens (or --insecure): create one with
+# The replicas bind 0.0.0.0 with --auth required (every call needs a token; health checks do not),
+# so they start before any token exists; create one with
 #   docker compose -f docker/compose.yaml run --rm server-a token create --map lab --role writer
 services:
   postgres:
@@ -22,7 +23,8 @@ services:
     environment:
       SGALIGN_DB: postgresql+psycopg://sgalign:sgalign@postgres:5432/sgalign
       SGALIGN_DATA_DIR: /data
-    command: ["serve", "--host", "0.0.0.0", "--port", "50051"]
+    command: ["serve", "--host", "0.0.0.0", "--port", "50051", "--auth", "required"]
+    restart: unless-stopped
     volumes: ["data-a:/data"]
     depends_on:
       postgres: { condition: service_healthy }
