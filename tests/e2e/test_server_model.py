@@ -64,3 +64,6 @@ def test_the_overlap_answer_is_the_merge_verdict(tmp_path) -> None:
         assert {o.fragment_id for o in asked} >= set(ids) and not any(o.overlaps for o in asked)
         side_by_side = {o.fragment_id: o.overlaps for o in r.client.overlap(ids[1], map_id="lab").results}
         assert side_by_side[ids[0]] and side_by_side[ids[2]]
+        # a pair below the verdict's score gate (0.4) is still registered when AlignFragments asks
+        low = r.client.align(reply.fragment.fragment_id, ids[1])
+        assert low.alignment_score < 0.4 and low.HasField("registration") and not low.overlaps

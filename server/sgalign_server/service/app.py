@@ -222,10 +222,13 @@ def _create_server(settings: Settings, encoder: FragmentEncoder,
         raise
     merge = merge_config_of(encoder)
     # The overlap question takes the merge's learned verdict too (with its own score threshold): the
-    # evidence rules said "overlaps" for look-alike rooms the merge refused (docs/RESULTS.md, 0z)
+    # evidence rules said "overlaps" for look-alike rooms the merge refused (docs/RESULTS.md, 0z).
+    # Registered whatever the score, as evaluate measures it (the verdict is no below the gate).
+    question = replace(VerifyConfig(), verdict=merge.verify.verdict,
+                       skip_registration_below_score=merge.verify.verdict is None)
     maps = Maps(store, index, encoder, MapsConfig(overlap_threshold=overlap_threshold_of(encoder, settings.overlap_threshold),
                                                   max_top_k=settings.request_limits.max_top_k, merge=merge,
-                                                  verify=replace(VerifyConfig(), verdict=merge.verify.verdict)))
+                                                  verify=question))
     if settings.merge_process:  # the merge state in a child process on the same database
         from sgalign_server.merge_process import ProcessMerger
 
