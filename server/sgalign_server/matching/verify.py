@@ -280,8 +280,9 @@ def verify_posed(source: Fragment, reference: Fragment, sim: np.ndarray, T: np.n
     """Verify a transform known from elsewhere instead of registering: ``T`` (4, 4) reference-from-
     source (the map's poses of two fragments it placed in one component, say). The verified
     matches, the evidence and the verdict are :func:`verify_pair`'s under ``T`` (hand-set rules,
-    checks as ``config`` sets them; ``config.verdict`` where it is set and embeddings are given); the registration carries ``T`` itself, its inliers are the
-    verified matches (``residuals`` and ``rmse`` their face residuals) and its confidence is
+    checks as ``config`` sets them; ``config.verdict`` where it is set and embeddings are given);
+    the registration carries ``T`` itself, its inliers are the verified matches (``residuals``
+    and ``rmse`` their face residuals) and its confidence is
     :func:`~sgalign_server.matching.box_registration.register_boxes`' over the source nodes that
     have an alike partner. No candidates: no search was made."""
     sim = np.asarray(sim, dtype=np.float64)
