@@ -30,7 +30,7 @@ from typing import Sequence
 #: The headline figures read off evaluate's JSON (dotted paths), in the order printed; a run that
 #: lacks one (another task) leaves it out.
 FIGURES = (
-    "mrr", "hits@1", "overlap_verified.f1", "registration.success_rate",
+    "mrr", "hits@1", "overlap_verified.f1", "overlap_verified_evidence_rules.f1", "registration.success_rate",
     "merge_precision", "merge_recall", "posed_share", "median_pose_translation_m",
     "mixed_map.false_merges_across_scans",
 )
