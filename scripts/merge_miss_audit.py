@@ -35,7 +35,8 @@ def main(argv: list[str] | None = None) -> int:
     for s_i, sc in enumerate(m.scenarios):
         replayed = replay_scenario(s_i, sc, m.encoder, m.config)
         state, names = replayed.state, replayed.names
-        checked = {(lk.source, lk.reference): lk.verification for placed in replayed.placements for lk in placed.checked}
+        checked = {(lk.source, lk.reference): lk.verification
+                   for placed in replayed.placements for lk in placed.checked}
         cluster_of = {(r.fragment, r.index): g for g in state.clusters() for r in g}
         poses = state.poses()
         for i, j in combinations(range(len(names)), 2):

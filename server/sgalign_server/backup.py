@@ -17,8 +17,8 @@ Restore goes into an empty store, keeping the archive's store id so the carried 
 accepted, and moves each id counter past every id the original ever handed out (the manifest's
 ``id_high``, read from SQLite's ``sqlite_sequence`` or PostgreSQL's sequences, and the ids the
 change log names): a deleted fragment's id is never handed out again, so replaying an index
-snapshot's older changes cannot file a new fragment's vectors under a deleted one's map. The store is first brought to the
-archive's schema revision, the rows go in as they were dumped, and then it is migrated to this
+snapshot's older changes cannot file a new fragment's vectors under a deleted one's map. The
+store is first brought to the archive's schema revision, the rows go in as they were dumped, and then it is migrated to this
 server's head: an archive written by an older server version restores into a newer one, its rows
 upgraded by the same migrations a live store would run. An archive of a newer revision than this
 code knows is refused.
@@ -119,8 +119,9 @@ def _advance_counters(conn, id_high: dict[str, int]) -> None:  # noqa: ANN001 - 
         if conn.dialect.name == "postgresql":
             conn.execute(text(f"SELECT setval(pg_get_serial_sequence('{table}', '{column}'), {top + 1}, false)"))
         elif top > 0:  # SQLite: AUTOINCREMENT hands out max(sqlite_sequence.seq, MAX(rowid)) + 1
-            if conn.execute(text("UPDATE sqlite_sequence SET seq = :s WHERE name = :t"), {"s": top, "t": table}).rowcount == 0:
-                conn.execute(text("INSERT INTO sqlite_sequence (name, seq) VALUES (:t, :s)"), {"s": top, "t": table})
+            row = {"s": top, "t": table}
+            if conn.execute(text("UPDATE sqlite_sequence SET seq = :s WHERE name = :t"), row).rowcount == 0:
+                conn.execute(text("INSERT INTO sqlite_sequence (name, seq) VALUES (:t, :s)"), row)
 
 
 def _encode(value: object) -> object:

@@ -93,7 +93,8 @@ def run(out: Path, seed: int, model: str) -> int:
                 uploaded[reply.fragment.fragment_id] = frag
                 for r in reply.overlaps:  # the truth: two slabs of one room side by side overlap (the
                     other = uploaded[r.fragment_id]  # floor and long walls reach into slabs further off too)
-                    shares = frag is not stranger and other is not stranger and abs(frags.index(frag) - frags.index(other)) == 1
+                    shares = (frag is not stranger and other is not stranger
+                              and abs(frags.index(frag) - frags.index(other)) == 1)
                     if r.overlaps != shares:
                         failures += 1
                         print(f"  WRONG: {frag.session} -> {other.session} overlaps={r.overlaps} (truth {shares})")

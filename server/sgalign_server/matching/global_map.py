@@ -194,9 +194,7 @@ class MapState:
         :attr:`Placement.ranked` hold, as the map stands now, over the other fragments; posed:
         its candidates that it has no link with (:meth:`links_of`)."""
         linked = {lk.reference if lk.source == name else lk.source for lk in self.links_of(name)}
-        names, sym, query = self._scores(self._entries[name])
-        keep = [i for i, n in enumerate(names) if n != name]
-        scores = ([names[i] for i in keep], sym[keep], query[keep])
+        scores = self._scores_of_held(name)
         others = [o for o in self._best(scores, limit=self.config.max_candidates + len(linked)) if o not in linked]
         posed = self._posed(name, others[: self.config.max_candidates], self.poses())
         return posed, self._ranked(scores, ranked, linked | set(posed))
@@ -258,9 +256,7 @@ class MapState:
         made = []
         for name in names:
             entry = self._entries[name]
-            names_all, sym, query = self._scores(entry)
-            keep = [i for i, n in enumerate(names_all) if n != name]
-            candidates = self._best(([names_all[i] for i in keep], sym[keep], query[keep]))
+            candidates = self._best(self._scores_of_held(name))
             placed = self.poses()
             joined = {placed.components[name]}
             for other in candidates:
@@ -498,6 +494,12 @@ class MapState:
         order = sorted((-float(query[i]), names[i] not in known, self._entries[names[i]].order_key, names[i])
                        for i in _leading(query, n))
         return tuple((nm, -neg) for neg, _, _, nm in order[:n])
+
+    def _scores_of_held(self, name: str) -> tuple[list[str], np.ndarray, np.ndarray]:
+        """:meth:`_scores` of a fragment the map holds, against the others."""
+        names, sym, query = self._scores(self._entries[name])
+        keep = [i for i, n in enumerate(names) if n != name]
+        return [names[i] for i in keep], sym[keep], query[keep]
 
     def _scores(self, entry: _Entry) -> tuple[list[str], np.ndarray, np.ndarray]:
         """(stored fragment names, their symmetric alignment scores with ``entry`` float64 (F,),

@@ -88,7 +88,7 @@ def _read_payload(p: Path) -> dict:
     try:
         payload = torch.load(p, map_location="cpu", weights_only=True)
     except (pickle.UnpicklingError, EOFError, OSError, RuntimeError, KeyError, ValueError, AttributeError) as e:
-        if isinstance(e, pickle.UnpicklingError):  # torch's message advises weights_only=False: never for a foreign file
+        if isinstance(e, pickle.UnpicklingError):  # torch's advice (weights_only=False) is wrong for a foreign file
             reason = "the weights-only unpickler refused it: not a file of plain tensors"
         else:
             reason = str(e).splitlines()[0] if str(e) else type(e).__name__
